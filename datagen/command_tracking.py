@@ -1,0 +1,84 @@
+"""Closing the loop around the locomotion policy's velocity command.
+
+The pretrained policy under-tracks its forward command (about 0.39 m/s on a
+0.5 m/s command with the default arms, measured in the rig) and drifts in
+heading. ``CommandTracker`` turns a *desired* base velocity into the command
+sent to the policy: an integral term on the filtered velocity error in the
+heading frame, and a proportional term on the heading error against the
+integrated desired yaw rate. Batched over envs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen.rotations import quat_rotate_inverse, wrap_angle, yaw_of, yaw_quat
+
+
+@dataclass(frozen=True)
+class TrackerGains:
+    ki_lin: float = 1.5  # 1/s, on the velocity error (m/s)
+    max_boost: float = 0.5  # m/s, bound on the integral correction
+    filter_s: float = 0.5  # velocity low-pass time constant (s); the gait oscillates
+    kp_yaw: float = 1.0  # 1/s, on the heading error (rad)
+    max_yaw_boost: float = 0.5  # rad/s
+
+    def __post_init__(self) -> None:
+        for k in ("ki_lin", "max_boost", "filter_s", "kp_yaw", "max_yaw_boost"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"TrackerGains.{k} must be >= 0, got {getattr(self, k)}")
+
+
+class CommandTracker:
+    def __init__(self, num_envs: int = 1, *, dt: float = 0.02, gains: TrackerGains | None = None):
+        self.num_envs = num_envs
+        self.dt = dt
+        self.gains = gains or TrackerGains()
+        self.reset()
+
+    def reset(self, env_ids: np.ndarray | None = None, *, heading: np.ndarray | None = None):
+        n = self.num_envs
+        if env_ids is None:
+            self.v_filt = np.zeros((n, 2))
+            self.boost = np.zeros((n, 2))
+            self.heading_ref = np.zeros(n) if heading is None else np.asarray(heading, float)
+            self.initialized = np.zeros(n, dtype=bool)
+        else:
+            self.v_filt[env_ids] = 0.0
+            self.boost[env_ids] = 0.0
+            self.initialized[env_ids] = False
+            if heading is not None:
+                self.heading_ref[env_ids] = heading
+
+    def command(
+        self, desired: np.ndarray, root_quat: np.ndarray, root_lin_vel_world: np.ndarray
+    ) -> np.ndarray:
+        """desired (N, 3) = (vx, vy, yaw rate) in the heading frame -> policy command (N, 3)."""
+        g = self.gains
+        desired = np.broadcast_to(np.asarray(desired, float), (self.num_envs, 3))
+        yaw = yaw_of(root_quat)
+        first = ~self.initialized
+        self.heading_ref[first] = yaw[first]
+        self.initialized[:] = True
+        v_head = quat_rotate_inverse(yaw_quat(yaw), root_lin_vel_world)[:, :2]
+        alpha = self.dt / max(g.filter_s, self.dt)
+        self.v_filt += alpha * (v_head - self.v_filt)
+        moving = np.linalg.norm(desired[:, :2], axis=1) > 1e-3
+        err = desired[:, :2] - self.v_filt
+        self.boost = np.where(
+            moving[:, None],
+            np.clip(self.boost + g.ki_lin * err * self.dt, -g.max_boost, g.max_boost),
+            0.0,
+        )
+        self.heading_ref = wrap_angle(self.heading_ref + desired[:, 2] * self.dt)
+        yaw_err = wrap_angle(self.heading_ref - yaw)
+        still = ~moving & (np.abs(desired[:, 2]) < 1e-3)
+        yaw_cmd = desired[:, 2] + np.clip(g.kp_yaw * yaw_err, -g.max_yaw_boost, g.max_yaw_boost)
+        # Standing still: leave the policy at a true zero command so it stands.
+        yaw_cmd = np.where(still, 0.0, yaw_cmd)
+        out = np.empty((self.num_envs, 3))
+        out[:, :2] = desired[:, :2] + self.boost
+        out[:, 2] = yaw_cmd
+        return out
