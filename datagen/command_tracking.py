@@ -24,9 +24,14 @@ class TrackerGains:
     filter_s: float = 0.5  # velocity low-pass time constant (s); the gait oscillates
     kp_yaw: float = 1.0  # 1/s, on the heading error (rad)
     max_yaw_boost: float = 0.5  # rad/s
+    kp_pos: float = 1.5  # 1/s, on the position error against a reference path (m)
+    ki_pos: float = 0.5  # 1/s², integral of that error (the policy's speed bias)
+    max_pos_boost: float = 0.4  # m/s
+    stand_deadband: float = 0.04  # m: standing, smaller position errors are left alone
 
     def __post_init__(self) -> None:
-        for k in ("ki_lin", "max_boost", "filter_s", "kp_yaw", "max_yaw_boost"):
+        for k in ("ki_lin", "max_boost", "filter_s", "kp_yaw", "max_yaw_boost", "kp_pos",
+                  "ki_pos", "max_pos_boost", "stand_deadband"):
             if getattr(self, k) < 0:
                 raise ValueError(f"TrackerGains.{k} must be >= 0, got {getattr(self, k)}")
 
@@ -53,9 +58,18 @@ class CommandTracker:
                 self.heading_ref[env_ids] = heading
 
     def command(
-        self, desired: np.ndarray, root_quat: np.ndarray, root_lin_vel_world: np.ndarray
+        self,
+        desired: np.ndarray,
+        root_quat: np.ndarray,
+        root_lin_vel_world: np.ndarray,
+        *,
+        root_pos: np.ndarray | None = None,
+        ref_pose: np.ndarray | None = None,
     ) -> np.ndarray:
-        """desired (N, 3) = (vx, vy, yaw rate) in the heading frame -> policy command (N, 3)."""
+        """desired (N, 3) = (vx, vy, yaw rate) in the heading frame -> policy command (N, 3).
+
+        With ``ref_pose`` (N, 3: x, y, yaw, world) and ``root_pos`` the tracker
+        also steers back onto a reference path, heading included."""
         g = self.gains
         desired = np.broadcast_to(np.asarray(desired, float), (self.num_envs, 3))
         yaw = yaw_of(root_quat)
@@ -73,12 +87,32 @@ class CommandTracker:
             0.0,
         )
         self.heading_ref = wrap_angle(self.heading_ref + desired[:, 2] * self.dt)
-        yaw_err = wrap_angle(self.heading_ref - yaw)
         still = ~moving & (np.abs(desired[:, 2]) < 1e-3)
+        lin = desired[:, :2] + self.boost
+        if ref_pose is not None:
+            # Following a path: PI on the position error replaces the speed
+            # integral (the policy over-walks slow commands and under-walks
+            # fast ones, so the bias is not a constant gain).
+            ref_pose = np.broadcast_to(np.asarray(ref_pose, float), (self.num_envs, 3))
+            self.heading_ref = ref_pose[:, 2].copy()
+            e_world = np.zeros((self.num_envs, 3))
+            if root_pos is not None:
+                e_world[:, :2] = ref_pose[:, :2] - np.asarray(root_pos)[:, :2]
+            e_head = quat_rotate_inverse(yaw_quat(yaw), e_world)[:, :2]
+            self.boost = np.clip(self.boost + g.ki_pos * e_head * self.dt,
+                                 -g.max_pos_boost, g.max_pos_boost)
+            small = np.linalg.norm(e_head, axis=1) < g.stand_deadband
+            self.boost[still & small] *= 0.9
+            corr = np.clip(g.kp_pos * e_head + self.boost, -g.max_pos_boost, g.max_pos_boost)
+            lin = desired[:, :2] + corr
+            # Standing, small errors are left alone: stepping to fix a
+            # centimetre would make the feet shuffle.
+            still &= small
+        yaw_err = wrap_angle(self.heading_ref - yaw)
         yaw_cmd = desired[:, 2] + np.clip(g.kp_yaw * yaw_err, -g.max_yaw_boost, g.max_yaw_boost)
-        # Standing still: leave the policy at a true zero command so it stands.
         yaw_cmd = np.where(still, 0.0, yaw_cmd)
+        lin = np.where(still[:, None], 0.0, lin)
         out = np.empty((self.num_envs, 3))
-        out[:, :2] = desired[:, :2] + self.boost
+        out[:, :2] = lin
         out[:, 2] = yaw_cmd
         return out

@@ -6,11 +6,16 @@ recorder and the training environments need them over batches of envs.
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a ⊗ b over the last axis."""
+    if np.ndim(a) == 1 and np.ndim(b) == 1:
+        out = np.empty(4)
+        mujoco.mju_mulQuat(out, np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+        return out
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
     return np.stack(
@@ -36,10 +41,24 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v by unit quaternions q (broadcasting over leading axes)."""
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    if q.ndim == 1 and v.ndim == 1:
+        # The per-step hot path: one vector, one quaternion.
+        out = np.empty(3)
+        mujoco.mju_rotVecQuat(out, v, q)
+        return out
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross is slow on small batches (axis juggling); this is 5x faster there.
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -62,6 +81,10 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
 def mat_to_quat(m: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) to unit quaternions with w >= 0."""
     m = np.asarray(m, dtype=float)
+    if m.shape == (3, 3):
+        q = np.empty(4)
+        mujoco.mju_mat2Quat(q, m.reshape(9))
+        return q if q[0] >= 0 else -q
     flat = m.reshape(-1, 3, 3)
     out = np.empty((flat.shape[0], 4))
     for i, r in enumerate(flat):

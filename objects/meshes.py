@@ -1,0 +1,325 @@
+"""Loading, checking and repairing user meshes (OBJ, STL, PLY, GLB/GLTF, OFF)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from .catalog import HAND_SEPARATION, Grasp
+from .errors import ObjectError
+
+log = logging.getLogger(__name__)
+
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+#: Plausible size (largest bounding-box side, metres, before ``scale``) of a construction
+#: object: a small fitting to a long tube.
+PLAUSIBLE_SIZE = (0.02, 15.0)
+DEFAULT_MAX_FACES = 50_000
+#: glTF is +Y up by specification; haul's carry frame is +Z up: rotate +90 deg about x.
+GLTF_TO_ZUP = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], float)
+
+
+@dataclass
+class MeshReport:
+    """What happened to a user mesh on its way in."""
+
+    source: str
+    faces_in: int
+    repairs: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def is_mesh_path(name: str | Path) -> bool:
+    return Path(name).suffix.lower() in MESH_SUFFIXES
+
+
+def load_mesh(path: Path) -> trimesh.Trimesh:
+    """Read one file as a single triangle mesh (scenes are flattened), refusing bad files."""
+    if not path.is_file():
+        raise ObjectError(f"mesh file {str(path)!r} does not exist or is not a file")
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise ObjectError(
+            f"unsupported mesh file {path.name!r}; valid formats: " + ", ".join(MESH_SUFFIXES)
+        )
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types on bad input
+        raise ObjectError(f"cannot read mesh file {path.name!r}: {exc}") from None
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+        loaded = trimesh.util.concatenate(geoms) if geoms else trimesh.Trimesh()
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise ObjectError(f"mesh file {path.name!r} is empty (no triangles)")
+    if not np.all(np.isfinite(loaded.vertices)):
+        raise ObjectError(f"mesh file {path.name!r} has non-finite (NaN or inf) vertices")
+    mesh = trimesh.Trimesh(
+        np.asarray(loaded.vertices, float), np.asarray(loaded.faces, int), process=False
+    )
+    if suffix in (".glb", ".gltf"):
+        mesh.apply_transform(GLTF_TO_ZUP)
+    return mesh
+
+
+def file_to_object_transform(path: Path, units: str | None, scale: float) -> np.ndarray:
+    """4x4 from file coordinates to (uncentred) object coordinates: axes, units, scale."""
+    t = GLTF_TO_ZUP.copy() if path.suffix.lower() in (".glb", ".gltf") else np.eye(4)
+    s = UNITS[units or "m"] * scale
+    return np.diag([s, s, s, 1.0]) @ t
+
+
+def check_units(mesh: trimesh.Trimesh, name: str, units: str | None) -> float:
+    """Metres per file unit; refuses implausible sizes instead of rescaling silently."""
+    if units is not None and units not in UNITS:
+        raise ObjectError(f"invalid --units {units!r}: valid choices are mm, cm, m")
+    factor = UNITS[units or "m"]
+    size = float(np.max(mesh.extents)) * factor
+    lo, hi = PLAUSIBLE_SIZE
+    if lo <= size <= hi:
+        return factor
+    raw = float(np.max(mesh.extents))
+    fits = sorted(
+        (u for u, f in UNITS.items() if lo <= raw * f <= hi and u != (units or "m")),
+        key=lambda u: abs(np.log10(raw * UNITS[u])),  # the reading closest to ~1 m
+    )
+    hint = (
+        f"if the file is in {fits[0]} pass --units {fits[0]} (largest side {raw * UNITS[fits[0]]:g} m)"
+        if fits
+        else "check the file's units (--units mm|cm|m)"
+    )
+    raise ObjectError(
+        f"mesh {name!r} is implausibly {'large' if size > hi else 'small'}: its largest side is "
+        f"{size:g} m read as {units or 'm'} (plausible: {lo:g}-{hi:g} m); {hint}"
+    )
+
+
+def _cancel_duplicate_faces(m: trimesh.Trimesh) -> None:
+    """Drop repeated triangles: same-orientation copies collapse to one, opposite-orientation
+    pairs cancel (they enclose nothing), so the surface stays closed."""
+    f = np.asarray(m.faces)
+    if len(f) == 0:
+        return
+    order = np.argsort(f, axis=1)
+    key = np.take_along_axis(f, order, axis=1)
+    # orientation: +1 if the sorting permutation is even (a rotation of 0,1,2)
+    even = (order == [0, 1, 2]).all(1) | (order == [1, 2, 0]).all(1) | (order == [2, 0, 1]).all(1)
+    sign = np.where(even, 1, -1)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    net = np.zeros(len(uniq), int)
+    np.add.at(net, inv.ravel(), sign)
+    inv = inv.ravel()
+    want = np.sign(net)[inv]
+    cand = np.nonzero((want != 0) & (sign == want))[0]
+    _, firsts = np.unique(inv[cand], return_index=True)
+    keep = np.zeros(len(f), bool)
+    keep[cand[firsts]] = True
+    if not keep.all():
+        m.update_faces(keep)
+
+
+def repair(mesh: trimesh.Trimesh, report: MeshReport) -> trimesh.Trimesh:
+    """Merge duplicate vertices, drop degenerate/duplicate faces, fix winding and inverted
+    normals and fill small holes, recording each repair in ``report``."""
+    m = mesh.copy()
+    nv = len(m.vertices)
+    m.merge_vertices()
+    if len(m.vertices) < nv:
+        report.repairs.append(f"merged {nv - len(m.vertices)} duplicate vertices")
+    nf = len(m.faces)
+    m.update_faces(m.nondegenerate_faces())
+    _cancel_duplicate_faces(m)
+    m.remove_unreferenced_vertices()
+    if len(m.faces) < nf:
+        report.repairs.append(f"removed {nf - len(m.faces)} degenerate or duplicate faces")
+    before = m.faces.copy()
+    trimesh.repair.fix_winding(m)
+    flipped = int(np.sum(np.any(m.faces != before, axis=1)))
+    if flipped:
+        report.repairs.append(f"made winding consistent on {flipped} faces")
+    if is_closed(m) and m.volume < 0:
+        m.invert()
+        report.repairs.append("flipped inverted normals (negative volume)")
+    if not is_closed(m):
+        nf = len(m.faces)
+        trimesh.repair.fill_holes(m)
+        if len(m.faces) > nf:
+            report.repairs.append(f"filled small holes with {len(m.faces) - nf} faces")
+        if is_closed(m) and m.volume < 0:
+            m.invert()
+            report.repairs.append("flipped inverted normals (negative volume)")
+    return m
+
+
+def is_closed(mesh: trimesh.Trimesh) -> bool:
+    """True when every directed edge is matched by its reverse: the surface bounds a volume
+    (allowing components that touch along an edge, which ``is_watertight`` rejects)."""
+    if mesh.is_watertight:
+        return True
+    e = np.asarray(mesh.edges, np.int64)
+    if len(e) == 0:
+        return False
+    n = int(e.max()) + 1
+    fwd = np.sort(e[:, 0] * n + e[:, 1])
+    rev = np.sort(e[:, 1] * n + e[:, 0])
+    return bool(np.array_equal(fwd, rev))
+
+
+def thicken(mesh: trimesh.Trimesh, thickness: float) -> trimesh.Trimesh:
+    """Turn an open (or flat) surface into a closed shell ``thickness`` thick, offsetting the
+    vertices by half the thickness along their normals both ways and stitching the rims."""
+    m = mesh.copy()
+    m.merge_vertices()
+    n = np.asarray(m.vertex_normals, float)
+    v = np.asarray(m.vertices, float)
+    nv = len(v)
+    top = v + n * thickness / 2.0
+    bottom = v - n * thickness / 2.0
+    faces = [m.faces, m.faces[:, ::-1] + nv]
+    edges = m.edges  # directed, in face order
+    key = np.sort(edges, axis=1)
+    uniq, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    rim = edges[counts[inv] == 1]
+    if len(rim):
+        a, b = rim[:, 0], rim[:, 1]
+        faces.append(np.column_stack([b, a, a + nv]))
+        faces.append(np.column_stack([b, a + nv, b + nv]))
+    out = trimesh.Trimesh(np.vstack([top, bottom]), np.vstack(faces), process=True)
+    trimesh.repair.fix_normals(out)
+    return out
+
+
+def simplify(mesh: trimesh.Trimesh, max_faces: int, report: MeshReport) -> trimesh.Trimesh:
+    """Vertex-clustering simplification until the mesh has at most ``max_faces`` faces."""
+    m = mesh
+    size = float(np.max(mesh.extents))
+    cell = size / 400.0
+    for _ in range(30):
+        if len(m.faces) <= max_faces:
+            break
+        q = np.round(mesh.vertices / cell).astype(np.int64)
+        uniq, inv = np.unique(q, axis=0, return_inverse=True)
+        verts = np.zeros((len(uniq), 3))
+        np.add.at(verts, inv, mesh.vertices)
+        verts /= np.bincount(inv)[:, None]
+        faces = inv[mesh.faces]
+        m = trimesh.Trimesh(verts, faces, process=True)
+        m.update_faces(m.nondegenerate_faces())
+        _cancel_duplicate_faces(m)
+        m.remove_unreferenced_vertices()
+        cell *= 1.3
+    report.repairs.append(
+        f"simplified from {len(mesh.faces)} to {len(m.faces)} faces (vertex clustering)"
+    )
+    return m
+
+
+def parse_grasp_arg(text: str) -> tuple[str, Grasp] | Path | str:
+    """``left=x,y,z[,qw,qx,qy,qz]`` (same for right), a JSON sidecar path, or ``auto``."""
+    if text == "auto":
+        return "auto"
+    if "=" in text:
+        side, _, vals = text.partition("=")
+        side = side.strip()
+        if side not in ("left", "right"):
+            raise ObjectError(f"invalid --grasp {text!r}: the side must be left or right")
+        try:
+            nums = [float(v) for v in vals.split(",")]
+        except ValueError:
+            nums = []
+        if len(nums) not in (3, 7):
+            raise ObjectError(
+                f"invalid --grasp {text!r}: expected {side}=X,Y,Z or {side}=X,Y,Z,QW,QX,QY,QZ"
+            )
+        return side, _grasp(nums[:3], nums[3:] or (1, 0, 0, 0), side)
+    return Path(text)
+
+
+def _grasp(pos: Any, quat: Any, side: str) -> Grasp:
+    p = np.asarray(pos, float)
+    q = np.asarray(quat, float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ObjectError(f"invalid {side} grasp position {pos!r}: must be three finite numbers")
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
+        raise ObjectError(f"invalid {side} grasp quaternion {quat!r}: must be four numbers w,x,y,z")
+    return p, q / np.linalg.norm(q)
+
+
+def read_sidecar(path: Path) -> dict[str, Grasp]:
+    """A sidecar JSON file: ``{"left": {"pos": [x,y,z], "quat": [w,x,y,z]}, "right": ...}``."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ObjectError(f"cannot read grasp sidecar {str(path)!r}: {exc}") from None
+    return grasps_from_mapping(data, where=f"grasp sidecar {path.name!r}")
+
+
+def grasps_from_mapping(data: Any, *, where: str = "grasps") -> dict[str, Grasp]:
+    if not isinstance(data, Mapping) or set(data) != {"left", "right"}:
+        raise ObjectError(f"invalid {where}: must have exactly the keys left and right")
+    out = {}
+    for side in ("left", "right"):
+        g = data[side]
+        if isinstance(g, Mapping):
+            out[side] = _grasp(g.get("pos"), g.get("quat", (1, 0, 0, 0)), side)
+        elif isinstance(g, tuple | list) and len(g) == 2:
+            out[side] = _grasp(g[0], g[1], side)
+        else:
+            raise ObjectError(f"invalid {where}: {side} must be {{'pos': [...], 'quat': [...]}}")
+    return out
+
+
+def sidecar_for(path: Path) -> Path | None:
+    """``<mesh>.grasps.json`` next to the mesh, if it exists."""
+    cand = path.with_name(path.stem + ".grasps.json")
+    return cand if cand.is_file() else None
+
+
+def propose_grasps(
+    mesh: trimesh.Trimesh, com: np.ndarray, inertia: np.ndarray
+) -> tuple[dict[str, Grasp], list[str]]:
+    """Automatic grasp *proposal*.
+
+    Take the principal axis of inertia closest to the carry frame's y (left-right) axis (the
+    long axis if none is within 45 degrees of y), put two targets on it through the centre of
+    mass, HAND_SEPARATION apart (less if the object is shorter), and move each to a surface
+    point at the same position along the axis, the one nearest the CoM across it (else the
+    nearest surface point). Orientation is identity; left is the one with the larger y.
+    """
+    _, v = np.linalg.eigh((inertia + inertia.T) / 2)
+    notes = ["grasp frames are an automatic proposal (principal axis through the CoM); check them"]
+    k = int(np.argmax(np.abs(v[1])))
+    axis = v[:, k]
+    if abs(axis[1]) < math.cos(math.pi / 4):
+        axis = v[:, 0]  # smallest moment: the long axis
+        notes.append(
+            "no principal axis is near y (the robot's left-right): the proposal uses the long "
+            "axis; re-orient the mesh into the carry frame"
+        )
+    if axis[1] < 0:
+        axis = -axis
+    pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    along = (pts - com) @ axis
+    across = np.linalg.norm((pts - com) - np.outer(along, axis), axis=1)
+    reach = 0.9 * min(-along.min(), along.max())
+    half = min(HAND_SEPARATION / 2.0, max(reach, 0.0))
+    tol = 0.01 * max(float(np.max(mesh.extents)), 0.1)
+    out: dict[str, Grasp] = {}
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        near = np.nonzero(np.abs(along - sign * half) < tol)[0]
+        if len(near):
+            i = near[np.argmin(across[near])]
+        else:
+            i = int(np.argmin(np.linalg.norm(pts - (com + sign * half * axis), axis=1)))
+        out[side] = (np.asarray(pts[i], float), np.array([1.0, 0.0, 0.0, 0.0]))
+    if out["left"][0][1] < out["right"][0][1]:
+        out["left"], out["right"] = out["right"], out["left"]
+    return out, notes

@@ -1,0 +1,198 @@
+"""Stage-1 generation: episodes, gates, the LeRobot dataset, determinism, crash safety."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from datagen.generate import GenerateError, generate, run_attempt
+from datagen.lerobot_writer import FEATURES, quiet_lerobot
+from datagen.recipe import parse_recipe
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load(path: Path):
+    quiet_lerobot()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("haul/test", root=path)
+
+
+def _data(path: Path) -> pd.DataFrame:
+    files = sorted((path / "data").rglob("*.parquet"))
+    return pd.concat([pd.read_parquet(f) for f in files]).sort_values("index")
+
+
+def test_dataset_loads_with_schema(short_dataset):
+    ds = _load(short_dataset)
+    assert ds.num_episodes == 2
+    for name, (_, names, _) in FEATURES.items():
+        assert name in ds.features, name
+        assert ds.features[name]["names"] == names
+    assert ds.features["observation.state"]["names"][3] == "left_knee_joint"
+    meta = [json.loads(x) for x in (short_dataset / "meta" / "haul_episodes.jsonl")
+            .read_text().splitlines()]
+    df = _data(short_dataset)
+    for e in meta:
+        frames = df[df["episode_index"] == e["episode_index"]]
+        assert len(frames) == e["frames"]
+        assert e["frames"] == pytest.approx(e["duration_s"] * 50, abs=1)
+        ts = frames["timestamp"].to_numpy()
+        np.testing.assert_allclose(np.diff(ts), 0.02, atol=1e-4)
+    for col in ("observation.root_pose", "observation.object_pose", "observation.anchor_pose"):
+        q = np.stack(df[col].to_numpy())[:, 3:]
+        np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+    item = ds[10]
+    assert item["observation.state"].shape == (29,)
+    assert "carry the scaffold frame" in item["task"]
+    haul = json.loads((short_dataset / "meta" / "haul.json").read_text())
+    assert haul["seed"] == 7 and haul["complete"] and "mujoco" in haul["versions"]
+
+
+def test_dataloader_iterates(short_dataset):
+    import torch
+
+    ds = _load(short_dataset)
+    loader = torch.utils.data.DataLoader(ds, batch_size=64, shuffle=True, num_workers=0)
+    batch = next(iter(loader))
+    assert batch["action"].shape == (64, 29)
+    assert torch.isfinite(batch["observation.object_pose"]).all()
+
+
+def test_carried_object_stays_in_the_hands_and_robot_follows_path(short_dataset):
+    meta = [json.loads(x) for x in (short_dataset / "meta" / "haul_episodes.jsonl")
+            .read_text().splitlines()]
+    df = _data(short_dataset)
+    for e in meta:
+        g = e["gates"]
+        assert g["p95_weld_error"] < 0.04 and g["min_pelvis_height"] > 0.55
+        fr = df[df["episode_index"] == e["episode_index"]]
+        hands = np.stack(fr["observation.hand_poses"].to_numpy())
+        obj = np.stack(fr["observation.object_pose"].to_numpy())
+        # The grasp midpoint stays within a few cm of its pose in the object.
+        mid = (hands[:, :3] + hands[:, 7:10]) / 2
+        d = np.linalg.norm(mid - obj[:, :3], axis=1)
+        assert d.max() - d.min() < 0.08
+        # The robot ends near the end of the planned path (1.2 m, turn, 0.6 m).
+        root = np.stack(fr["observation.root_pose"].to_numpy())
+        travelled = np.linalg.norm(root[-1, :2] - root[0, :2])
+        expect = np.hypot(1.2 + 0.6 * np.cos(np.pi / 4), 0.6 * np.sin(np.pi / 4))
+        assert abs(travelled - expect) < 0.25, (travelled, expect)
+
+
+def test_same_seed_same_frames(short_recipe_text, tmp_path):
+    a = run_attempt(short_recipe_text, "short", 0, str(tmp_path / "a"))
+    b = run_attempt(short_recipe_text, "short", 0, str(tmp_path / "b"))
+    assert a["accepted"] and b["accepted"]
+    da = pd.read_parquet(next((tmp_path / "a").rglob("data/**/*.parquet")))
+    db = pd.read_parquet(next((tmp_path / "b").rglob("data/**/*.parquet")))
+    for col in ("observation.state", "action", "observation.object_pose"):
+        np.testing.assert_array_equal(np.stack(da[col]), np.stack(db[col]))
+
+
+def test_workers_match_serial(short_dataset, short_recipe_text, tmp_path):
+    out = tmp_path / "par"
+    generate(parse_recipe(short_recipe_text, name="short"), out=out, workers=2,
+             progress=False)
+    a, b = _data(short_dataset), _data(out)
+    for col in ("observation.state", "action", "observation.object_pose"):
+        np.testing.assert_array_equal(np.stack(a[col]), np.stack(b[col]))
+
+
+def test_ray_matches_serial(short_dataset, short_recipe_text, tmp_path):
+    os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"] = "0"
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "ray"
+        s = generate(parse_recipe(short_recipe_text, name="short"), out=out, workers=2,
+                     ray_address="local", progress=False)
+        assert s.accepted == 2
+    finally:
+        ray.shutdown()
+    a, b = _data(short_dataset), _data(out)
+    np.testing.assert_array_equal(np.stack(a["action"]), np.stack(b["action"]))
+
+
+def test_existing_output_needs_resume(short_dataset, short_recipe_text):
+    with pytest.raises(GenerateError, match="pass --resume"):
+        generate(parse_recipe(short_recipe_text, name="short"), out=short_dataset,
+                 progress=False)
+
+
+def test_kill_mid_run_leaves_loadable_dataset_and_resume_completes(short_recipe_text, tmp_path):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(short_recipe_text.replace("episodes = 2", "episodes = 3"))
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "datagen.cli", "generate", str(recipe), "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    work = out.parent / f".{out.name}.haul-work" / "shards"
+    deadline = time.time() + 240
+    # Wait for the first published episode, then kill in the middle of the next.
+    while time.time() < deadline and not (out / "meta" / "haul.json").exists():
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (out / "meta" / "haul.json").exists(), "no checkpoint was published"
+    ds = _load(out)
+    assert 1 <= ds.num_episodes < 3
+    assert len(list(work.glob("ep_*"))) < 3 or ds.num_episodes < 3
+    r = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _load(out).num_episodes == 3
+    assert "3 episodes accepted" in r.stdout
+
+
+def test_penetration_gate_rejects_a_carry_through_the_legs(short_recipe_text, tmp_path):
+    low = short_recipe_text.replace("hands = [0.40, 0.0, 0.92]", "hands = [0.15, 0.0, 0.75]")
+    info = run_attempt(low, "low", 0, str(tmp_path))
+    assert not info["accepted"]
+    names = " ".join(info["reasons"])
+    assert "max_object_robot_penetration" in names or "object_floor_frames" in names, names
+    assert not any(tmp_path.iterdir())
+
+
+def test_ik_gate_rejects_an_impossible_reach(short_recipe_text, tmp_path):
+    far = short_recipe_text.replace("hands = [0.40, 0.0, 0.92]", "hands = [0.6, 0.0, 1.3]")
+    info = run_attempt(far, "far", 0, str(tmp_path))
+    assert not info["accepted"]
+    assert any(r.startswith("max_ik_error") for r in info["reasons"]), info["reasons"]
+
+
+def test_pick_and_place_puts_the_object_on_the_second_stand(tmp_path):
+    from datagen.recipe import load_recipe
+
+    text = load_recipe(ROOT / "datasets" / "scaffold_frame_pick_place.toml").source.replace(
+        'mode = "random"', 'mode = "segments"\nsegments = [{type = "walk", distance = 1.0, '
+        'speed = 0.4}]')
+    # A thin frame set on edge can topple out of the rack; the place gate
+    # rejects those, so look for an accepted one among a few seeds.
+    accepted = None
+    for attempt in range(6):
+        info = run_attempt(text, "pp", attempt, str(tmp_path))
+        if info["accepted"]:
+            accepted = info
+            break
+        assert any(r.split()[0] in ("place_error", "max_ik_error") for r in info["reasons"])
+    assert accepted is not None, "no pick-and-place episode passed the gates in 6 seeds"
+    g = accepted["gates"]
+    assert g["place_error"] < 0.15
+    assert "set it down on a second stand" in accepted["task"]
+    df = pd.read_parquet(next(tmp_path.rglob("data/**/*.parquet")))
+    closed = np.array([np.ravel(x)[0] for x in df["observation.hand_state"]])
+    # Hands open, close for the carry, and open again.
+    assert closed[0] == 0 and closed.max() == 1 and closed[-1] == 0
+    obj = np.stack(df["observation.object_pose"].to_numpy())
+    assert np.linalg.norm(obj[-1, :2] - obj[0, :2]) > 1.0  # it moved to the other stand

@@ -1,0 +1,47 @@
+"""Recipes: strict parsing with errors that name the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from datagen.recipe import RecipeError, load_recipe, parse_recipe
+
+
+def test_default_recipes_parse():
+    r = load_recipe()
+    assert r.name == "scaffold_frame_carry"
+    assert r.object.kind == "scaffold_frame"
+    assert 60 <= r.path.random.duration[0] <= r.path.random.duration[1] <= 120
+    pp = load_recipe("datasets/scaffold_frame_pick_place.toml")
+    assert pp.task.mode == "pick-and-place"
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("colour = 'red'", "unknown recipe key colour"),
+        ("[task]\nmode = 'juggle'", "task.mode 'juggle' is not one of start-grasped"),
+        ("[object]\nmass = -1", "object.mass must be > 0"),
+        ("[carry]\nhands = [2.0, 0, 0.9]", "carry.hands"),
+        ("[path]\nmode = 'segments'", "needs at least one"),
+        ("[path]\nmode = 'segments'\nsegments = [{type = 'fly'}]", "unknown path segment type"),
+        ("[gates]\nmax_ik_errr = 1.0", "unknown recipe key gates.max_ik_errr"),
+        ("[randomize]\nfloor_friction = [1.2, 0.8]", "randomize.floor_friction"),
+        ("episodes = 'many'", "episodes must be an integer"),
+        ("this is not toml", "not valid TOML"),
+    ],
+)
+def test_bad_recipes_name_the_key(text, match):
+    with pytest.raises(RecipeError, match=match):
+        parse_recipe(text, name="bad")
+
+
+def test_missing_recipe_lists_choices(tmp_path):
+    with pytest.raises(RecipeError, match="scaffold_frame_carry.toml"):
+        load_recipe(tmp_path / "nope.toml")
+
+
+def test_segments_in_degrees(short_recipe_text):
+    r = parse_recipe(short_recipe_text, name="s")
+    turn = r.path.segments[1]
+    assert turn.type == "turn" and turn.angle == pytest.approx(0.785398, rel=1e-5)

@@ -1,0 +1,51 @@
+"""Capture point, support polygon and critical mass on hand-built states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from datagen import stability as st
+
+
+def test_capture_point_formula():
+    c = np.array([0.1, 0.0, 0.981])
+    v = np.array([0.5, -0.2, 0.0])
+    xi = st.capture_point(c, v)
+    np.testing.assert_allclose(xi, [0.1 + 0.5 / np.sqrt(10.0), -0.2 / np.sqrt(10.0)])
+
+
+def test_signed_margin_square():
+    sq = st._hull(np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]))
+    assert st.signed_margin(np.array([0.5, 0.5]), sq) == pytest.approx(0.5)
+    assert st.signed_margin(np.array([0.5, 0.1]), sq) == pytest.approx(0.1)
+    assert st.signed_margin(np.array([1.5, 0.5]), sq) == pytest.approx(-0.5)
+    assert st.signed_margin(np.array([2.0, 2.0]), sq) == pytest.approx(-np.sqrt(2))
+
+
+def test_support_polygon_uses_feet_in_contact():
+    pos = np.array([[0.0, 0.1, 0.04], [0.0, -0.1, 0.04]])
+    quat = np.tile([1.0, 0, 0, 0], (2, 1))
+    corners = st.foot_corners(pos, quat)
+    both = st.support_polygon(corners, np.array([True, True]))
+    left = st.support_polygon(corners, np.array([True, False]))
+    assert st.signed_margin(np.array([0.0, 0.0]), both) > 0
+    assert st.signed_margin(np.array([0.0, 0.0]), left) < 0
+    # Left sole spans y 0.074..0.126.
+    assert st.signed_margin(np.array([0.0, 0.1]), left) == pytest.approx(0.026)
+
+
+def test_critical_mass_for_a_static_lever():
+    # Robot CoM over the centre of a 0.2 m square; the object 0.5 m ahead at
+    # the same height. ξ = c (static) leaves x = 0.1 when m·0.5 / (M + m) > 0.1.
+    M = 35.0
+    poly = st._hull(np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]]))
+    n = 3
+    m = st.critical_mass(
+        robot_mass=M, robot_com=np.tile([0.0, 0, 0.7], (n, 1)), robot_com_vel=np.zeros((n, 3)),
+        object_com=np.tile([0.5, 0, 0.7], (n, 1)), object_com_vel=np.zeros((n, 3)),
+        polygons=[poly] * n, step=0.05,
+    )
+    expect = 0.1 * M / 0.4  # = 8.75 kg
+    assert m[0] == pytest.approx(expect, abs=0.06)
+    assert m[1] == 1.0
