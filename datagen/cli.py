@@ -18,8 +18,7 @@ log = logging.getLogger("haul")
 _PENDING = {
     "dataset": "issue 5 (dataset tools)",
     "view": "issue 6 (viewer)",
-    "train": "issues 7 and 8 (base and residual training)",
-    "eval": "issue 8 (evaluation)",
+    "train": "issue 7 (the Stage-2 base tracker)",
     "bench": "issues 4 and 7 (benchmarks)",
 }
 
@@ -194,28 +193,91 @@ def _add_generate(sub) -> None:
 
 
 def _add_pending(sub) -> None:
-    ds = sub.add_parser("dataset", help="info, validate, export, import, push, split, merge")
-    ds.add_argument("action", choices=("info", "validate", "export", "import", "push", "split",
-                                       "merge"))
-    ds.add_argument("rest", nargs=argparse.REMAINDER)
-    ds.set_defaults(func=_pending)
-    v = sub.add_parser("view", help="browse a dataset in the browser (viser)")
-    v.add_argument("dir")
-    v.add_argument("--host", default="127.0.0.1")
-    v.add_argument("--port", type=int, default=8080)
-    v.set_defaults(func=_pending)
     t = sub.add_parser("train", help="train base|residual|scratch|finetune policies")
     t.add_argument("kind", choices=("base", "residual", "scratch", "finetune"))
-    t.add_argument("rest", nargs=argparse.REMAINDER)
-    t.set_defaults(func=_pending)
+    t.add_argument("--dataset", required=True, help="haul dataset of reference motions")
+    t.add_argument("--base", default="loco", help="frozen base: loco (the locomotion prior)")
+    t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
+    t.add_argument("--envs", type=int, default=32)
+    t.add_argument("--iterations", type=int, default=100)
+    t.add_argument("--out", help="run folder (default runs/<kind>)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    t.set_defaults(func=_cmd_train)
     e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
-    e.add_argument("checkpoint")
-    e.add_argument("rest", nargs=argparse.REMAINDER)
-    e.set_defaults(func=_pending)
+    e.add_argument("checkpoint", help="a model_*.pt of a haul run, or 'base' for the base alone")
+    e.add_argument("--dataset", required=True)
+    e.add_argument("--masses", default="1,3,5",
+                   help="comma list, or a range lo:hi:step for the breaking mass")
+    e.add_argument("--episodes", type=int, default=4, help="trials per mass")
+    e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
+    e.add_argument("--out", help="folder for results.json, table.md and figure.png")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_cmd_eval)
     b = sub.add_parser("bench", help="measure datagen or training throughput")
     b.add_argument("what", choices=("datagen", "train"))
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_pending)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    if args.kind == "base":
+        return _pending(args)
+    if args.device != "cpu":
+        raise CliError("Stage-3 training runs on the CPU backend only for now; use --device cpu")
+    from learning.train import TrainError, train
+
+    out = Path(args.out) if args.out else Path("runs") / args.kind
+    try:
+        meta = train(args.kind, dataset=Path(args.dataset), out=out,
+                     iterations=args.iterations, envs=args.envs,
+                     mass_target=args.mass_target, base=args.base, resume=args.resume,
+                     seed=args.seed)
+    except TrainError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "
+          f"env-steps, {meta['wall_s']:.0f} s; curriculum at {meta['curriculum_range']} kg; "
+          f"run in {out}")
+    return 0
+
+
+def _parse_masses(text: str) -> list[float]:
+    try:
+        if ":" in text:
+            lo, hi, step = (float(x) for x in text.split(":"))
+            import numpy as np
+
+            return [round(float(m), 3) for m in np.arange(lo, hi + step / 2, step)]
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise CliError(f"--masses {text!r} must be a comma list (1,3,5) or lo:hi:step") from exc
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from learning.evaluate import as_json, evaluate, figure, strip, table
+    from learning.train import TrainError
+
+    masses = _parse_masses(args.masses)
+    cp = None if args.checkpoint == "base" else Path(args.checkpoint)
+    if cp is not None and not cp.is_file():
+        raise CliError(f"checkpoint {cp} does not exist")
+    try:
+        res = evaluate(cp, dataset=Path(args.dataset), masses=masses, episodes=args.episodes,
+                       max_s=args.seconds)
+    except TrainError as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(as_json(res))
+    (out / "table.md").write_text(table([res]) + "\n")
+    figure([res], out / "figure.png")
+    if args.json:
+        _emit_json(strip(res))
+    else:
+        print(table([res]))
+        print(f"results in {out}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -228,7 +290,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_objects(sub)
     _add_generate(sub)
+    from datagen.dataset_cli import register as _reg
+
+    _reg(sub)
     _add_pending(sub)
+    from web.cli import register as _reg_view
+
+    _reg_view(sub)
     _add_rig(sub)
     return parser
 

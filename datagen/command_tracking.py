@@ -24,9 +24,9 @@ class TrackerGains:
     filter_s: float = 0.5  # velocity low-pass time constant (s); the gait oscillates
     kp_yaw: float = 1.0  # 1/s, on the heading error (rad)
     max_yaw_boost: float = 0.5  # rad/s
-    kp_pos: float = 1.5  # 1/s, on the position error against a reference path (m)
-    ki_pos: float = 0.5  # 1/s², integral of that error (the policy's speed bias)
-    max_pos_boost: float = 0.4  # m/s
+    kp_pos: float = 1.0  # 1/s, on the position error against a reference path (m)
+    ki_pos: float = 0.2  # 1/s², integral of that error (the policy's speed bias)
+    max_pos_boost: float = 0.3  # m/s
     stand_deadband: float = 0.04  # m: standing, smaller position errors are left alone
 
     def __post_init__(self) -> None:

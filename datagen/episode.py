@@ -53,7 +53,7 @@ _FREE_PALM = {"left": np.array([0.153, 0.227, 0.68]), "right": np.array([0.153, 
 _FREE_QUAT = {"left": np.array([0.92, 0.06, 0.38, -0.03]),
               "right": np.array([0.92, -0.06, 0.38, 0.03])}
 SIDES = ("left", "right")
-_LOOKAHEAD = 12  # control steps
+_LOOKAHEAD = 25  # control steps
 
 
 @dataclass
@@ -306,8 +306,21 @@ class EpisodeRunner:
             d.qpos[:] = q
             d.ctrl[rig.ctrl_idx[arm_idx]] = ik.arm_q
             mujoco.mj_forward(m, d)
+            # The object goes where the hands really are (each palm on its
+            # grasp frame, averaged), and the carry targets stay the nominal
+            # grasp frames: a carry pose the arms cannot reach stays an IK error.
+            ests = []
+            for i, s in enumerate(SIDES):
+                pp, pq = _site_pose(d, rig.palm_site_ids[i])
+                gp, gq = build.grasp_frames[s]
+                gq_inv = gq * np.array([1, -1, -1, -1])
+                oq_est = quat_mul(pq, gq_inv)
+                ests.append((pp - quat_rotate(oq_est, gp), oq_est))
+            d.qpos[oq:oq + 3] = (ests[0][0] + ests[1][0]) / 2
+            d.qpos[oq + 3:oq + 7] = quat_slerp(ests[0][1], ests[1][1], 0.5)
+            mujoco.mj_forward(m, d)
             close_hands(scene, d)
-            grasp_rel = self._palm_in_object(scene, d)
+            grasp_rel = {}
         ik.set_posture(d.qpos.copy())
 
         T = ep.steps
@@ -422,6 +435,11 @@ class EpisodeRunner:
                 rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
             joint_targets[arm_idx] = arm_q
             # -- record the observation at time t, with the action taken --------
+            # mj_step leaves body poses from before its last integration; bring
+            # them (and the CoM quantities) up to the recorded qpos/qvel.
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_comVel(m, d)
             rec.observe(k, scene, d, contacts)
             rec.action[k] = joint_targets
             rec.command[k] = ref.velocity[k]
@@ -528,13 +546,13 @@ class _Recorder:
         self.anchor_pose[k, :3] = d.xpos[tid]
         self.anchor_pose[k, 3:] = d.xquat[tid]
         v6 = np.zeros(6)
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, tid, v6, 0)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, tid, v6, 0)
         self.anchor_vel[k, :3] = v6[3:]
         self.anchor_vel[k, 3:] = v6[:3]
         ob = scene.object_body
         self.object_pose[k, :3] = d.xpos[ob]
         self.object_pose[k, 3:] = d.xquat[ob]
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, ob, v6, 0)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, ob, v6, 0)
         self.object_vel[k, :3] = v6[3:]
         self.object_vel[k, 3:] = v6[:3]
         for i, sid in enumerate(rig.palm_site_ids):
@@ -583,5 +601,10 @@ class _Recorder:
         out["object_com"] = obj_com
         out["object_com_vel"] = obj_com_vel
         out["_polygons"] = polys  # type: ignore[assignment]
+        # The static support polygon (both soles, as the reference method's
+        # definition of unwieldy uses) for the critical mass.
+        both = np.ones(2, dtype=bool)
+        out["_static_polygons"] = [stability.support_polygon(corners[i], both)  # type: ignore
+                                   for i in range(n)]
         out["robot_mass"] = np.array(scene.robot_mass)
         return out

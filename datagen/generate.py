@@ -94,7 +94,7 @@ def run_attempt(recipe_text: str, recipe_name: str, attempt: int, shard_root: st
     crit, used = stability.critical_mass(
         robot_mass=float(f["robot_mass"]), robot_com=f["robot_com"],
         robot_com_vel=f["robot_com_vel"], object_com=f["object_com"],
-        object_com_vel=f["object_com_vel"], polygons=f["_polygons"],
+        object_com_vel=f["object_com_vel"], polygons=f["_static_polygons"],
     )
     info = {
         "attempt": attempt,
@@ -112,11 +112,16 @@ def run_attempt(recipe_text: str, recipe_name: str, attempt: int, shard_root: st
         "grasp_frames": {k: {"pos": v[0].tolist(), "quat": v[1].tolist()}
                          for k, v in build.grasp_frames.items()},
         "floor_friction": ep.floor_friction,
+        "stands": [{"name": st.name, "top_center": st.top_center.tolist(),
+                    "half_size": st.half_size.tolist(), "yaw": st.yaw} for st in ep.stands],
+        "build_dir": str(build.dir),
         "start_yaw": ep.start[2],
         "frames": int(len(f["timestamp"])),
         "duration_s": float(res.sim_s),
         "gates": gates_mod.figures(gate_list),
         "min_support_margin": float(np.nanmin(f["support_margin"])),
+        "path_end_error": float(np.linalg.norm(f["root_pose"][-1, :2]
+                                               - ep.reference.pose[-1, :2])),
         "critical_mass": crit,
         "critical_mass_frames_used": used,
         "sim_wall_s": res.wall_s,
@@ -124,7 +129,14 @@ def run_attempt(recipe_text: str, recipe_name: str, attempt: int, shard_root: st
     }
     if not fails:
         shard = Path(shard_root) / _shard_name(attempt)
-        write_shard(shard, repo_id=f"{REPO_PREFIX}/{recipe.name}", frames=f, task=ep.task)
+        videos = extra = None
+        if recipe.video is not None:
+            from datagen.render import render_for_recipe
+
+            videos, extra, info["render"] = render_for_recipe(recipe.video, f, build,
+                                                              stands=info["stands"])
+        write_shard(shard, repo_id=f"{REPO_PREFIX}/{recipe.name}", frames=f, task=ep.task,
+                    videos=videos, extra_features=extra)
         (shard / "haul_episode.json").write_text(json.dumps(info, default=float))
     info["wall_s"] = time.perf_counter() - t0
     return info
@@ -298,12 +310,15 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
         "generation": stats,
     })
     (staging / "recipe.toml").write_text(recipe.source)
-    try:
-        from datagen.card import write_card
+    # The object builds travel with the dataset (meshes, hulls, MJCF, USD), so
+    # the viewer and users can redraw or re-simulate the object.
+    for info in infos:
+        dst = meta / "objects" / info["build_hash"]
+        if not dst.exists() and Path(info.get("build_dir", "")).is_dir():
+            shutil.copytree(info["build_dir"], dst)
+    from datagen.card import write_card
 
-        write_card(staging)
-    except ImportError:
-        pass
+    write_card(staging)
     swap_in(staging, out)
 
 

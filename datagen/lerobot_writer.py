@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import shutil
+import types
 import warnings
 from pathlib import Path
 
@@ -161,8 +162,15 @@ def aggregate(shards: list[Path], out: Path, *, repo_id: str) -> Path:
     staging = out.with_name(out.name + ".staging")
     if staging.exists():
         shutil.rmtree(staging)
-    prev = os.environ.get("TQDM_DISABLE")
-    os.environ["TQDM_DISABLE"] = "1"  # lerobot's own bars; haul shows its own
+    import functools
+
+    import tqdm as tqdm_mod
+    from lerobot.datasets import aggregate as agg_mod
+
+    # lerobot's aggregation draws its own bars; haul shows one bar for the run.
+    quiet = types.SimpleNamespace(tqdm=functools.partial(tqdm_mod.tqdm, disable=True))
+    saved = agg_mod.tqdm
+    agg_mod.tqdm = quiet
     try:
         aggregate_datasets(
             repo_ids=[f"{repo_id}_shard{i}" for i in range(len(shards))],
@@ -171,10 +179,7 @@ def aggregate(shards: list[Path], out: Path, *, repo_id: str) -> Path:
             aggr_root=staging,
         )
     finally:
-        if prev is None:
-            os.environ.pop("TQDM_DISABLE", None)
-        else:
-            os.environ["TQDM_DISABLE"] = prev
+        agg_mod.tqdm = saved
     return staging
 
 

@@ -171,6 +171,40 @@ class GateSpec:
                 raise RecipeError(f"gates.{f.name} must be >= 0, got {getattr(self, f.name)}")
 
 
+VIDEO_CAMERAS = ("follow", "head")  # datagen.render draws these
+
+
+@dataclass(frozen=True)
+class VideoSpec:
+    """Rendered camera streams ([video] table); absent means a video-free dataset.
+
+    Videos are stored at the dataset's 50 fps (LeRobot's rule): with a lower
+    ``fps`` each rendered image is held until the next render."""
+
+    cameras: tuple[str, ...] = VIDEO_CAMERAS
+    width: int = 224
+    height: int = 224
+    fps: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            raise RecipeError(f"video.cameras needs at least one of {', '.join(VIDEO_CAMERAS)}")
+        for c in self.cameras:
+            if c not in VIDEO_CAMERAS:
+                raise RecipeError(f"video.cameras: unknown camera {c!r}; cameras: "
+                                  f"{', '.join(VIDEO_CAMERAS)}")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise RecipeError(f"video.cameras lists a camera twice: {list(self.cameras)}")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not 16 <= v <= 640:
+                raise RecipeError(f"video.{name} must be in [16, 640] pixels, got {v}")
+            if v % 2:
+                raise RecipeError(f"video.{name} must be even (yuv420p video), got {v}")
+        if not 1.0 <= self.fps <= 50.0:
+            raise RecipeError(f"video.fps must be in [1, 50] (the control rate), got {self.fps}")
+
+
 @dataclass(frozen=True)
 class Recipe:
     name: str
@@ -180,6 +214,7 @@ class Recipe:
     path: PathSpec = field(default_factory=PathSpec)
     randomize: RandomizeSpec = field(default_factory=RandomizeSpec)
     gates: GateSpec = field(default_factory=GateSpec)
+    video: VideoSpec | None = None  # [video]: rendered camera streams
     episodes: int = 10
     seed: int = 0
     max_seconds: float = 150.0  # episodes longer than this are cut at planning time

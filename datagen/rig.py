@@ -123,9 +123,15 @@ class RigBuilder:
 
     # -- hooks ---------------------------------------------------------------
     def set_floor_friction(self, mu: float) -> None:
+        """Set the ground's friction. The feet carry contact priority (as in
+        mjlab), so their friction is what a foot-floor contact uses: it is
+        scaled by the same factor relative to the nominal floor friction of 1."""
         if not mu > 0:
             raise RigError(f"floor friction must be > 0, got {mu}")
         self.spec.geom("floor").friction = [mu, 0.005, 0.0001]
+        for geom in self.spec.geoms:
+            if _FOOT_GEOM.match(geom.name):
+                geom.friction = [self.config.foot_friction * mu, 0.005, 0.0001]
 
     def add_site(
         self, body: str, name: str, *, pos=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0), size=0.01

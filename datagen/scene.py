@@ -94,7 +94,11 @@ class Scene:
 
 def build_scene(build, *, config: RigConfig, object_pos, object_quat,
                 stands: list[StandSpec] = (), floor_friction: float = 1.0,
-                mass: float = MASSLESS_KG) -> Scene:
+                mass: float = MASSLESS_KG, weld_solref: tuple[float, float] | None = None
+                ) -> Scene:
+    """``weld_solref`` softens the hand welds (time constant s, damping ratio):
+    a real hand is compliant, and two rigid welds on a heavy object turn any
+    disagreement between the arms into large internal wrenches."""
     b = RigBuilder(config)
     b.set_floor_friction(floor_friction)
     b.attach_object(build, name=OBJECT_BODY, pos=tuple(object_pos), quat=tuple(object_quat),
@@ -109,6 +113,8 @@ def build_scene(build, *, config: RigConfig, object_pos, object_quat,
         eq.name1 = hand
         eq.name2 = OBJECT_BODY
         eq.active = False
+        if weld_solref is not None:
+            eq.solref = list(weld_solref)
     rig = b.compile()
     m = rig.model
     obj = m.body(OBJECT_BODY).id

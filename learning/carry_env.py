@@ -1,0 +1,453 @@
+"""Batched Stage-3 environment: the G1 carrying a real-mass object along a reference.
+
+N copies of datagen's scene (the rig, the object at its real mass, the hand
+welds with limited grip) step on CPU threads (``mj_step`` releases the GIL).
+The base action comes from a frozen base: the locomotion prior (the pretrained
+locomotion policy on the legs and waist, driven along the reference's root
+path, with the reference's arm joints as arm targets) or an exported tracker.
+The learned policy adds a per-joint-scaled residual. Observations, rewards
+and terminations are computed batched from gathered state (``terms``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from datagen import g1
+from datagen.command_tracking import CommandTracker
+from datagen.locomotion import LocomotionPolicy, RobotState
+from datagen.policy_config import builtin_policy
+from datagen.rig import CONTROL_DT, DECIMATION, RigConfig
+from datagen.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse, yaw_of
+from datagen.scene import build_scene, close_hands
+from learning import terms
+from learning.grasp import GraspMonitor, GripStrength
+from learning.motion import AdaptiveSampler, Motion
+
+log = logging.getLogger(__name__)
+LOOKAHEAD = 25  # control steps of velocity feed-forward, as in Stage 1
+GRIP_GRACE_STEPS = 10
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    target_mass: float = 5.0  # kg
+    width: float = 1.0  # kg, masses are drawn from [lo, lo + width]
+    start: float = 0.0
+    step: float = 0.5
+    window: int = 60  # episodes judged
+    max_failure: float = 0.2  # raise when fewer than this fraction failed
+    min_mass: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (self.target_mass > 0 and self.width > 0 and self.step > 0
+                and 0 < self.max_failure < 1 and self.window >= 1):
+            raise ValueError(f"invalid curriculum {self}")
+
+
+class MassCurriculum:
+    """Start light; raise the mass range when recent episodes mostly succeed."""
+
+    def __init__(self, cfg: CurriculumConfig) -> None:
+        self.cfg = cfg
+        self.lo = cfg.start
+        self.history: list[bool] = []
+        self.schedule: list[tuple[int, float]] = [(0, self.lo)]
+        self.episodes = 0
+
+    @property
+    def range(self) -> tuple[float, float]:
+        hi = min(self.lo + self.cfg.width, self.cfg.target_mass)
+        return max(self.lo, self.cfg.min_mass), max(hi, self.cfg.min_mass)
+
+    def at_target(self) -> bool:
+        return self.lo + self.cfg.width >= self.cfg.target_mass
+
+    def record(self, failed: bool) -> bool:
+        """Count an ended episode; True when the range was raised."""
+        self.episodes += 1
+        self.history.append(bool(failed))
+        self.history = self.history[-self.cfg.window:]
+        if (len(self.history) >= self.cfg.window and not self.at_target()
+                and np.mean(self.history) < self.cfg.max_failure):
+            self.lo = min(self.lo + self.cfg.step, self.cfg.target_mass - self.cfg.width)
+            self.history = []
+            self.schedule.append((self.episodes, self.lo))
+            return True
+        return False
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        lo, hi = self.range
+        return rng.uniform(lo, hi, size=n)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    object_weight: float = 2.0  # on r_o
+    lam_p: float = 10.0  # 1/m   (exp(-e_p / 0.1 m))
+    lam_w: float = 0.5
+    lam_theta: float = 3.33  # 1/rad (exp(-e_θ / 0.3 rad))
+    joint_weight: float = 0.5
+    joint_sigma: float = 1.0  # rad, L2 over 29 joints
+    anchor_rot_weight: float = 0.5
+    anchor_rot_sigma: float = 0.4  # rad
+    lin_vel_weight: float = 0.5
+    lin_vel_sigma: float = 0.5  # m/s
+    action_rate: float = 0.05
+    joint_limit: float = 1.0
+
+
+@dataclass(frozen=True)
+class CarryEnvConfig:
+    num_envs: int = 32
+    episode_s: float = 20.0
+    leg_scale: float = 0.05  # rad per unit residual on legs and waist
+    arm_scale: float = 0.3  # rad per unit residual on arms
+    max_object_error: float = 0.25  # m, heading frame
+    max_object_rot_error: float = 1.0  # rad
+    min_pelvis_height: float = 0.55
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    grip: GripStrength = field(default_factory=GripStrength)
+    friction: tuple[float, float] = (0.7, 1.2)
+    com_offset: float = 0.02  # m, object CoM shift range per axis
+    randomize: bool = True
+    # Hand compliance: welds with a 50 ms time constant (MuJoCo's default is
+    # 20 ms); see datagen.scene.build_scene.
+    weld_solref: tuple[float, float] = (0.05, 1.0)
+    threads: int = 2
+    seed: int = 0
+    observe_object: bool = True  # False: the fine-tuning baseline's blind observation
+    residual: bool = True  # False: the action is the whole joint target (scratch/fine-tune)
+
+
+class CarryEnv:
+    """rsl-rl VecEnv interface (``get_observations``, ``step``) over N scenes."""
+
+    def __init__(self, motions: list[Motion], build, cfg: CarryEnvConfig, *,
+                 device: str = "cpu", eval_mass: float | None = None) -> None:
+        self.cfg = cfg
+        self.motions = motions
+        self.build = build
+        self.device = torch.device(device)
+        self.num_envs = n = cfg.num_envs
+        self.num_actions = g1.NUM_JOINTS
+        self.max_episode_length = int(round(cfg.episode_s / CONTROL_DT))
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.eval_mass = eval_mass
+        pol = builtin_policy("ppo")
+        self.rig_config = RigConfig(kp=pol.kp, kd=pol.kd)
+        m0 = motions[0].at(0)
+        self.scenes = [build_scene(build, config=self.rig_config, object_pos=m0["object_pose"][:3],
+                                   object_quat=m0["object_pose"][3:], mass=build.mass,
+                                   weld_solref=cfg.weld_solref)
+                       for _ in range(n)]
+        self.datas = [mujoco.MjData(s.rig.model) for s in self.scenes]
+        self.grasps = [GraspMonitor(s.weld_ids, cfg.grip) for s in self.scenes]
+        s0 = self.scenes[0]
+        self.rig = s0.rig
+        self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
+        self._base_ipos = s0.rig.model.body_ipos[s0.object_body].copy()
+        self.loco = LocomotionPolicy(pol, num_envs=n, arm_mask=True)
+        self.tracker = CommandTracker(n, dt=CONTROL_DT)
+        self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)
+        self._lengths = np.array([mo.length for mo in motions])
+        self._offsets = np.concatenate([[0], np.cumsum(self._lengths)[:-1]])
+        self._flat = {k: np.concatenate([mo.arrays[k] for mo in motions])
+                      for k in motions[0].arrays}
+        self.curriculum = MassCurriculum(cfg.curriculum)
+        self.scale = np.full(g1.NUM_JOINTS, cfg.leg_scale)
+        self.scale[list(g1.ARM_JOINTS)] = cfg.arm_scale
+        self.pool = ThreadPoolExecutor(cfg.threads) if cfg.threads > 1 else None
+        mm = self.rig.model
+        self._foot_geoms = np.array([g for g in range(mm.ngeom)
+                                     if mm.geom_bodyid[g] in set(self.rig.foot_ids.tolist())
+                                     and mm.geom_contype[g] != 0])
+        lim = self.rig.joint_limits
+        self.q_lo, self.q_hi = lim[:, 0], lim[:, 1]
+        # Per-env episode state.
+        self.motion_idx = np.zeros(n, dtype=int)
+        self.cell_idx = np.zeros(n, dtype=int)
+        self.t0 = np.zeros(n, dtype=int)
+        self.mass = np.zeros(n)
+        self.last_action = np.zeros((n, g1.NUM_JOINTS))
+        self.base_targets = np.zeros((n, g1.NUM_JOINTS))
+        self.dropped = np.zeros(n, dtype=bool)
+        self.ep_return = np.zeros(n)
+        self._ended: list[dict] = []
+        self.reset_all()
+
+    # -- reset ------------------------------------------------------------------------
+    def reset_all(self) -> None:
+        self._reset(np.arange(self.num_envs))
+        self._compute_base()
+        self.obs = self._observe()
+
+    def _reset(self, ids: np.ndarray, *, starts: np.ndarray | None = None,
+               motion_ids: np.ndarray | None = None) -> None:
+        if len(ids) == 0:
+            return
+        mi, st, cells = self.sampler.sample(len(ids))
+        if motion_ids is not None:
+            mi = motion_ids
+        if starts is not None:
+            st = starts
+        masses = (np.full(len(ids), self.eval_mass) if self.eval_mass is not None
+                  else self.curriculum.sample(self.rng, len(ids)))
+        for j, e in enumerate(ids):
+            self.motion_idx[e], self.t0[e], self.cell_idx[e] = mi[j], st[j], cells[j]
+            self.mass[e] = masses[j]
+            self._reset_one(int(e))
+        self.episode_length_buf[torch.as_tensor(ids)] = 0
+        self.last_action[ids] = 0.0
+        self.dropped[ids] = False
+        self.ep_return[ids] = 0.0
+        self.loco.reset(ids)
+        ref = self._ref(ids, 0)
+        self.tracker.reset(ids, heading=yaw_of(ref["root_pose"][:, 3:7]))
+
+    def _reset_one(self, e: int) -> None:
+        sc, d = self.scenes[e], self.datas[e]
+        m = sc.rig.model
+        ref = self.motions[self.motion_idx[e]].at(self.t0[e])
+        ob = sc.object_body
+        m.body_mass[ob] = self.mass[e]
+        m.body_inertia[ob] = self._base_inertia * self.mass[e] / self.build.mass
+        if self.cfg.randomize and self.eval_mass is None:
+            m.body_ipos[ob] = self._base_ipos + self.rng.uniform(-1, 1, 3) * self.cfg.com_offset
+            mu = self.rng.uniform(*self.cfg.friction)
+            m.geom_friction[sc.rig.floor_geom, 0] = mu
+            # Feet carry the contact priority: their friction is the one used.
+            m.geom_friction[self._foot_geoms, 0] = self.rig.config.foot_friction * mu
+        else:
+            m.body_ipos[ob] = self._base_ipos
+        mujoco.mj_resetData(m, d)
+        rig = sc.rig
+        a = rig.root_qpos_adr
+        d.qpos[a:a + 7] = ref["root_pose"]
+        d.qpos[rig.qpos_adr] = ref["joint_pos"]
+        v = rig.root_qvel_adr
+        d.qvel[v:v + 3] = ref["root_vel"][:3]
+        d.qvel[v + 3:v + 6] = ref["root_vel"][3:]
+        d.qvel[rig.qvel_adr] = ref["joint_vel"]
+        oq, ov = sc.object_qpos_adr, sc.object_qvel_adr
+        d.qpos[oq:oq + 7] = ref["object_pose"]
+        d.qvel[ov:ov + 3] = ref["object_vel"][:3]
+        d.qvel[ov + 3:ov + 6] = quat_rotate_inverse(ref["object_pose"][3:], ref["object_vel"][3:])
+        d.ctrl[rig.ctrl_idx] = ref["action"]
+        mujoco.mj_forward(m, d)
+        close_hands(sc, d)
+        mujoco.mj_forward(m, d)
+        self.grasps[e].reset()
+
+    # -- reference ---------------------------------------------------------------------
+    def _ref(self, ids: np.ndarray, offset: int = 0) -> dict[str, np.ndarray]:
+        t = self.t0[ids] + self.episode_length_buf.numpy()[ids] + offset
+        mi = self.motion_idx[ids]
+        flat = self._offsets[mi] + np.clip(t, 0, self._lengths[mi] - 1)
+        return {k: v[flat] for k, v in self._flat.items()}
+
+    def _ref_done(self) -> np.ndarray:
+        t = self.t0 + self.episode_length_buf.numpy()
+        return t >= self._lengths[self.motion_idx] - 1
+
+    # -- state ---------------------------------------------------------------------------
+    def _gather(self) -> dict[str, np.ndarray]:
+        rig = self.rig
+        a, v = rig.root_qpos_adr, rig.root_qvel_adr
+        n = self.num_envs
+        root = np.empty((n, 7))
+        rootv = np.empty((n, 6))
+        q = np.empty((n, 29))
+        qd = np.empty((n, 29))
+        obj = np.empty((n, 7))
+        objv = np.empty((n, 6))
+        anchor = np.empty((n, 7))
+        sc0 = self.scenes[0]
+        oq, ov = sc0.object_qpos_adr, sc0.object_qvel_adr
+        for e, d in enumerate(self.datas):
+            root[e] = d.qpos[a:a + 7]
+            rootv[e] = d.qvel[v:v + 6]
+            q[e] = d.qpos[rig.qpos_adr]
+            qd[e] = d.qvel[rig.qvel_adr]
+            obj[e] = d.qpos[oq:oq + 7]
+            objv[e, :3] = d.qvel[ov:ov + 3]
+            objv[e, 3:] = d.qvel[ov + 3:ov + 6]
+            anchor[e, :3] = d.xpos[rig.torso_id]
+            anchor[e, 3:] = d.xquat[rig.torso_id]
+        objv[:, 3:] = quat_rotate(obj[:, 3:], objv[:, 3:])  # body -> world angular velocity
+        return {"root_pose": root, "root_vel": rootv, "joint_pos": q, "joint_vel": qd,
+                "object_pose": obj, "object_vel": objv, "anchor_pose": anchor}
+
+    def _compute_base(self) -> None:
+        """The frozen base's joint targets for the current state."""
+        s = self._gather()
+        self.state = s
+        ids = np.arange(self.num_envs)
+        ref = self._ref(ids)
+        ahead = self._ref(ids, LOOKAHEAD)
+        rs = RobotState(s["joint_pos"], s["joint_vel"], s["root_pose"][:, 3:7],
+                        s["root_vel"][:, 3:6], s["root_vel"][:, :3])
+        ref_xy_yaw = np.concatenate([ref["root_pose"][:, :2],
+                                     yaw_of(ref["root_pose"][:, 3:7])[:, None]], axis=1)
+        cmd = self.tracker.command(ahead["command"], rs.root_quat, rs.root_lin_vel,
+                                   root_pos=s["root_pose"][:, :3], ref_pose=ref_xy_yaw)
+        self.loco.set_command(cmd)
+        targets = self.loco.act(rs)
+        targets[:, list(g1.ARM_JOINTS)] = ref["action"][:, list(g1.ARM_JOINTS)]
+        self.base_targets = targets
+        self.ref_now = ref
+
+    # -- observations ----------------------------------------------------------------
+    def _observe(self) -> TensorDict:
+        s, ref = self.state, self.ref_now
+        root = s["root_pose"]
+        rq = root[:, 3:7]
+        lin_b = quat_rotate_inverse(rq, s["root_vel"][:, :3])
+        ref_p, ref_q = terms.in_heading_frame(root, ref["root_pose"][:, :3],
+                                              ref["root_pose"][:, 3:7])
+        parts = [
+            terms.projected_gravity(rq), s["root_vel"][:, 3:6], lin_b,
+            s["joint_pos"] - g1.DEFAULT_JOINT_POS, 0.1 * s["joint_vel"], self.last_action,
+            ref_p, terms.rot6d(ref_q), ref["joint_pos"] - g1.DEFAULT_JOINT_POS,
+            0.1 * ref["joint_vel"], self.base_targets - g1.DEFAULT_JOINT_POS,
+        ]
+        if self.cfg.observe_object:
+            op, oq = terms.in_heading_frame(root, s["object_pose"][:, :3], s["object_pose"][:, 3:7])
+            rop, roq = terms.in_heading_frame(ref["root_pose"], ref["object_pose"][:, :3],
+                                              ref["object_pose"][:, 3:7])
+            _, hq = terms.heading_frame(root)
+            parts += [
+                op, terms.rot6d(oq), quat_rotate_inverse(hq, s["object_vel"][:, :3]),
+                quat_rotate_inverse(hq, s["object_vel"][:, 3:]),
+                rop, terms.rot6d(roq), quat_rotate_inverse(hq, ref["object_vel"][:, :3]),
+                quat_rotate_inverse(hq, ref["object_vel"][:, 3:]),
+            ]
+        actor = np.concatenate(parts, axis=1)
+        e_p, e_r = terms.relative_object_errors(root, s["object_pose"], ref["root_pose"],
+                                                ref["object_pose"])
+        critic = np.concatenate([actor, self.mass[:, None], e_p[:, None], e_r[:, None],
+                                 self.dropped[:, None].astype(float)], axis=1)
+        return TensorDict({"actor": torch.as_tensor(actor, dtype=torch.float32),
+                           "critic": torch.as_tensor(critic, dtype=torch.float32)},
+                          batch_size=[self.num_envs])
+
+    def get_observations(self) -> TensorDict:
+        return self.obs
+
+    # -- stepping ----------------------------------------------------------------------
+    def _step_env(self, e: int, targets: np.ndarray) -> None:
+        sc, d = self.scenes[e], self.datas[e]
+        m = sc.rig.model
+        arm_dofs = self._arm_dofs
+        d.ctrl[sc.rig.ctrl_idx] = targets
+        for k in range(DECIMATION):
+            d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
+            mujoco.mj_step(m, d)
+            # The first 0.2 s after a reset are exempt: the episode starts from a
+            # massless demo's state, and the arms' sag under the sudden load is
+            # an artifact of the reset, not of the policy.
+            if k % 2 == 1 and self.episode_length_buf[e] >= GRIP_GRACE_STEPS \
+                    and self.grasps[e].check(m, d):
+                self.dropped[e] = True
+
+    def _step_range(self, ids, targets) -> None:
+        for e in ids:
+            self._step_env(int(e), targets[e])
+
+    def physics(self, targets: np.ndarray) -> None:
+        if self.pool is None:
+            self._step_range(range(self.num_envs), targets)
+            return
+        chunks = np.array_split(np.arange(self.num_envs), self.cfg.threads)
+        list(self.pool.map(lambda c: self._step_range(c, targets), chunks))
+
+    @property
+    def _arm_dofs(self) -> np.ndarray:
+        return self.rig.qvel_adr[list(g1.ARM_JOINTS)]
+
+    def targets_for(self, action: np.ndarray) -> np.ndarray:
+        if self.cfg.residual:
+            return self.base_targets + self.scale * action
+        return g1.DEFAULT_JOINT_POS + 0.25 * action
+
+    def step(self, actions: torch.Tensor):
+        a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -10, 10)
+        prev = self.last_action.copy()
+        self.physics(self.targets_for(a))
+        self.last_action = a
+        self.episode_length_buf += 1
+        self._compute_base()
+        s, ref = self.state, self.ref_now
+        rc = self.cfg.reward
+        e_p, e_r = terms.relative_object_errors(s["root_pose"], s["object_pose"],
+                                                ref["root_pose"], ref["object_pose"])
+        r_obj = terms.object_tracking(e_p, e_r, lam_p=rc.lam_p, lam_w=rc.lam_w,
+                                      lam_theta=rc.lam_theta)
+        e_q = np.linalg.norm(s["joint_pos"] - ref["joint_pos"], axis=1)
+        e_anchor = quat_geodesic(s["anchor_pose"][:, 3:], ref["anchor_pose"][:, 3:])
+        e_v = np.linalg.norm(s["root_vel"][:, :2] - ref["root_vel"][:, :2], axis=1)
+        reward = (rc.object_weight * r_obj
+                  + rc.joint_weight * terms.gaussian(e_q, rc.joint_sigma)
+                  + rc.anchor_rot_weight * terms.gaussian(e_anchor, rc.anchor_rot_sigma)
+                  + rc.lin_vel_weight * terms.gaussian(e_v, rc.lin_vel_sigma)
+                  - rc.action_rate * terms.action_rate(a, prev)
+                  - rc.joint_limit * terms.joint_limit_violation(s["joint_pos"], self.q_lo,
+                                                                 self.q_hi))
+        fell = s["root_pose"][:, 2] < self.cfg.min_pelvis_height
+        lost = (e_p > self.cfg.max_object_error) | (e_r > self.cfg.max_object_rot_error)
+        terminated = fell | lost | self.dropped
+        timeout = (self.episode_length_buf.numpy() >= self.max_episode_length) | self._ref_done()
+        done = terminated | timeout
+        self.ep_return += reward
+        self.last_metrics = {"object_pos_error": e_p, "object_rot_error": e_r,
+                             "joint_error": e_q, "fell": fell, "lost": lost,
+                             "dropped": self.dropped.copy()}
+        ids = np.nonzero(done)[0]
+        log_info = {}
+        if len(ids):
+            failed = terminated[ids]
+            self.sampler.update(self.cell_idx[ids], failed)
+            for e, f in zip(ids, failed, strict=True):
+                self._ended.append({"length_s": float(self.episode_length_buf[e]) * CONTROL_DT,
+                                    "failed": bool(f), "mass": float(self.mass[e]),
+                                    "dropped": bool(self.dropped[e]), "fell": bool(fell[e])})
+                if self.eval_mass is None:
+                    self.curriculum.record(bool(f))
+            self._reset(ids)
+            self._compute_base()
+        recent = self._ended[-200:]
+        if recent:
+            log_info = {
+                "/carry/episode_length_s": float(np.mean([x["length_s"] for x in recent])),
+                "/carry/failure_rate": float(np.mean([x["failed"] for x in recent])),
+                "/carry/drop_rate": float(np.mean([x["dropped"] for x in recent])),
+                "/carry/mass_lo": float(self.curriculum.range[0]),
+                "/carry/mass_hi": float(self.curriculum.range[1]),
+            }
+        self.obs = self._observe()
+        extras = {"time_outs": torch.as_tensor(timeout & ~terminated), "log": log_info}
+        return (self.obs, torch.as_tensor(reward, dtype=torch.float32),
+                torch.as_tensor(done), extras)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def env_config(**overrides) -> CarryEnvConfig:
+    """A CarryEnvConfig with nested overrides (curriculum=..., reward=... as dicts)."""
+    base = CarryEnvConfig()
+    for key in ("curriculum", "reward"):
+        if isinstance(overrides.get(key), dict):
+            overrides[key] = dataclasses.replace(getattr(base, key), **overrides[key])
+    return dataclasses.replace(base, **overrides)

@@ -1,0 +1,191 @@
+"""``haul eval``: held-out references at fixed masses, the reference paper's metrics.
+
+Each trial starts at the beginning of a held-out reference (seeds never used
+in training), without randomization or noise, with the policy's mean action,
+and runs until the reference ends or a termination (fall, object lost,
+drop). Success is the reference paper's: the object carried for over 30 s
+without being dropped (or the robot falling). Completion: the whole reference.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datagen.rig import CONTROL_DT
+from datagen.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
+from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig
+from learning.motion import load_motions
+
+log = logging.getLogger(__name__)
+SUCCESS_S = 30.0
+
+
+def is_success(carried_s: float, *, completed: bool = False) -> bool:
+    """Carried over 30 s without a drop or fall (a trial that completes a shorter
+    reference also counts)."""
+    return carried_s > SUCCESS_S or completed
+
+
+def breaking_mass(per_mass: dict[float, float], *, threshold: float = 0.5) -> float | None:
+    """Heaviest mass at which at least ``threshold`` of trials succeed."""
+    ok = [m for m, s in per_mass.items() if s >= threshold]
+    return max(ok) if ok else None
+
+
+class _Policy:
+    def __init__(self, checkpoint: Path | None, env: CarryEnv) -> None:
+        self.actor = None
+        if checkpoint is not None:
+            from learning.ppo import PPOConfig, make_runner
+
+            meta = json.loads((checkpoint.parent / "haul_run.json").read_text())
+            ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in meta["ppo"].items()})
+            # rsl-rl prints its model summaries; keep stdout for --json.
+            with contextlib.redirect_stdout(sys.stderr):
+                runner = make_runner(env, ppo, checkpoint.parent / "eval_tmp",
+                                     zero_last_layer=False)
+                runner.load(str(checkpoint))
+            self.actor = runner.get_inference_policy()
+
+    def __call__(self, obs) -> torch.Tensor:
+        if self.actor is None:  # the base alone: zero residual
+            return torch.zeros(obs["actor"].shape[0], 29)
+        with torch.inference_mode():
+            return self.actor(obs)
+
+
+def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], episodes: int = 4,
+             run_meta: dict | None = None, max_s: float = 120.0) -> dict:
+    from learning.train import dataset_build, kind_config, split_episodes
+
+    dataset = Path(dataset)
+    meta = run_meta or (json.loads((checkpoint.parent / "haul_run.json").read_text())
+                        if checkpoint else {"kind": "residual"})
+    _, held = split_episodes(dataset)
+    motions = load_motions(dataset, episodes=held)
+    build = dataset_build(dataset)
+    trials = [(i % len(motions), 0) for i in range(episodes)]
+    results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
+                     "kind": meta.get("kind", "base"), "masses": {},
+                     "env_steps": meta.get("env_steps", 0),
+                     "iterations": meta.get("iterations", 0), "held_out_episodes": held}
+    traces = {}
+    for mass in masses:
+        cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
+                          CarryEnvConfig(num_envs=len(trials), randomize=False,
+                                         episode_s=max_s,
+                                         curriculum=CurriculumConfig(target_mass=max(mass, 0.1))))
+        env = CarryEnv(motions, build, cfg, eval_mass=mass)
+        env._reset(np.arange(len(trials)), starts=np.array([s for _, s in trials]),
+                   motion_ids=np.array([m for m, _ in trials]))
+        env._compute_base()
+        env.obs = env._observe()
+        policy = _Policy(checkpoint, env)
+        n = len(trials)
+        alive = np.ones(n, dtype=bool)
+        length = np.zeros(n)
+        completed = np.zeros(n, dtype=bool)
+        sums = {k: np.zeros(n) for k in ("anchor", "joint", "obj_rot")}
+        counts = np.zeros(n)
+        rpy = [[] for _ in range(n)]
+        horizon = min(int(max_s / CONTROL_DT), max(mo.length for mo in motions))
+        obs = env.obs
+        for _ in range(horizon):
+            act = policy(obs)
+            obs, _, done, extras = env.step(act)
+            m = env.last_metrics
+            s, ref = env.state, env.ref_now
+            d = done.numpy()
+            for e in np.nonzero(alive)[0]:
+                sums["anchor"][e] += np.linalg.norm(s["anchor_pose"][e, :3]
+                                                    - ref["anchor_pose"][e, :3])
+                sums["joint"][e] += m["joint_error"][e]
+                sums["obj_rot"][e] += m["object_rot_error"][e]
+                counts[e] += 1
+                hq = yaw_quat(yaw_of(s["root_pose"][e, 3:7]))
+                rel = quat_mul(quat_conj(hq), s["object_pose"][e, 3:7])
+                rpy[e].append(quat_to_euler_xyz(rel))
+                if d[e]:
+                    timeout = bool(extras["time_outs"][e])
+                    alive[e] = False
+                    length[e] = counts[e] * CONTROL_DT
+                    completed[e] = timeout
+            if not alive.any():
+                break
+        length[alive] = counts[alive] * CONTROL_DT
+        completed[alive] = True
+        env.close()
+        succ = [is_success(length[e], completed=completed[e]) for e in range(n)]
+        c = np.maximum(counts, 1)
+        results["masses"][str(mass)] = {
+            "success_rate": float(np.mean(succ)),
+            "completion_rate": float(np.mean(completed)),
+            "avg_length_s": float(np.mean(length)),
+            "anchor_pos_error_m": float(np.mean(sums["anchor"] / c)),
+            "joint_pos_error_rad": float(np.mean(sums["joint"] / c)),
+            "object_rot_error_rad": float(np.mean(sums["obj_rot"] / c)),
+            "trials": n,
+        }
+        traces[str(mass)] = [np.asarray(r).tolist() for r in rpy[:1]]
+    per = {float(k): v["success_rate"] for k, v in results["masses"].items()}
+    results["breaking_mass"] = breaking_mass(per)
+    results["_traces"] = traces
+    return results
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| method | mass (kg) | success | completion | avg length (s) | anchor pos (m) | "
+             "joint pos (rad) | object rot (rad) | env-steps | iterations | breaking mass |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        for mass, v in r["masses"].items():
+            bm = r["breaking_mass"]
+            lines.append(
+                f"| {r['kind']} | {mass} | {100 * v['success_rate']:.0f} % | "
+                f"{100 * v['completion_rate']:.0f} % | {v['avg_length_s']:.2f} | "
+                f"{v['anchor_pos_error_m']:.3f} | {v['joint_pos_error_rad']:.3f} | "
+                f"{v['object_rot_error_rad']:.3f} | {r['env_steps']} | {r['iterations']} | "
+                f"{'-' if bm is None else f'{bm:.1f}'} |")
+    return "\n".join(lines)
+
+
+def figure(results: list[dict], path: Path) -> Path:
+    """Object roll, pitch, yaw relative to the robot's base, one panel per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(results), 1, figsize=(8, 2.5 * len(results)), squeeze=False)
+    for ax, r in zip(axes[:, 0], results, strict=True):
+        mass, tr = next(iter(r["_traces"].items()))
+        a = np.asarray(tr[0]) if tr and len(tr[0]) else np.zeros((1, 3))
+        t = np.arange(len(a)) * CONTROL_DT
+        for i, name in enumerate(("roll", "pitch", "yaw")):
+            ax.plot(t, a[:, i], label=name)
+        ax.set_title(f"{r['kind']} ({mass} kg)")
+        ax.set_ylabel("rad")
+        ax.legend(loc="upper right")
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def strip(results: dict) -> dict:
+    return {k: v for k, v in results.items() if not k.startswith("_")}
+
+
+def as_json(results: dict) -> str:
+    return json.dumps(strip(results), indent=2, default=lambda o: dataclasses.asdict(o)
+                      if dataclasses.is_dataclass(o) else str(o))

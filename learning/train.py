@@ -1,0 +1,123 @@
+"""``haul train residual|scratch|finetune``: Stage-3 training on the carry env.
+
+- residual: a = a_base + scale · a_res on the frozen base (the locomotion
+  prior: pretrained locomotion policy + reference arm joints), last layer
+  zeroed so training starts at the base;
+- scratch: one policy with the residual's full observation, the action being
+  the whole joint target (default + 0.25 · a), trained from nothing;
+- finetune: the base's own observation (no object), its action a residual
+  from the base — the closest this CPU set-up has to fine-tuning the base.
+
+All three share rewards, env-step budget and curriculum. Runs are folders
+under ``runs/`` holding rsl-rl checkpoints, TensorBoard logs and
+``haul_run.json`` (config, dataset, curriculum schedule, env-steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+from learning.carry_env import CarryEnv, CarryEnvConfig, env_config
+from learning.motion import load_motions
+from learning.ppo import PPOConfig, latest_checkpoint, make_runner, save_run_meta
+
+log = logging.getLogger(__name__)
+KINDS = ("residual", "scratch", "finetune")
+
+
+class TrainError(ValueError):
+    """Training cannot start as asked."""
+
+
+def dataset_build(dataset: Path):
+    from objects import load_build
+
+    objs = sorted((Path(dataset) / "meta" / "objects").glob("*"))
+    if not objs:
+        raise TrainError(f"{dataset} has no object builds in meta/objects; generate it with "
+                         "haul generate")
+    return load_build(objs[0])
+
+
+def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list[int]]:
+    """Training and held-out episode indices (the last ``held_out`` episodes)."""
+    lines = (Path(dataset) / "meta" / "haul_episodes.jsonl").read_text().splitlines()
+    idx = [json.loads(x)["episode_index"] for x in lines]
+    if len(idx) <= held_out:
+        raise TrainError(f"{dataset} has {len(idx)} episodes; need more than {held_out} so "
+                         "some can be held out for evaluation")
+    return idx[:-held_out], idx[-held_out:]
+
+
+def kind_config(kind: str, cfg: CarryEnvConfig) -> CarryEnvConfig:
+    if kind not in KINDS:
+        raise TrainError(f"unknown training kind {kind!r}; choose one of {', '.join(KINDS)}")
+    if kind == "scratch":
+        return dataclasses.replace(cfg, residual=False)
+    if kind == "finetune":
+        return dataclasses.replace(cfg, observe_object=False)
+    return cfg
+
+
+def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
+          mass_target: float = 5.0, base: str = "loco", resume: bool = False,
+          seed: int = 0, ppo: PPOConfig | None = None) -> dict:
+    if base != "loco":
+        raise TrainError(f"base {base!r} is not available yet; the Stage-2 tracker is not "
+                         "trained. Use --base loco (the locomotion prior).")
+    dataset = Path(dataset)
+    out = Path(out)
+    if out.exists() and not resume and any(out.iterdir()):
+        raise TrainError(f"{out} already holds a run; pass --resume to continue it")
+    out.mkdir(parents=True, exist_ok=True)
+    train_eps, held = split_episodes(dataset)
+    motions = load_motions(dataset, episodes=train_eps)
+    build = dataset_build(dataset)
+    cfg = kind_config(kind, env_config(num_envs=envs, seed=seed,
+                                       curriculum={"target_mass": mass_target}))
+    env = CarryEnv(motions, build, cfg)
+    ppo = ppo or PPOConfig(seed=seed)
+    runner = make_runner(env, ppo, out, zero_last_layer=(kind != "scratch"))
+    meta_path = out / "haul_run.json"
+    start_it = 0
+    if resume:
+        cp = latest_checkpoint(out)
+        if cp is None:
+            raise TrainError(f"--resume: {out} has no model_*.pt checkpoint")
+        runner.load(str(cp))
+        if meta_path.is_file():
+            prev = json.loads(meta_path.read_text())
+            env.curriculum.lo = float(prev.get("curriculum_lo", env.curriculum.lo))
+            env.curriculum.schedule = [tuple(x) for x in prev.get("curriculum_schedule", [])] \
+                or env.curriculum.schedule
+            start_it = int(prev.get("iterations", 0))
+    t0 = time.perf_counter()
+    chunk = max(1, ppo.save_interval)
+    done = 0
+    while done < iterations:
+        n = min(chunk, iterations - done)
+        runner.learn(n)
+        done += n
+        runner.save(str(out / f"model_{start_it + done}.pt"))
+        meta = {
+            "kind": kind, "base": base, "dataset": str(dataset.resolve()),
+            "train_episodes": train_eps, "held_out_episodes": held,
+            "iterations": start_it + done,
+            "env_steps": (start_it + done) * ppo.num_steps_per_env * envs,
+            "wall_s": time.perf_counter() - t0 + (json.loads(meta_path.read_text())["wall_s"]
+                                                  if resume and meta_path.is_file() else 0.0),
+            "curriculum_lo": env.curriculum.lo,
+            "curriculum_range": env.curriculum.range,
+            "curriculum_schedule": env.curriculum.schedule,
+            "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
+            "object_build": str(build.dir),
+        }
+        save_run_meta(out, meta)
+        log.info("%s: %d/%d iterations, mass range %s", kind, done, iterations,
+                 env.curriculum.range)
+    env.close()
+    return meta

@@ -1,0 +1,149 @@
+"""Rendered camera streams: recipe table, offscreen rendering, LeRobot video features."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.dataset_check import validate
+from datagen.dataset_io import open_dataset
+from datagen.recipe import RecipeError, VideoSpec, parse_recipe
+from datagen.render import (
+    build_render_scene,
+    decimate,
+    render_episode,
+    render_for_recipe,
+    render_indices,
+)
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+N = 40  # frames per episode in the video dataset
+
+
+def test_video_table_parses_and_validates(short_recipe_text):
+    r = parse_recipe(short_recipe_text + "\n[video]\ncameras = ['head']\nwidth = 160\n"
+                     "height = 120\nfps = 25\n", name="v")
+    assert r.video == VideoSpec(cameras=("head",), width=160, height=120, fps=25.0)
+    assert parse_recipe(short_recipe_text, name="v").video is None
+    for bad, match in (("cameras = ['top']", "unknown camera 'top'.*follow, head"),
+                       ("fps = 60", "video.fps"), ("width = 161", "even"),
+                       ("zoom = 2", "unknown recipe key video.zoom")):
+        with pytest.raises(RecipeError, match=match):
+            parse_recipe(short_recipe_text + f"\n[video]\n{bad}\n", name="v")
+
+
+def test_decimate_keeps_shape():
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=5, radius=0.1)
+    v, f = decimate(m.vertices, m.faces, cell=0.02)
+    assert 50 < len(f) < len(m.faces) / 10
+    assert f.max() < len(v)
+    r = np.linalg.norm(v, axis=1)
+    assert r.max() <= 0.1 + 1e-9 and r.min() > 0.08
+
+
+def test_held_frames():
+    idx = render_indices(12, data_fps=50, video_fps=10)
+    np.testing.assert_array_equal(idx, [0] * 5 + [5] * 5 + [10] * 2)
+    np.testing.assert_array_equal(render_indices(4, data_fps=50, video_fps=50), range(4))
+
+
+@pytest.fixture(scope="module")
+def video_dataset(short_dataset, tmp_path_factory) -> Path:
+    """Two short episodes of the fixture, re-rendered with both cameras, aggregated."""
+    from datagen.lerobot_writer import FEATURES, aggregate, swap_in, write_shard
+    from objects.build import load_build
+
+    ds = open_dataset(short_dataset)
+    build = load_build(next((short_dataset / "meta" / "objects").iterdir()))
+    spec = VideoSpec(width=96, height=64, fps=10.0)
+    tmp = tmp_path_factory.mktemp("video")
+    shards = []
+    names = list(FEATURES)
+    for i in range(2):
+        a = ds.episode_arrays(i, names + ["timestamp"])
+        frames = {key: a[name][:N] for name, (key, _, _) in FEATURES.items()}
+        frames["timestamp"] = a["timestamp"][:N]
+        videos, extra, stats = render_for_recipe(spec, frames, build)
+        assert stats["images_rendered"] == 2 * 8  # 40 frames at 10 of 50 fps, two cameras
+        shard = tmp / f"ep_{i:06d}"
+        write_shard(shard, repo_id="haul/video", frames=frames, task="carry", videos=videos,
+                    extra_features=extra)
+        shards.append(shard)
+    out = tmp / "video_ds"
+    swap_in(aggregate(shards, out, repo_id="haul/video"), out)
+    return out
+
+
+def test_video_dataset_loads_and_decodes(video_dataset):
+    from datagen.lerobot_writer import quiet_lerobot
+
+    quiet_lerobot()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("haul/video", root=video_dataset, video_backend="pyav")
+    assert ds.num_episodes == 2 and ds.meta.video_keys == ["observation.images.follow",
+                                                            "observation.images.head"]
+    item = ds[N + 7]  # episode 1, frame 7
+    img = item["observation.images.follow"]
+    assert tuple(img.shape) == (3, 64, 96)
+    assert float(img.std()) > 0.02  # a picture, not a blank frame
+    # Held frames: frames 5..9 of an episode show the render at frame 5.
+    a, b = ds[N + 5]["observation.images.head"], ds[N + 9]["observation.images.head"]
+    assert float((a - b).abs().mean()) < 0.02
+    rep = validate(video_dataset)
+    assert rep["ok"], rep
+
+
+def test_validate_reports_deleted_video(video_dataset, tmp_path):
+    ds = tmp_path / "v"
+    shutil.copytree(video_dataset, ds)
+    vid = sorted((ds / "videos" / "observation.images.head").rglob("*.mp4"))[0]
+    vid.unlink()
+    rep = validate(ds)
+    assert not rep["ok"]
+    checks = {c["name"]: c for c in rep["checks"]}
+    assert checks["videos"]["status"] == "fail"
+    f = checks["videos"]["failures"][0]
+    assert f["file"] == str(vid.relative_to(ds)) and "missing" in f["message"]
+    assert checks["files"]["status"] == "fail"
+
+
+def test_render_rate_is_affordable(short_dataset):
+    """The decimated scene renders far faster than the ≈ 9 frames/s of the full meshes."""
+    from objects.build import load_build
+
+    ds = open_dataset(short_dataset)
+    a = ds.episode_arrays(0, ["observation.root_pose", "observation.state",
+                              "observation.object_pose"])
+    scene = build_render_scene(load_build(next((short_dataset / "meta" / "objects")
+                                               .iterdir())))
+    assert scene.faces_after < scene.faces_before / 10
+    _, stats = render_episode(scene, root_pose=a["observation.root_pose"][:60],
+                              joint_pos=a["observation.state"][:60],
+                              object_pose=a["observation.object_pose"][:60],
+                              cameras=("follow",), width=224, height=224, fps=50)
+    # ≥ 30 frames/s is the target on one core; a loaded CI machine gets slack.
+    assert stats["images_per_s"] > 20, stats
+
+
+@pytest.mark.slow
+def test_generate_hook_writes_videos(short_recipe_text, tmp_path):
+    """run_attempt renders the recorded episode when the recipe has a [video] table."""
+    from datagen.generate import run_attempt
+
+    text = short_recipe_text + "\n[video]\ncameras = ['follow', 'head']\nwidth = 64\n" \
+        "height = 64\nfps = 5\n"
+    info = run_attempt(text, "vid", 0, str(tmp_path))
+    assert info["accepted"], info["reasons"]
+    shard = tmp_path / "ep_000000"
+    rep = validate(shard)
+    assert rep["ok"], rep
+    ds = open_dataset(shard)
+    assert ds.video_keys == ["observation.images.follow", "observation.images.head"]
+    assert info["render"]["images_rendered"] == 2 * int(np.ceil(info["frames"] / 10))

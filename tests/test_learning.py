@@ -1,0 +1,169 @@
+"""Stage 3: terms, grasp strength, curriculum, success metric, and a tiny run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from datagen.rotations import yaw_quat
+from learning import terms
+from learning.carry_env import CurriculumConfig, MassCurriculum
+from learning.evaluate import breaking_mass, is_success, table
+from learning.grasp import GraspMonitor, GripStrength
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_gaussian_kernel_values():
+    np.testing.assert_allclose(terms.gaussian(np.zeros(3), 0.5), 1.0)
+    np.testing.assert_allclose(terms.gaussian(np.array([0.5]), 0.5), np.exp(-1.0))
+
+
+def test_object_tracking_reward_is_analytic():
+    r0 = terms.object_tracking(np.zeros(1), np.zeros(1), lam_p=10, lam_w=0.5, lam_theta=3)
+    np.testing.assert_allclose(r0, 1.5)
+    r = terms.object_tracking(np.array([0.1]), np.array([0.3]), lam_p=10, lam_w=0.5,
+                              lam_theta=2)
+    np.testing.assert_allclose(r, np.exp(-1.0) + 0.5 * np.exp(-0.6))
+
+
+def test_action_rate_and_joint_limits():
+    a = np.array([[1.0, 2.0]])
+    np.testing.assert_allclose(terms.action_rate(a, np.zeros((1, 2))), 5.0)
+    q = np.array([[0.5, -2.0, 0.0]])
+    lo, hi = np.array([-1.0, -1.0, -1.0]), np.array([0.2, 1.0, 1.0])
+    np.testing.assert_allclose(terms.joint_limit_violation(q, lo, hi), 0.3 + 1.0)
+
+
+def test_relative_object_errors_ignore_global_drift():
+    root = np.array([[0.0, 0.0, 0.76, 1, 0, 0, 0]])
+    obj = np.array([[0.4, 0.0, 0.9, 1, 0, 0, 0]])
+    # The same carry, 2 m away and turned 90°: no relative error.
+    q = yaw_quat(np.pi / 2)
+    root2 = np.array([[2.0, 0.0, 0.76, *q]])
+    obj2 = np.array([[2.0, 0.4, 0.9, *q]])
+    e_p, e_r = terms.relative_object_errors(root, obj, root2, obj2)
+    np.testing.assert_allclose(e_p, 0.0, atol=1e-9)
+    np.testing.assert_allclose(e_r, 0.0, atol=1e-6)
+    obj3 = obj2.copy()
+    obj3[0, 2] -= 0.1  # sagged 10 cm
+    e_p, _ = terms.relative_object_errors(root, obj, root2, obj3)
+    np.testing.assert_allclose(e_p, 0.1, atol=1e-9)
+
+
+def _hanging(mass: float):
+    xml = f"""<mujoco><option timestep="0.005"/><worldbody>
+      <body name="hand" pos="0 0 1" mocap="true"><geom size="0.02" contype="0" conaffinity="0"/>
+      </body>
+      <body name="load" pos="0 0 0.9"><freejoint/><geom size="0.05" mass="{mass}"
+        contype="0" conaffinity="0"/></body></worldbody>
+      <equality><weld name="g" body1="hand" body2="load"/></equality></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    return m, mujoco.MjData(m)
+
+
+@pytest.mark.parametrize("mass, holds", [(5.0, True), (15.0, False)])
+def test_grasp_releases_above_its_strength(mass, holds):
+    m, d = _hanging(mass)  # weight 49 N (holds) or 147 N (beyond 100 N)
+    mon = GraspMonitor(np.array([0]), GripStrength(force=100.0, torque=10.0))
+    for _ in range(400):
+        mujoco.mj_step(m, d)
+        mon.check(m, d)
+    assert bool(d.eq_active[0]) is holds
+    if not holds:
+        assert d.qpos[2] < 0.5  # it fell
+
+
+def test_curriculum_raises_only_when_its_condition_holds():
+    c = MassCurriculum(CurriculumConfig(target_mass=3.0, width=1.0, step=0.5, window=10,
+                                        max_failure=0.2))
+    for _ in range(10):
+        c.record(failed=True)
+    assert c.lo == 0.0
+    for i in range(10):
+        raised = c.record(failed=(i < 1))  # 10 % failed
+    assert raised and c.lo == 0.5
+    for _ in range(40):
+        c.record(failed=False)
+    assert c.lo == 2.0 and c.at_target() and c.range == (2.0, 3.0)
+    assert [s[1] for s in c.schedule] == [0.0, 0.5, 1.0, 1.5, 2.0]
+
+
+def test_success_counts_a_drop_at_29_s_as_failure():
+    assert not is_success(29.0)
+    assert is_success(31.0)
+    assert is_success(20.0, completed=True)
+
+
+def test_breaking_mass():
+    assert breaking_mass({1.0: 1.0, 1.5: 0.75, 2.0: 0.5, 2.5: 0.25}) == 2.0
+    assert breaking_mass({1.0: 0.25}) is None
+
+
+@pytest.fixture(scope="module")
+def carry_env_parts(short_dataset):
+    from learning.motion import load_motions
+    from learning.train import dataset_build
+
+    return load_motions(short_dataset), dataset_build(short_dataset)
+
+
+def test_zero_residual_reproduces_the_base(carry_env_parts):
+    from learning.carry_env import CarryEnv, env_config
+
+    motions, build = carry_env_parts
+    cfg = env_config(num_envs=2, randomize=False, threads=1)
+    a = CarryEnv(motions, build, cfg, eval_mass=1.0)
+    b = CarryEnv(motions, build, cfg, eval_mass=1.0)
+    np.testing.assert_array_equal(a.targets_for(np.zeros((2, 29))), a.base_targets)
+    for _ in range(25):
+        a.step(torch.zeros(2, 29))
+        b.physics(b.base_targets)  # the base alone, no policy in the loop
+        b.episode_length_buf += 1
+        b._compute_base()
+    np.testing.assert_array_equal(a.state["joint_pos"], b.state["joint_pos"])
+    np.testing.assert_array_equal(a.state["object_pose"], b.state["object_pose"])
+
+
+def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_path):
+    # Training holds out the last 2 episodes for evaluation, so give it 3.
+    from datagen.generate import generate
+    from datagen.recipe import parse_recipe
+
+    ds = tmp_path / "ds3"
+    generate(parse_recipe(short_recipe_text.replace("episodes = 2", "episodes = 3"),
+                          name="short"), out=ds, progress=False)
+    run = tmp_path / "run"
+    base = [sys.executable, "-m", "datagen.cli", "train", "residual", "--dataset", str(ds),
+            "--envs", "4", "--iterations", "2", "--out", str(run)]
+    r = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (run / "model_2.pt").is_file()
+    r = subprocess.run(base + ["--resume"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    meta = json.loads((run / "haul_run.json").read_text())
+    assert meta["iterations"] == 4 and (run / "model_4.pt").is_file()
+    out = tmp_path / "eval"
+    r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
+                        "--dataset", str(ds), "--masses", "1,2", "--episodes", "2",
+                        "--seconds", "4", "--out", str(out), "--json"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads(r.stdout)
+    assert set(doc["masses"]) == {"1.0", "2.0"}
+    # The JSON and the markdown table agree.
+    md = (out / "table.md").read_text()
+    for mass, v in doc["masses"].items():
+        row = next(line for line in md.splitlines() if f"| {mass} |" in line)
+        assert f"{100 * v['success_rate']:.0f} %" in row
+        assert f"{v['avg_length_s']:.2f}" in row
+    assert table([doc]).strip() == md.strip()
+    assert (out / "figure.png").stat().st_size > 1000
