@@ -19,7 +19,7 @@ _PENDING = {
     "dataset": "issue 5 (dataset tools)",
     "view": "issue 6 (viewer)",
     "train": "issue 7 (the Stage-2 base tracker)",
-    "bench": "issues 4 and 7 (benchmarks)",
+    "bench": "issue 7 (the training benchmark)",
 }
 
 
@@ -217,8 +217,23 @@ def _add_pending(sub) -> None:
     e.set_defaults(func=_cmd_eval)
     b = sub.add_parser("bench", help="measure datagen or training throughput")
     b.add_argument("what", choices=("datagen", "train"))
+    b.add_argument("--workers", type=int, default=2)
     b.add_argument("--json", action="store_true")
-    b.set_defaults(func=_pending)
+    b.set_defaults(func=_cmd_bench)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "train":
+        return _pending(args)
+    from datagen.bench import bench_datagen
+
+    doc = bench_datagen(workers=args.workers)
+    if args.json:
+        _emit_json(doc)
+    else:
+        for k, v in doc.items():
+            print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
+    return 0
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

@@ -69,7 +69,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
 
     dataset = Path(dataset)
     meta = run_meta or (json.loads((checkpoint.parent / "haul_run.json").read_text())
-                        if checkpoint else {"kind": "residual"})
+                        if checkpoint else {"kind": "base"})
     _, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=held)
     build = dataset_build(dataset)
@@ -80,7 +80,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
                      "iterations": meta.get("iterations", 0), "held_out_episodes": held}
     traces = {}
     for mass in masses:
-        cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
+        cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",  # base: 0 residual
                           CarryEnvConfig(num_envs=len(trials), randomize=False,
                                          episode_s=max_s,
                                          curriculum=CurriculumConfig(target_mass=max(mass, 0.1))))

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 CONTRACT = ("objects", "generate", "demo", "rig", "dataset", "view", "train", "eval", "bench")
 
@@ -58,3 +60,11 @@ def test_objects_list_json():
     doc = json.loads(r.stdout)
     text = json.dumps(doc)
     assert "scaffold_frame" in text and "ladder" in text
+
+
+@pytest.mark.slow
+def test_bench_datagen_reports_ratios():
+    r = _haul("bench", "datagen", "--json", timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads(r.stdout)
+    assert doc["loop_cost_vs_bare"] > 1.0 and doc["speedup_2_workers"] > 0
