@@ -6,6 +6,7 @@ the ratios survive a noisy machine even when the absolute rates do not.
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -30,7 +31,7 @@ segments = [{type = "walk", distance = 3.0, speed = 0.4}, {type = "turn", angle_
 """
 
 
-def bench_datagen(*, workers: int = 2) -> dict:
+def bench_datagen(*, workers: int = 2, episodes: int = 6) -> dict:
     from datagen.episode import EpisodeRunner, plan_episode
     from datagen.generate import generate
     from datagen.lerobot_writer import write_shard
@@ -56,9 +57,12 @@ def bench_datagen(*, workers: int = 2) -> dict:
     loop = res.physics_steps / res.wall_s
     frames = len(res.frames["timestamp"])
     with tempfile.TemporaryDirectory() as tmp:
+        # The first shard pays lerobot's import; time the second.
+        write_shard(Path(tmp) / "s0", repo_id="haul/bench", frames=res.frames, task=ep.task)
         t0 = time.perf_counter()
         write_shard(Path(tmp) / "s", repo_id="haul/bench", frames=res.frames, task=ep.task)
         write_s = time.perf_counter() - t0
+        recipe = dataclasses.replace(recipe, episodes=episodes)
         walls = {}
         for w in (1, workers):
             t0 = time.perf_counter()
@@ -75,5 +79,7 @@ def bench_datagen(*, workers: int = 2) -> dict:
         f"generate_wall_s_{1}_worker": walls[1],
         f"generate_wall_s_{workers}_workers": walls[workers],
         f"speedup_{workers}_workers": walls[1] / walls[workers],
-        "note": "generate walls include each run's worker start-up and the final aggregation",
+        "generate_episodes": episodes,
+        "note": "generate walls include each run's worker start-up (imports, ~10 s a "
+                "process) and the final aggregation",
     }

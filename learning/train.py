@@ -96,6 +96,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                 or env.curriculum.schedule
             start_it = int(prev.get("iterations", 0))
     t0 = time.perf_counter()
+    prev_wall = (json.loads(meta_path.read_text()).get("wall_s", 0.0)
+                 if resume and meta_path.is_file() else 0.0)
     chunk = max(1, ppo.save_interval)
     done = 0
     while done < iterations:
@@ -108,8 +110,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             "train_episodes": train_eps, "held_out_episodes": held,
             "iterations": start_it + done,
             "env_steps": (start_it + done) * ppo.num_steps_per_env * envs,
-            "wall_s": time.perf_counter() - t0 + (json.loads(meta_path.read_text())["wall_s"]
-                                                  if resume and meta_path.is_file() else 0.0),
+            "wall_s": time.perf_counter() - t0 + prev_wall,
             "curriculum_lo": env.curriculum.lo,
             "curriculum_range": env.curriculum.range,
             "curriculum_schedule": env.curriculum.schedule,
