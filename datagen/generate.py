@@ -13,6 +13,7 @@ number of workers, so serial, ``--workers`` and Ray runs agree.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.recipe import Recipe, parse_recipe
+from datagen.recipe import Recipe, parse_recipe, recipe_summary
 
 log = logging.getLogger(__name__)
 
@@ -48,12 +49,15 @@ def _shard_name(attempt: int) -> str:
 _WORKER: dict = {}
 
 
-def _worker_state(recipe_text: str, recipe_name: str):
-    key = (recipe_name, hash(recipe_text))
+def _worker_state(recipe: Recipe | str, recipe_name: str):
+    # Workers get the resolved Recipe (with --seed/--episodes and any other
+    # overrides applied), not its TOML text; text is still accepted.
+    if isinstance(recipe, str):
+        recipe = parse_recipe(recipe, name=recipe_name)
+    key = repr(recipe)
     if _WORKER.get("key") != key:
         from datagen.episode import EpisodeRunner
 
-        recipe = parse_recipe(recipe_text, name=recipe_name)
         _WORKER.clear()
         _WORKER.update(key=key, recipe=recipe, runner=EpisodeRunner(recipe), builds={})
     return _WORKER
@@ -74,8 +78,11 @@ def _build_for(state: dict, params: dict):
     return state["builds"][key]
 
 
-def run_attempt(recipe_text: str, recipe_name: str, attempt: int, shard_root: str) -> dict:
-    """Plan, simulate, gate and (if accepted) write one attempt. Runs in a worker."""
+def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
+                shard_root: str) -> dict:
+    """Plan, simulate, gate and (if accepted) write one attempt. Runs in a worker.
+
+    ``recipe_text`` is a resolved ``Recipe`` or a recipe's TOML text."""
     from datagen import gates as gates_mod
     from datagen import stability
     from datagen.episode import plan_episode
@@ -303,6 +310,7 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
     write_json(meta / "haul.json", {
         "format": "haul-dataset/1",
         "recipe": {"name": recipe.name, "digest": recipe.digest, "source": recipe.source},
+        "recipe_resolved": recipe_summary(recipe),
         "seed": recipe.seed,
         "episodes_requested": target,
         "complete": len(infos) >= target,
@@ -346,7 +354,9 @@ def generate(
     work = work_dir(out)
     recover(out)
     run_file = work / "run.json"
-    run_doc = {"recipe": recipe.name, "digest": recipe.digest, "seed": recipe.seed}
+    # What a resumed run must share with the first: everything but the count.
+    resolved = hashlib.sha256(repr(dataclasses.replace(recipe, episodes=1)).encode()).hexdigest()
+    run_doc = {"recipe": recipe.name, "digest": resolved[:16], "seed": recipe.seed}
     if resume:
         if run_file.is_file():
             prev = json.loads(run_file.read_text())
@@ -391,7 +401,7 @@ def generate(
         bar.update(min(n_accepted_prefix(), target))
     inflight: dict[int, tuple] = {}
     next_attempt = 0
-    text = recipe.source
+    text = recipe  # the resolved recipe travels to the workers (picklable)
     try:
         while True:
             acc = sum(1 for r in results.values() if r["accepted"])

@@ -102,6 +102,16 @@ def test_same_seed_same_frames(short_recipe_text, tmp_path):
         np.testing.assert_array_equal(np.stack(da[col]), np.stack(db[col]))
 
 
+def test_overrides_reach_the_workers(short_recipe_text, tmp_path):
+    import dataclasses
+
+    from datagen.episode import episode_seed
+
+    recipe = dataclasses.replace(parse_recipe(short_recipe_text, name="short"), seed=99)
+    info = run_attempt(recipe, "short", 0, str(tmp_path))
+    assert info["seed"] == episode_seed(99, 0) != episode_seed(7, 0)
+
+
 def test_workers_match_serial(short_dataset, short_recipe_text, tmp_path):
     out = tmp_path / "par"
     generate(parse_recipe(short_recipe_text, name="short"), out=out, workers=2,
