@@ -159,8 +159,7 @@ def build_render_scene(build=None, *, stands: Sequence[dict] = (),
     if build is not None:
         b.attach_object(build, name=OBJECT_BODY, pos=(0, 0, 1.0), mass=1.0)
     for st in stands:
-        add_stand(b, StandSpec(st["name"], np.asarray(st["top_center"], float),
-                               np.asarray(st["half_size"], float), float(st["yaw"])))
+        add_stand(spec, StandSpec.from_dict(st))
     before, after = simplify_spec_meshes(spec, base=g1.g1_xml_path().parent, cell=cell)
     spec.visual.quality.shadowsize = 0
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]

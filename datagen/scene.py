@@ -32,6 +32,16 @@ class StandSpec:
     half_size: np.ndarray  # (2,) half extents of the top in x, y (stand frame)
     yaw: float
 
+    def to_dict(self) -> dict:
+        return {"name": self.name, "top_center": self.top_center.tolist(),
+                "half_size": self.half_size.tolist(), "yaw": self.yaw}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StandSpec:
+        """The inverse of ``to_dict`` (as stored in ``meta/haul_episodes.jsonl``)."""
+        return cls(str(d["name"]), np.asarray(d["top_center"], float),
+                   np.asarray(d["half_size"], float), float(d["yaw"]))
+
 
 def stand_for(name: str, build, rest_pos: np.ndarray, rest_quat: np.ndarray) -> StandSpec:
     """A trestle whose top supports the object's lowest point at its rest pose."""
@@ -51,9 +61,11 @@ def stand_for(name: str, build, rest_pos: np.ndarray, rest_quat: np.ndarray) -> 
     return StandSpec(name, np.array([center_xy[0], center_xy[1], bottom]), half, float(yaw))
 
 
-def add_stand(builder: RigBuilder, stand: StandSpec) -> None:
-    body = builder.add_body(stand.name, pos=(stand.top_center[0], stand.top_center[1], 0.0),
-                            quat=(np.cos(stand.yaw / 2), 0, 0, np.sin(stand.yaw / 2)))
+def add_stand(spec: mujoco.MjSpec, stand: StandSpec) -> None:
+    """Add a trestle rack to any spec (the rig's scene, a viewer's or a renderer's)."""
+    body = spec.worldbody.add_body(
+        name=stand.name, pos=[stand.top_center[0], stand.top_center[1], 0.0],
+        quat=[np.cos(stand.yaw / 2), 0, 0, np.sin(stand.yaw / 2)])
     h = float(stand.top_center[2])
     top = body.add_geom()
     top.name = f"{stand.name}/top"
@@ -104,7 +116,7 @@ def build_scene(build, *, config: RigConfig, object_pos, object_quat,
     b.attach_object(build, name=OBJECT_BODY, pos=tuple(object_pos), quat=tuple(object_quat),
                     mass=mass)
     for st in stands:
-        add_stand(b, st)
+        add_stand(b.spec, st)
     for side, hand in zip(("left", "right"), g1.HAND_BODIES, strict=True):
         eq = b.spec.add_equality()
         eq.name = f"grasp_{side}"

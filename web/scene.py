@@ -123,32 +123,16 @@ class BoxGeom:
     rgb: tuple[int, int, int]
 
 
-class _SpecBuilder:
-    """Just enough of datagen.rig.RigBuilder for datagen.scene.add_stand, on an
-    empty spec, so the viewer draws exactly the stands that were simulated."""
-
-    def __init__(self) -> None:
-        self.spec = mujoco.MjSpec()
-
-    def add_body(self, name: str, *, pos=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0)):
-        body = self.spec.worldbody.add_body()
-        body.name = name
-        body.pos = list(pos)
-        body.quat = list(quat)
-        return body
-
-
 def stand_boxes(stands: list[dict]) -> list[BoxGeom]:
     """World boxes of the stands recorded in ``meta/haul_episodes.jsonl``."""
     from datagen.scene import StandSpec, add_stand
 
     if not stands:
         return []
-    b = _SpecBuilder()
+    spec = mujoco.MjSpec()
     for st in stands:
-        add_stand(b, StandSpec(str(st["name"]), np.asarray(st["top_center"], float),
-                               np.asarray(st["half_size"], float), float(st["yaw"])))
-    m = b.spec.compile()
+        add_stand(spec, StandSpec.from_dict(st))
+    m = spec.compile()
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
     out = []
