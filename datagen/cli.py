@@ -28,17 +28,9 @@ class CliError(Exception):
 
 
 def _emit_json(doc: object) -> None:
-    sys.stdout.write(json.dumps(doc, indent=2, default=_json_default) + "\n")
+    from datagen.dataset_io import json_default
 
-
-def _json_default(o: object):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)
+    sys.stdout.write(json.dumps(doc, indent=2, default=json_default) + "\n")
 
 
 def _pending(args: argparse.Namespace) -> int:

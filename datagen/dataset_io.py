@@ -62,11 +62,12 @@ def write_jsonl(path: Path, docs: list[dict]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as fh:
         for d in docs:
-            fh.write(json.dumps(d, default=_json_default) + "\n")
+            fh.write(json.dumps(d, default=json_default) + "\n")
     tmp.replace(path)
 
 
-def _json_default(o):
+def json_default(o):
+    """JSON fallback for numpy arrays and scalars (anything else as its str)."""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):

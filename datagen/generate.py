@@ -291,6 +291,7 @@ def _completed(work: Path) -> dict[int, dict]:
 def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target: int,
             stats: dict) -> None:
     """Aggregate the accepted shards into ``out`` with haul's metadata, atomically."""
+    from datagen.dataset_io import write_jsonl
     from datagen.lerobot_writer import aggregate, swap_in, write_json
 
     shards = [work / "shards" / _shard_name(i["attempt"]) for i in infos]
@@ -303,9 +304,7 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
         e = {k: v for k, v in info.items() if k not in ("accepted", "reasons", "wall_s")}
         e["episode_index"] = idx
         episodes.append(e)
-    with open(meta / "haul_episodes.jsonl", "w") as fh:
-        for e in episodes:
-            fh.write(json.dumps(e, default=float) + "\n")
+    write_jsonl(meta / "haul_episodes.jsonl", episodes)
     write_json(meta / "haul.json", {
         "format": "haul-dataset/1",
         "recipe": {"name": recipe.name, "digest": recipe.digest, "source": recipe.source},

@@ -203,14 +203,8 @@ def recover(out: Path) -> None:
 
 
 def write_json(path: Path, doc) -> None:
+    from datagen.dataset_io import json_default
+
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=_default) + "\n")
+    tmp.write_text(json.dumps(doc, indent=2, default=json_default) + "\n")
     os.replace(tmp, path)
-
-
-def _default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)

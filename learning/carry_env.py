@@ -168,6 +168,7 @@ class CarryEnv:
         self.scale = np.full(g1.NUM_JOINTS, cfg.leg_scale)
         self.scale[list(g1.ARM_JOINTS)] = cfg.arm_scale
         self.pool = ThreadPoolExecutor(cfg.threads) if cfg.threads > 1 else None
+        self.arm_dofs = self.rig.qvel_adr[list(g1.ARM_JOINTS)]
         mm = self.rig.model
         self._foot_geoms = np.array([g for g in range(mm.ngeom)
                                      if mm.geom_bodyid[g] in set(self.rig.foot_ids.tolist())
@@ -348,7 +349,7 @@ class CarryEnv:
     def _step_env(self, e: int, targets: np.ndarray) -> None:
         sc, d = self.scenes[e], self.datas[e]
         m = sc.rig.model
-        arm_dofs = self._arm_dofs
+        arm_dofs = self.arm_dofs
         d.ctrl[sc.rig.ctrl_idx] = targets
         for k in range(DECIMATION):
             d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
@@ -370,10 +371,6 @@ class CarryEnv:
             return
         chunks = np.array_split(np.arange(self.num_envs), self.cfg.threads)
         list(self.pool.map(lambda c: self._step_range(c, targets), chunks))
-
-    @property
-    def _arm_dofs(self) -> np.ndarray:
-        return self.rig.qvel_adr[list(g1.ARM_JOINTS)]
 
     def targets_for(self, action: np.ndarray) -> np.ndarray:
         if self.cfg.residual:

@@ -80,7 +80,8 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
                      "iterations": meta.get("iterations", 0), "held_out_episodes": held}
     traces = {}
     for mass in masses:
-        cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",  # base: 0 residual
+        # The base alone runs as a residual env fed zero residuals.
+        cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
                           CarryEnvConfig(num_envs=len(trials), randomize=False,
                                          episode_s=max_s,
                                          curriculum=CurriculumConfig(target_mass=max(mass, 0.1))))

@@ -9,7 +9,6 @@ are drawn more often.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,12 +59,10 @@ def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list
     data = sorted((root / "data").rglob("*.parquet"))
     if not data:
         raise MotionError(f"{root} holds no LeRobot data files (data/**/*.parquet)")
-    metas = {}
+    from datagen.dataset_io import read_jsonl
+
     jl = root / "meta" / "haul_episodes.jsonl"
-    if jl.is_file():
-        for line in jl.read_text().splitlines():
-            e = json.loads(line)
-            metas[int(e["episode_index"])] = e
+    metas = {int(e["episode_index"]): e for e in read_jsonl(jl)} if jl.is_file() else {}
     frames = pd.concat([pd.read_parquet(f) for f in data]).sort_values("index")
     missing = [c for c in COLUMNS.values() if c not in frames.columns]
     if missing:

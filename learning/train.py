@@ -45,8 +45,13 @@ def dataset_build(dataset: Path):
 
 def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list[int]]:
     """Training and held-out episode indices (the last ``held_out`` episodes)."""
-    lines = (Path(dataset) / "meta" / "haul_episodes.jsonl").read_text().splitlines()
-    idx = [json.loads(x)["episode_index"] for x in lines]
+    from datagen.dataset_io import DatasetError, read_jsonl
+
+    try:
+        docs = read_jsonl(Path(dataset) / "meta" / "haul_episodes.jsonl")
+    except DatasetError as exc:
+        raise TrainError(f"{dataset} is not a haul dataset: {exc}") from None
+    idx = [d["episode_index"] for d in docs]
     if len(idx) <= held_out:
         raise TrainError(f"{dataset} has {len(idx)} episodes; need more than {held_out} so "
                          "some can be held out for evaluation")
