@@ -155,16 +155,13 @@ class EpisodeStore:
         if not path.is_file():
             log.warning("%s has no meta/haul_episodes.jsonl: no object or gate figures", self.root)
             return {}
-        out = {}
-        for n, line in enumerate(path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                doc = json.loads(line)
-            except ValueError as exc:
-                raise ViewerError(f"{str(path)!r} line {n} is not JSON: {exc}") from None
-            out[int(doc.get("episode_index", n - 1))] = doc
-        return out
+        from datagen.dataset_io import DatasetError, read_jsonl
+
+        try:
+            docs = read_jsonl(path)
+        except DatasetError as exc:
+            raise ViewerError(str(exc)) from None
+        return {int(doc.get("episode_index", n)): doc for n, doc in enumerate(docs)}
 
     def _summary(self, i: int) -> EpisodeSummary:
         doc = self._haul.get(i, {})
