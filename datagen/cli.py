@@ -15,12 +15,6 @@ from pathlib import Path
 
 log = logging.getLogger("haul")
 
-_PENDING = {
-    "dataset": "issue 5 (dataset tools)",
-    "view": "issue 6 (viewer)",
-    "train": "issue 7 (the Stage-2 base tracker)",
-    "bench": "issue 7 (the training benchmark)",
-}
 
 
 class CliError(Exception):
@@ -31,13 +25,6 @@ def _emit_json(doc: object) -> None:
     from datagen.dataset_io import json_default
 
     sys.stdout.write(json.dumps(doc, indent=2, default=json_default) + "\n")
-
-
-def _pending(args: argparse.Namespace) -> int:
-    sys.stderr.write(
-        f"haul {args.command}: not implemented yet; it arrives with {_PENDING[args.command]}.\n"
-    )
-    return 2
 
 
 # -- rig ---------------------------------------------------------------------
@@ -77,7 +64,7 @@ def _cmd_rig_walk(args: argparse.Namespace) -> int:
     return 1 if result.fell else 0
 
 
-def _add_rig(sub) -> None:
+def _add_rig(sub):
     rig = sub.add_parser("rig", help="the G1 rig on its own (walk under the locomotion policy)")
     rsub = rig.add_subparsers(dest="rig_command", required=True)
     walk = rsub.add_parser("walk", help="walk on a velocity command and report how it went")
@@ -93,6 +80,7 @@ def _add_rig(sub) -> None:
                       help="send the command to the policy as is (no speed/heading feedback)")
     walk.add_argument("--json", action="store_true")
     walk.set_defaults(func=_cmd_rig_walk)
+    return rsub
 
 
 def _add_objects(sub) -> None:
@@ -184,109 +172,6 @@ def _add_generate(sub) -> None:
     d.set_defaults(func=_cmd_demo)
 
 
-def _add_pending(sub) -> None:
-    t = sub.add_parser("train", help="train base|residual|scratch|finetune policies")
-    t.add_argument("kind", choices=("base", "residual", "scratch", "finetune"))
-    t.add_argument("--dataset", required=True, help="haul dataset of reference motions")
-    t.add_argument("--base", default="loco", help="frozen base: loco (the locomotion prior)")
-    t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
-    t.add_argument("--envs", type=int, default=32)
-    t.add_argument("--iterations", type=int, default=100)
-    t.add_argument("--out", help="run folder (default runs/<kind>)")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    t.set_defaults(func=_cmd_train)
-    e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
-    e.add_argument("checkpoint", help="a model_*.pt of a haul run, or 'base' for the base alone")
-    e.add_argument("--dataset", required=True)
-    e.add_argument("--masses", default="1,3,5",
-                   help="comma list, or a range lo:hi:step for the breaking mass")
-    e.add_argument("--episodes", type=int, default=4, help="trials per mass")
-    e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
-    e.add_argument("--out", help="folder for results.json, table.md and figure.png")
-    e.add_argument("--json", action="store_true")
-    e.set_defaults(func=_cmd_eval)
-    b = sub.add_parser("bench", help="measure datagen or training throughput")
-    b.add_argument("what", choices=("datagen", "train"))
-    b.add_argument("--workers", type=int, default=2)
-    b.add_argument("--json", action="store_true")
-    b.set_defaults(func=_cmd_bench)
-
-
-def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "train":
-        return _pending(args)
-    from datagen.bench import bench_datagen
-
-    doc = bench_datagen(workers=args.workers)
-    if args.json:
-        _emit_json(doc)
-    else:
-        for k, v in doc.items():
-            print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
-    return 0
-
-
-def _cmd_train(args: argparse.Namespace) -> int:
-    if args.kind == "base":
-        return _pending(args)
-    if args.device != "cpu":
-        raise CliError("Stage-3 training runs on the CPU backend only for now; use --device cpu")
-    from learning.train import TrainError, train
-
-    out = Path(args.out) if args.out else Path("runs") / args.kind
-    try:
-        meta = train(args.kind, dataset=Path(args.dataset), out=out,
-                     iterations=args.iterations, envs=args.envs,
-                     mass_target=args.mass_target, base=args.base, resume=args.resume,
-                     seed=args.seed)
-    except TrainError as exc:
-        raise CliError(str(exc)) from exc
-    print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "
-          f"env-steps, {meta['wall_s']:.0f} s; curriculum at {meta['curriculum_range']} kg; "
-          f"run in {out}")
-    return 0
-
-
-def _parse_masses(text: str) -> list[float]:
-    try:
-        if ":" in text:
-            lo, hi, step = (float(x) for x in text.split(":"))
-            import numpy as np
-
-            return [round(float(m), 3) for m in np.arange(lo, hi + step / 2, step)]
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError as exc:
-        raise CliError(f"--masses {text!r} must be a comma list (1,3,5) or lo:hi:step") from exc
-
-
-def _cmd_eval(args: argparse.Namespace) -> int:
-    from learning.evaluate import as_json, evaluate, figure, strip, table
-    from learning.train import TrainError
-
-    masses = _parse_masses(args.masses)
-    cp = None if args.checkpoint == "base" else Path(args.checkpoint)
-    if cp is not None and not cp.is_file():
-        raise CliError(f"checkpoint {cp} does not exist")
-    try:
-        res = evaluate(cp, dataset=Path(args.dataset), masses=masses, episodes=args.episodes,
-                       max_s=args.seconds)
-    except TrainError as exc:
-        raise CliError(str(exc)) from exc
-    out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(as_json(res))
-    (out / "table.md").write_text(table([res]) + "\n")
-    figure([res], out / "figure.png")
-    if args.json:
-        _emit_json(strip(res))
-    else:
-        print(table([res]))
-        print(f"results in {out}")
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="haul",
@@ -300,11 +185,13 @@ def build_parser() -> argparse.ArgumentParser:
     from datagen.dataset_cli import register as _reg
 
     _reg(sub)
-    _add_pending(sub)
     from web.cli import register as _reg_view
 
     _reg_view(sub)
-    _add_rig(sub)
+    rig_sub = _add_rig(sub)
+    from datagen.learn_cli import register as _reg_learn
+
+    _reg_learn(sub, rig_sub)
     return parser
 
 

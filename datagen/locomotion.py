@@ -98,6 +98,29 @@ class LocomotionPolicy:
             self.phase[env_ids] = np.pi
             self.standing[env_ids] = True
 
+    def set_internal_state(self, env_ids: np.ndarray, *, phase: np.ndarray,
+                           standing: np.ndarray, last_action: np.ndarray) -> None:
+        """Restore gait phase, standing flag and last action (e.g. mid-reference)."""
+        self.phase[env_ids] = phase
+        self.standing[env_ids] = standing
+        self.last_action[env_ids] = last_action
+
+    def phase_track(self, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gait phase (T, 2) and standing flag (T,) after each step of a command
+        sequence (T, 3) from a fresh reset, as ``act`` would have advanced them.
+        Uses env 0's slots and resets it afterwards."""
+        T = len(commands)
+        phase, standing = np.empty((T, 2)), np.empty(T, dtype=bool)
+        self.reset(np.array([0]))
+        saved = self.command.copy()
+        for k in range(T):
+            self.command[0] = commands[k]
+            self._update_phase()
+            phase[k], standing[k] = self.phase[0], self.standing[0]
+        self.command = saved
+        self.reset(np.array([0]))
+        return phase, standing
+
     def set_command(self, command: np.ndarray, *, strict: bool = False) -> np.ndarray:
         """Set (vx, vy, yaw_rate) per env, clamped to the policy's ranges."""
         cmd = np.broadcast_to(np.asarray(command, dtype=float), (self.num_envs, 3))

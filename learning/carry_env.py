@@ -22,18 +22,17 @@ import torch
 from tensordict import TensorDict
 
 from datagen import g1
-from datagen.command_tracking import CommandTracker
-from datagen.locomotion import LocomotionPolicy, RobotState
+from datagen.locomotion import RobotState
 from datagen.policy_config import builtin_policy
 from datagen.rig import CONTROL_DT, DECIMATION, RigConfig
-from datagen.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse, yaw_of
+from datagen.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse
 from datagen.scene import build_scene, close_hands
 from learning import terms
 from learning.grasp import GraspMonitor, GripStrength
-from learning.motion import AdaptiveSampler, Motion
+from learning.loco_prior import LOOKAHEAD, LocoPrior
+from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
 
 log = logging.getLogger(__name__)
-LOOKAHEAD = 25  # control steps of velocity feed-forward, as in Stage 1
 GRIP_GRACE_STEPS = 10
 
 
@@ -137,12 +136,8 @@ class CarryEnv:
         self.cfg = cfg
         self.motions = motions
         self.build = build
-        self.device = torch.device(device)
-        self.num_envs = n = cfg.num_envs
-        self.num_actions = g1.NUM_JOINTS
-        self.max_episode_length = int(round(cfg.episode_s / CONTROL_DT))
-        self.episode_length_buf = torch.zeros(n, dtype=torch.long)
-        self.rng = np.random.default_rng(cfg.seed)
+        vec_env_counters(self, cfg.num_envs, cfg.episode_s, cfg.seed, device)
+        n = cfg.num_envs
         self.eval_mass = eval_mass
         pol = builtin_policy("ppo")
         self.rig_config = RigConfig(kp=pol.kp, kd=pol.kd)
@@ -157,13 +152,9 @@ class CarryEnv:
         self.rig = s0.rig
         self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
         self._base_ipos = s0.rig.model.body_ipos[s0.object_body].copy()
-        self.loco = LocomotionPolicy(pol, num_envs=n, arm_mask=True)
-        self.tracker = CommandTracker(n, dt=CONTROL_DT)
+        self.prior = LocoPrior(n)
         self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)
-        self._lengths = np.array([mo.length for mo in motions])
-        self._offsets = np.concatenate([[0], np.cumsum(self._lengths)[:-1]])
-        self._flat = {k: np.concatenate([mo.arrays[k] for mo in motions])
-                      for k in motions[0].arrays}
+        self.frames = MotionFrames(motions)
         self.curriculum = MassCurriculum(cfg.curriculum)
         self.scale = np.full(g1.NUM_JOINTS, cfg.leg_scale)
         self.scale[list(g1.ARM_JOINTS)] = cfg.arm_scale
@@ -212,9 +203,7 @@ class CarryEnv:
         self.last_action[ids] = 0.0
         self.dropped[ids] = False
         self.ep_return[ids] = 0.0
-        self.loco.reset(ids)
-        ref = self._ref(ids, 0)
-        self.tracker.reset(ids, heading=yaw_of(ref["root_pose"][:, 3:7]))
+        self.prior.reset(ids, self._ref(ids, 0)["root_pose"])
 
     def _reset_one(self, e: int) -> None:
         sc, d = self.scenes[e], self.datas[e]
@@ -254,12 +243,11 @@ class CarryEnv:
     def _ref(self, ids: np.ndarray, offset: int = 0) -> dict[str, np.ndarray]:
         t = self.t0[ids] + self.episode_length_buf.numpy()[ids] + offset
         mi = self.motion_idx[ids]
-        flat = self._offsets[mi] + np.clip(t, 0, self._lengths[mi] - 1)
-        return {k: v[flat] for k, v in self._flat.items()}
+        return self.frames.at(mi, t)
 
     def _ref_done(self) -> np.ndarray:
         t = self.t0 + self.episode_length_buf.numpy()
-        return t >= self._lengths[self.motion_idx] - 1
+        return self.frames.ended(self.motion_idx, t)
 
     # -- state ---------------------------------------------------------------------------
     def _gather(self) -> dict[str, np.ndarray]:
@@ -295,17 +283,10 @@ class CarryEnv:
         self.state = s
         ids = np.arange(self.num_envs)
         ref = self._ref(ids)
-        ahead = self._ref(ids, LOOKAHEAD)
         rs = RobotState(s["joint_pos"], s["joint_vel"], s["root_pose"][:, 3:7],
                         s["root_vel"][:, 3:6], s["root_vel"][:, :3])
-        ref_xy_yaw = np.concatenate([ref["root_pose"][:, :2],
-                                     yaw_of(ref["root_pose"][:, 3:7])[:, None]], axis=1)
-        cmd = self.tracker.command(ahead["command"], rs.root_quat, rs.root_lin_vel,
-                                   root_pos=s["root_pose"][:, :3], ref_pose=ref_xy_yaw)
-        self.loco.set_command(cmd)
-        targets = self.loco.act(rs)
-        targets[:, list(g1.ARM_JOINTS)] = ref["action"][:, list(g1.ARM_JOINTS)]
-        self.base_targets = targets
+        self.base_targets = self.prior.targets(rs, s["root_pose"][:, :3], ref,
+                                               self._ref(ids, LOOKAHEAD))
         self.ref_now = ref
 
     # -- observations ----------------------------------------------------------------

@@ -28,6 +28,11 @@ COLUMNS = {
     "command": "observation.command",
     "action": "action",
 }
+# Columns a motion may lack (imported motions): filled with zeros.
+OPTIONAL_COLUMNS = {"policy_command": "observation.policy_command"}
+
+
+POSE_COLUMNS = ("root_pose", "anchor_pose", "object_pose")  # position + wxyz quaternion
 
 
 class MotionError(ValueError):
@@ -53,6 +58,63 @@ class Motion:
         k = np.clip(np.asarray(k), 0, self.length - 1)
         return {name: a[k] for name, a in self.arrays.items()}
 
+    def add_body_kinematics(self, bodies: tuple[str, ...]) -> None:
+        """Poses of ``bodies`` from the rig's forward kinematics of the recorded
+        root pose and joints, and their world velocities by central differences:
+        ``body_pos`` (T, B, 3), ``body_quat`` (T, B, 4), ``body_lin_vel``, ``body_ang_vel``."""
+        from datagen.kinematics import body_poses
+
+        pos, quat = body_poses(self.arrays["root_pose"], self.arrays["joint_pos"],
+                               bodies=list(bodies))
+        self.arrays["body_pos"] = pos
+        self.arrays["body_quat"] = quat
+        self.arrays["body_lin_vel"] = np.gradient(pos, 1.0 / FPS, axis=0)
+        self.arrays["body_ang_vel"] = angular_velocity(quat, FPS)
+
+
+def angular_velocity(quat: np.ndarray, fps: float) -> np.ndarray:
+    """World angular velocity (T, ..., 3) of a quaternion track (T, ..., 4), by
+    central differences (one-sided at the ends)."""
+    from datagen.rotations import quat_conj, quat_mul
+
+    if len(quat) < 2:
+        return np.zeros(quat.shape[:-1] + (3,))
+    nxt = np.concatenate([quat[1:], quat[-1:]])
+    prv = np.concatenate([quat[:1], quat[:-1]])
+    span = np.full(len(quat), 2.0)
+    span[0] = span[-1] = 1.0
+    dq = quat_mul(nxt, quat_conj(prv))
+    dq = np.where(dq[..., :1] < 0, -dq, dq)  # shortest rotation
+    s = np.linalg.norm(dq[..., 1:], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, dq[..., :1])
+    axis = np.divide(dq[..., 1:], s, out=np.zeros_like(dq[..., 1:]), where=s > 1e-12)
+    dt = (span / fps).reshape((-1,) + (1,) * (quat.ndim - 1))
+    return axis * angle / dt
+
+
+def resample(arrays: dict[str, np.ndarray], fps_in: float, fps_out: float = FPS
+             ) -> dict[str, np.ndarray]:
+    """Arrays recorded at ``fps_in`` at ``fps_out``: linear for vectors, slerp for
+    the quaternion halves of poses, nearest for the hand state."""
+    from datagen.rotations import quat_slerp
+
+    n = len(arrays["root_pose"])
+    t_in = np.arange(n) / fps_in
+    t_out = np.arange(int(np.floor(t_in[-1] * fps_out)) + 1) / fps_out
+    i = np.clip(np.searchsorted(t_in, t_out, side="right") - 1, 0, n - 1)
+    j = np.minimum(i + 1, n - 1)
+    w = np.where(j > i, (t_out - t_in[i]) * fps_in, 0.0)
+    out = {}
+    for name, a in arrays.items():
+        if name == "hands_closed":
+            out[name] = a[np.where(w < 0.5, i, j)]
+            continue
+        ww = w.reshape((-1,) + (1,) * (a.ndim - 1))
+        out[name] = (1 - ww) * a[i] + ww * a[j]
+        if name in POSE_COLUMNS:
+            out[name][:, 3:] = quat_slerp(a[i, 3:], a[j, 3:], w)
+    return out
+
 
 def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list[Motion]:
     root = Path(root)
@@ -63,6 +125,7 @@ def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list
 
     jl = root / "meta" / "haul_episodes.jsonl"
     metas = {int(e["episode_index"]): e for e in read_jsonl(jl)} if jl.is_file() else {}
+    fps = _dataset_fps(root)
     frames = pd.concat([pd.read_parquet(f) for f in data]).sort_values("index")
     missing = [c for c in COLUMNS.values() if c not in frames.columns]
     if missing:
@@ -74,12 +137,60 @@ def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list
             continue
         arrays = {name: np.stack(group[col].to_numpy()).astype(np.float64)
                   for name, col in COLUMNS.items()}
+        for name, col in OPTIONAL_COLUMNS.items():
+            arrays[name] = (np.stack(group[col].to_numpy()).astype(np.float64)
+                            if col in group.columns else np.zeros((len(group), 3)))
         arrays["hands_closed"] = arrays["hands_closed"].reshape(-1)
+        if abs(fps - FPS) > 1e-9:
+            arrays = resample(arrays, fps)
         meta = metas.get(ep, {})
         out.append(Motion(ep, meta.get("seed"), meta.get("object", "unknown"), arrays))
     if not out:
         raise MotionError(f"no episodes {episodes} in {root}")
     return out
+
+
+class MotionFrames:
+    """Every motion's arrays stacked, for batched lookups of (motion, frame)."""
+
+    def __init__(self, motions: list[Motion]) -> None:
+        self.lengths = np.array([mo.length for mo in motions])
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
+        self.arrays = {k: np.concatenate([mo.arrays[k] for mo in motions])
+                       for k in motions[0].arrays}
+
+    def at(self, motion_idx: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+        """Frame ``t`` (clamped to the motion) of each ``motion_idx``."""
+        flat = self.offsets[motion_idx] + np.clip(t, 0, self.lengths[motion_idx] - 1)
+        return {k: v[flat] for k, v in self.arrays.items()}
+
+    def ended(self, motion_idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return t >= self.lengths[motion_idx] - 1
+
+
+def vec_env_counters(env, num_envs: int, episode_s: float, seed: int, device: str) -> None:
+    """The attributes rsl-rl's runner reads off a VecEnv, plus the env's RNG."""
+    import torch
+
+    from datagen import g1
+    from datagen.rig import CONTROL_DT
+
+    env.device = torch.device(device)
+    env.num_envs = num_envs
+    env.num_actions = g1.NUM_JOINTS
+    env.max_episode_length = int(round(episode_s / CONTROL_DT))
+    env.episode_length_buf = torch.zeros(num_envs, dtype=torch.long)
+    env.rng = np.random.default_rng(seed)
+
+
+def _dataset_fps(root: Path) -> float:
+    import json
+
+    info = root / "meta" / "info.json"
+    try:
+        return float(json.loads(info.read_text())["fps"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise MotionError(f"{info} is missing or has no fps: {exc}") from None
 
 
 class AdaptiveSampler:

@@ -55,10 +55,11 @@ def runner_cfg(cfg: PPOConfig) -> dict:
     }
 
 
-def make_runner(env, cfg: PPOConfig, log_dir: Path, *, zero_last_layer: bool):
+def make_runner(env, cfg: PPOConfig, log_dir: Path, *, zero_last_layer: bool,
+                device: str = "cpu"):
     from rsl_rl.runners import OnPolicyRunner
 
-    runner = OnPolicyRunner(env, runner_cfg(cfg), log_dir=str(log_dir), device="cpu")
+    runner = OnPolicyRunner(env, runner_cfg(cfg), log_dir=str(log_dir), device=device)
     if zero_last_layer:
         zero_actor_output(runner)
     return runner

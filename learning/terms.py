@@ -12,6 +12,7 @@ from datagen.rotations import (
     quat_conj,
     quat_geodesic,
     quat_mul,
+    quat_rotate,
     quat_rotate_inverse,
     quat_to_mat,
     yaw_of,
@@ -70,3 +71,48 @@ def rot6d(q: np.ndarray) -> np.ndarray:
 
 def projected_gravity(root_quat: np.ndarray) -> np.ndarray:
     return quat_rotate_inverse(root_quat, np.array([0.0, 0.0, -1.0]))
+
+
+# -- Stage-2 motion tracking (BeyondMimic) -----------------------------------------------
+def exp_sq(err_sq: np.ndarray, std: float) -> np.ndarray:
+    """exp(−e²/σ²) from an already squared (or mean squared) error."""
+    return np.exp(-err_sq / std**2)
+
+
+def align_reference_bodies(anchor_pos: np.ndarray, anchor_quat: np.ndarray,
+                           ref_anchor_pos: np.ndarray, ref_anchor_quat: np.ndarray,
+                           ref_body_pos: np.ndarray, ref_body_quat: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Reference bodies carried rigidly so the reference anchor sits at the robot's
+    anchor (x, y and yaw; the reference keeps its own height, roll and pitch).
+
+    BeyondMimic scores body poses relative to the anchor this way, so global
+    drift is scored once (by the anchor terms) and not again by every body."""
+    delta_yaw = yaw_of(quat_mul(anchor_quat, quat_conj(ref_anchor_quat)))
+    dq = yaw_quat(delta_yaw)  # (N, 4)
+    origin = anchor_pos.copy()
+    origin[:, 2] = ref_anchor_pos[:, 2]
+    B = ref_body_pos.shape[1]
+    dqb = np.repeat(dq[:, None, :], B, axis=1)
+    pos = origin[:, None, :] + quat_rotate(dqb, ref_body_pos - ref_anchor_pos[:, None, :])
+    return pos, quat_mul(dqb, ref_body_quat)
+
+
+def mean_sq_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean over bodies of the squared distance: (N, B, 3) × 2 → (N,)."""
+    return np.mean(np.sum(np.square(a - b), axis=-1), axis=-1)
+
+
+def mean_sq_angle(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Mean over bodies of the squared geodesic angle: (N, B, 4) × 2 → (N,)."""
+    return np.mean(np.square(quat_geodesic(q, q_ref)), axis=-1)
+
+
+def undesired_contacts(contact: np.ndarray) -> np.ndarray:
+    """Number of watched bodies (all but ankles and hands) touching something."""
+    return np.sum(contact, axis=-1).astype(float)
+
+
+def tilt_deviation(quat: np.ndarray, ref_quat: np.ndarray) -> np.ndarray:
+    """|g_z − ĝ_z| of the projected gravity: how differently the two frames tilt."""
+    return np.abs(projected_gravity(quat)[..., 2] - projected_gravity(ref_quat)[..., 2])

@@ -1,0 +1,186 @@
+"""``haul train``, ``haul eval``, ``haul bench`` and ``haul rig track``.
+
+Registered by the entry module; ``learning`` is imported only inside the
+commands, so building the parser stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from datagen.cli import CliError, _emit_json
+
+TRAIN_KINDS = ("base", "residual", "scratch", "finetune")
+
+
+def register(sub, rig_sub) -> None:
+    t = sub.add_parser("train", help="train base|residual|scratch|finetune policies")
+    t.add_argument("kind", choices=TRAIN_KINDS)
+    t.add_argument("--dataset", required=True, action="append",
+                   help="haul dataset of reference motions (base: may be repeated)")
+    t.add_argument("--base", default="loco", help="frozen base: loco (the locomotion prior)")
+    t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
+    t.add_argument("--envs", type=int, help="parallel envs (base 64, others 32)")
+    t.add_argument("--iterations", type=int, default=100)
+    t.add_argument("--warm-start", type=int, default=150,
+                   help="base only: DAgger iterations from the locomotion prior before PPO "
+                   "(0: BeyondMimic from scratch)")
+    t.add_argument("--threads", type=int, default=2, help="CPU simulation threads")
+    t.add_argument("--out", help="run folder (default runs/<kind>)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="base: cuda trains on the GPU with MuJoCo Warp worlds")
+    t.set_defaults(func=_cmd_train)
+    e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
+    e.add_argument("checkpoint", help="a model_*.pt of a haul run, or 'base' for the base alone")
+    e.add_argument("--dataset", required=True)
+    e.add_argument("--masses", default="1,3,5",
+                   help="comma list, or a range lo:hi:step for the breaking mass")
+    e.add_argument("--episodes", type=int, default=4, help="trials per mass")
+    e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
+    e.add_argument("--out", help="folder for results.json, table.md and figure.png")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_cmd_eval)
+    b = sub.add_parser("bench", help="measure datagen or training throughput")
+    b.add_argument("what", choices=("datagen", "train"))
+    b.add_argument("--workers", type=int, default=2, help="datagen: worker processes")
+    b.add_argument("--envs", type=int, default=64, help="train: parallel envs")
+    b.add_argument("--threads", type=int, default=2, help="train: simulation threads")
+    b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=_cmd_bench)
+    tr = rig_sub.add_parser("track", help="replay a reference with an exported tracker ONNX")
+    tr.add_argument("policy", help="policy.onnx written by haul train base")
+    tr.add_argument("--dataset", required=True, help="haul dataset holding the reference")
+    tr.add_argument("--episode", type=int, default=0, help="episode index")
+    tr.add_argument("--start", type=float, default=0.0, help="start time in the reference (s)")
+    tr.add_argument("--seconds", type=float, help="how long (default: to the reference's end)")
+    tr.add_argument("--json", action="store_true")
+    tr.set_defaults(func=_cmd_rig_track)
+
+
+def _print_doc(doc: dict, as_json: bool) -> None:
+    if as_json:
+        _emit_json(doc)
+    else:
+        for k, v in doc.items():
+            print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "train":
+        from learning.bench_train import bench_train
+
+        doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
+                          envs=args.envs, threads=args.threads)
+    else:
+        from datagen.bench import bench_datagen
+
+        doc = bench_datagen(workers=args.workers)
+    _print_doc(doc, args.json)
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path("runs") / args.kind
+    if args.kind == "base":
+        return _train_base(args, out)
+    if args.device != "cpu":
+        raise CliError("Stage-3 training runs on the CPU backend only for now; use --device cpu")
+    if len(args.dataset) != 1:
+        raise CliError(f"haul train {args.kind} takes one --dataset, got {len(args.dataset)}")
+    from learning.train import TrainError, train
+
+    try:
+        meta = train(args.kind, dataset=Path(args.dataset[0]), out=out,
+                     iterations=args.iterations, envs=args.envs or 32,
+                     mass_target=args.mass_target, base=args.base, resume=args.resume,
+                     seed=args.seed)
+    except TrainError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "
+          f"env-steps, {meta['wall_s']:.0f} s; curriculum at {meta['curriculum_range']} kg; "
+          f"run in {out}")
+    return 0
+
+
+def _train_base(args: argparse.Namespace, out: Path) -> int:
+    from learning.motion import MotionError
+    from learning.train_base import TrainBaseError, train_base
+
+    try:
+        meta = train_base(datasets=[Path(d) for d in args.dataset], out=out,
+                          iterations=args.iterations, envs=args.envs or 64,
+                          device=args.device, threads=args.threads, resume=args.resume,
+                          seed=args.seed, warm_start_iterations=args.warm_start,
+                          progress=lambda s: print(s, file=sys.stderr, flush=True))
+    except (TrainBaseError, MotionError) as exc:
+        raise CliError(str(exc)) from exc
+    print(f"haul train base: {meta['iterations']} PPO iterations, {meta['env_steps']} env-steps "
+          f"({meta['warm_start'].get('env_steps', 0)} of them warm start), "
+          f"{meta['wall_s']:.0f} s; run in {out}, tracker {out / 'policy.onnx'}")
+    return 0
+
+
+def _parse_masses(text: str) -> list[float]:
+    try:
+        if ":" in text:
+            lo, hi, step = (float(x) for x in text.split(":"))
+            import numpy as np
+
+            return [round(float(m), 3) for m in np.arange(lo, hi + step / 2, step)]
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise CliError(f"--masses {text!r} must be a comma list (1,3,5) or lo:hi:step") from exc
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from learning.evaluate import as_json, evaluate, figure, strip, table
+    from learning.train import TrainError
+
+    masses = _parse_masses(args.masses)
+    cp = None if args.checkpoint == "base" else Path(args.checkpoint)
+    if cp is not None and not cp.is_file():
+        raise CliError(f"checkpoint {cp} does not exist")
+    try:
+        res = evaluate(cp, dataset=Path(args.dataset), masses=masses, episodes=args.episodes,
+                       max_s=args.seconds)
+    except TrainError as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(as_json(res))
+    (out / "table.md").write_text(table([res]) + "\n")
+    figure([res], out / "figure.png")
+    if args.json:
+        _emit_json(strip(res))
+    else:
+        print(table([res]))
+        print(f"results in {out}")
+    return 0
+
+
+def _cmd_rig_track(args: argparse.Namespace) -> int:
+    from datagen.tracking_policy import TrackingPolicyError
+    from learning.motion import MotionError, load_motions
+    from learning.replay import replay
+
+    try:
+        motion = load_motions(Path(args.dataset), episodes=[args.episode])[0]
+        res, _ = replay(Path(args.policy), motion, start=int(round(args.start * 50)),
+                        seconds=args.seconds)
+    except (TrackingPolicyError, MotionError) as exc:
+        raise CliError(str(exc)) from exc
+    doc = res.to_dict()
+    if args.json:
+        sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+    else:
+        state = f"fell after {res.seconds:.1f} s" if res.fell else f"tracked {res.seconds:.1f} s"
+        print(f"episode {res.episode_index} from {res.start_s:.1f} s: {state}; torso error "
+              f"{res.anchor_pos_error:.3f} m (max {res.anchor_pos_error_max:.3f}), joint error "
+              f"{res.joint_pos_error:.3f} rad; {res.steps_per_s:.0f} control steps/s")
+    return 0

@@ -1,0 +1,103 @@
+"""``haul bench train``: training throughput against bare physics, in one run.
+
+- bare: ``mj_step`` alone on N worlds of the tracking scene, on the same
+  number of threads (each thread steps its own worlds), counted as env-steps
+  (4 physics steps each);
+- rollout: the environment's step (physics + observations + rewards +
+  terminations + resets) driven by the policy's inference, as rsl-rl collects;
+- training: whole PPO iterations (rollout + update), as ``haul train base`` runs.
+
+Ratios are the figures to compare across machines; absolute rates are noisy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+
+from datagen.rig import DECIMATION, RigBuilder
+
+
+def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
+                         seconds: float = 3.0) -> float:
+    rig_like = [mujoco.MjData(model) for _ in range(num_envs)]
+    for d in rig_like:
+        mujoco.mj_resetData(model, d)
+        d.qpos[2] = 0.76
+        mujoco.mj_forward(model, d)
+    chunks = np.array_split(np.arange(num_envs), threads)
+
+    def run(ids) -> None:
+        for e in ids:
+            for _ in range(DECIMATION):
+                mujoco.mj_step(model, rig_like[e])
+
+    steps = 0
+    with ThreadPoolExecutor(threads) as pool:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            list(pool.map(run, chunks))
+            steps += num_envs
+        dt = time.perf_counter() - t0
+    return steps / dt
+
+
+def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
+                iterations: int = 3, seconds: float = 3.0) -> dict:
+    from learning.motion import load_motions
+    from learning.ppo import make_runner
+    from learning.track_env import TrackEnv, track_config, tracker_rig_config
+    from learning.train_base import base_ppo_config
+
+    motions = load_motions(dataset) if dataset else [_standing_motion()]
+    env = TrackEnv(motions, track_config(num_envs=envs, threads=threads))
+    model = RigBuilder(tracker_rig_config()).compile().model
+    bare = bare_env_steps_per_s(model, envs, threads, seconds=seconds)
+    ppo = base_ppo_config(warm=False)
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
+        runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False)
+        policy = runner.alg.get_policy()
+        obs = env.get_observations()
+        n = 0
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            while time.perf_counter() - t0 < seconds:
+                obs, _, _, _ = env.step(policy(obs))
+                n += envs
+        rollout = n / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        runner.learn(iterations)
+        train = iterations * ppo.num_steps_per_env * envs / (time.perf_counter() - t0)
+    env.close()
+    return {
+        "envs": envs, "threads": threads, "backend": "cpu",
+        "bare_mj_step_env_steps_per_s": bare,
+        "rollout_env_steps_per_s": rollout, "train_env_steps_per_s": train,
+        "rollout_vs_bare": rollout / bare, "train_vs_bare": train / bare,
+        "target_train_vs_bare": 0.5,
+    }
+
+
+def _standing_motion():
+    """A 20-s standing reference, so the bench needs no dataset."""
+    from datagen import g1
+    from learning.motion import Motion
+
+    T = 1000
+    root = np.tile([0.0, 0.0, 0.76, 1.0, 0.0, 0.0, 0.0], (T, 1))
+    arrays = {
+        "root_pose": root, "root_vel": np.zeros((T, 6)),
+        "joint_pos": np.tile(g1.DEFAULT_JOINT_POS, (T, 1)), "joint_vel": np.zeros((T, 29)),
+        "anchor_pose": root.copy(), "object_pose": root.copy(), "object_vel": np.zeros((T, 6)),
+        "hands_closed": np.zeros(T), "command": np.zeros((T, 3)),
+        "policy_command": np.zeros((T, 3)),
+        "action": np.tile(g1.DEFAULT_JOINT_POS, (T, 1)),
+    }
+    return Motion(0, None, "none", arrays)

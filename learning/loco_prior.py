@@ -1,0 +1,59 @@
+"""The locomotion prior: a base that needs no Stage-2 training.
+
+The pretrained locomotion policy (arm observation masked) drives the legs and
+waist along a reference's root path (the Stage-1 command tracker, with the
+reference's path command ``LOOKAHEAD`` steps ahead as feed-forward), and the
+reference's own arm joint targets drive the arms. Stage 3 uses it as a frozen
+base; Stage 2 uses it as the teacher of the tracker's warm start.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datagen import g1
+from datagen.command_tracking import CommandTracker
+from datagen.locomotion import LocomotionPolicy, RobotState
+from datagen.policy_config import builtin_policy
+from datagen.rig import CONTROL_DT
+from datagen.rotations import yaw_of
+
+LOOKAHEAD = 25  # control steps of velocity feed-forward, as in Stage 1
+ARMS = list(g1.ARM_JOINTS)
+
+
+class LocoPrior:
+    def __init__(self, num_envs: int) -> None:
+        self.loco = LocomotionPolicy(builtin_policy("ppo"), num_envs=num_envs, arm_mask=True)
+        self.tracker = CommandTracker(num_envs, dt=CONTROL_DT)
+
+    def reset(self, ids: np.ndarray, ref_root_pose: np.ndarray) -> None:
+        self.loco.reset(ids)
+        self.tracker.reset(ids, heading=yaw_of(ref_root_pose[:, 3:7]))
+
+    def reset_into(self, ids: np.ndarray, phase: np.ndarray, standing: np.ndarray,
+                   prev_action: np.ndarray, ref_root_pose: np.ndarray) -> None:
+        """Reset mid-reference: the gait phase and last action the demonstration's
+        locomotion policy had just before this frame (``phase_track``), so the
+        legs continue the reference's gait instead of restarting it."""
+        self.reset(ids, ref_root_pose)
+        last = (prev_action - self.loco.config.default_pose) / self.loco.config.action_scale
+        self.loco.set_internal_state(ids, phase=phase, standing=standing, last_action=last)
+
+    def phase_track(self, policy_command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The demonstration's gait phase per frame, replayed from its recorded
+        policy commands."""
+        return self.loco.phase_track(policy_command)
+
+    def targets(self, state: RobotState, root_pos: np.ndarray, ref: dict, ahead: dict
+                ) -> np.ndarray:
+        """Joint targets (N, 29). ``ref``/``ahead``: reference frames now and
+        LOOKAHEAD steps ahead (``root_pose``, ``command``, ``action``)."""
+        ref_xy_yaw = np.concatenate([ref["root_pose"][:, :2],
+                                     yaw_of(ref["root_pose"][:, 3:7])[:, None]], axis=1)
+        cmd = self.tracker.command(ahead["command"], state.root_quat, state.root_lin_vel,
+                                   root_pos=root_pos, ref_pose=ref_xy_yaw)
+        self.loco.set_command(cmd)
+        targets = self.loco.act(state)
+        targets[:, ARMS] = ref["action"][:, ARMS]
+        return targets

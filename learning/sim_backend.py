@@ -1,0 +1,250 @@
+"""Batched physics for the training environments: N copies of one MuJoCo scene.
+
+Two backends share one interface (``SimBackend``) so observation, reward and
+termination code never knows which one stepped the worlds:
+
+- ``NativeBackend`` (default): native MuJoCo, one ``MjModel``/``MjData`` per
+  world (per-world models carry the domain randomization), stepped on a
+  thread pool. ``mj_step`` releases the GIL, so threads scale on real cores.
+- ``WarpBackend`` (``learning.warp_backend``): MuJoCo Warp, every world in
+  one batched device call, for GPUs (its CPU device is used by the parity test).
+
+State comes back as numpy arrays with a leading world axis (``SimState``).
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("cpu", "cuda", "warp-cpu")
+# Model fields the environments randomize per world; both backends support these.
+RANDOMIZABLE_FIELDS = ("geom_friction", "geom_solref", "body_ipos", "body_mass")
+
+
+class BackendError(ValueError):
+    """A simulation backend cannot be built as asked."""
+
+
+@dataclass
+class SimState:
+    """Batched state after a step. Body arrays cover the watched bodies only.
+
+    ``body_lin_vel`` is the world-frame velocity of each body frame's origin and
+    ``body_ang_vel`` its world-frame angular velocity; ``contact`` is True where
+    a watched contact body touches anything."""
+
+    qpos: np.ndarray  # (n, nq)
+    qvel: np.ndarray  # (n, nv)
+    xpos: np.ndarray  # (n, B, 3)
+    xquat: np.ndarray  # (n, B, 4) wxyz
+    body_lin_vel: np.ndarray  # (n, B, 3)
+    body_ang_vel: np.ndarray  # (n, B, 3)
+    contact: np.ndarray  # (n, C) bool
+    actuator_force: np.ndarray  # (n, nu)
+
+
+class SimBackend(Protocol):
+    num_envs: int
+    model: mujoco.MjModel  # the unrandomized template
+
+    def set_model_field(self, ids: np.ndarray, name: str, index: np.ndarray | int,
+                        values: np.ndarray) -> None:
+        """Set ``model.<name>[index]`` in each world of ``ids`` (values: (len(ids), ...))."""
+
+    def reset(self, ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
+              ctrl: np.ndarray) -> None:
+        """Reset worlds to full states (time 0, warm start cleared) and run forward."""
+
+    def set_qvel(self, ids: np.ndarray, qvel: np.ndarray) -> None:
+        """Overwrite velocities (random pushes) without resetting anything else."""
+
+    def step(self, ctrl: np.ndarray, substeps: int) -> None:
+        """Hold ``ctrl`` (n, nu) for ``substeps`` physics steps in every world."""
+
+    def state(self) -> SimState: ...
+
+    def close(self) -> None: ...
+
+
+def body_velocities(cvel: np.ndarray, xpos: np.ndarray, subtree_com: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """World linear velocity at body origins and angular velocity, from ``cvel``.
+
+    MuJoCo's ``cvel`` (..., 6) = [ω; v] where v is the velocity of the point
+    at the root subtree's centre of mass moving rigidly with the body, so the
+    velocity at the body origin is v + ω × (xpos − c)."""
+    w = cvel[..., :3]
+    v = cvel[..., 3:] + np.cross(w, xpos - subtree_com[..., None, :])
+    return v, w
+
+
+class NativeBackend:
+    """Native MuJoCo worlds stepped on a thread pool.
+
+    One ``MjModel`` per thread, not per world: the G1's meshes make a model
+    about 100 MB, so 64 copies would cost gigabytes. Randomized fields are kept
+    per world and written into the thread's model before that world steps
+    (a few small array copies)."""
+
+    def __init__(self, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
+                 contact_bodies: np.ndarray, threads: int = 2,
+                 root_body: int = 1) -> None:
+        if num_envs < 1:
+            raise BackendError(f"num_envs must be at least 1, got {num_envs}")
+        if threads < 1:
+            raise BackendError(f"threads must be at least 1, got {threads}")
+        self.model = model
+        self.num_envs = num_envs
+        self.threads = min(threads, num_envs)
+        self.thread_models = [_copy_model(model) for _ in range(self.threads)]
+        self._chunks = np.array_split(np.arange(num_envs), self.threads)
+        self._owner = np.zeros(num_envs, dtype=int)
+        for t, c in enumerate(self._chunks):
+            self._owner[c] = t
+        self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
+        # name -> (index, per-world values (n, ...)) of randomized fields.
+        self._fields: dict[str, tuple[object, np.ndarray]] = {}
+        self.bodies = np.asarray(bodies, dtype=int)
+        self.root_body = root_body
+        # Body id → column of ``contact`` (−1 for bodies not watched).
+        self._contact_col = np.full(model.nbody, -1)
+        self._contact_col[np.asarray(contact_bodies, dtype=int)] = np.arange(len(contact_bodies))
+        self._ncontact = len(contact_bodies)
+        self._geom_body = model.geom_bodyid.copy()
+        self.pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        n, B = num_envs, len(self.bodies)
+        self._buf = SimState(
+            qpos=np.zeros((n, model.nq)), qvel=np.zeros((n, model.nv)),
+            xpos=np.zeros((n, B, 3)), xquat=np.zeros((n, B, 4)),
+            body_lin_vel=np.zeros((n, B, 3)), body_ang_vel=np.zeros((n, B, 3)),
+            contact=np.zeros((n, self._ncontact), dtype=bool),
+            actuator_force=np.zeros((n, model.nu)))
+        self._cvel = np.zeros((n, B, 6))
+        self._com = np.zeros((n, 3))
+        for e in range(n):
+            mujoco.mj_forward(self.model_of(e), self.datas[e])
+        self._run(self._gather_range)
+
+    def model_of(self, e: int) -> mujoco.MjModel:
+        """World ``e``'s model: its thread's model with its own randomized fields."""
+        m = self.thread_models[self._owner[e]]
+        for name, (index, vals) in self._fields.items():
+            getattr(m, name)[index] = vals[e]
+        return m
+
+    # -- model fields ---------------------------------------------------------------
+    def set_model_field(self, ids, name, index, values) -> None:
+        if name not in RANDOMIZABLE_FIELDS:
+            raise BackendError(f"unknown randomizable field {name!r}; valid fields: "
+                               f"{', '.join(RANDOMIZABLE_FIELDS)}")
+        values = np.asarray(values)
+        key = name
+        if key in self._fields and not _same_index(self._fields[key][0], index):
+            raise BackendError(f"{name} is already randomized at another index")
+        if key not in self._fields:
+            base = np.asarray(getattr(self.model, name)[index]).copy()
+            self._fields[key] = (index, np.repeat(base[None], self.num_envs, axis=0))
+        self._fields[key][1][np.asarray(ids, dtype=int)] = values
+
+    # -- state writes -----------------------------------------------------------------
+    def reset(self, ids, qpos, qvel, ctrl) -> None:
+        for j, e in enumerate(np.asarray(ids, dtype=int)):
+            m, d = self.model_of(e), self.datas[e]
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = qpos[j]
+            d.qvel[:] = qvel[j]
+            d.ctrl[:] = ctrl[j]
+            mujoco.mj_forward(m, d)
+            self._gather_one(e)
+
+    def set_qvel(self, ids, qvel) -> None:
+        for j, e in enumerate(np.asarray(ids, dtype=int)):
+            self.datas[e].qvel[:] = qvel[j]
+            self._buf.qvel[e] = qvel[j]
+
+    # -- stepping -----------------------------------------------------------------------
+    def step(self, ctrl: np.ndarray, substeps: int) -> None:
+        self._ctrl = ctrl
+        self._substeps = substeps
+        self._run(self._step_range)
+
+    def _run(self, fn) -> None:
+        if self.pool is None:
+            fn(self._chunks[0])
+        else:
+            list(self.pool.map(fn, self._chunks))
+
+    def _step_range(self, ids: np.ndarray) -> None:
+        for e in ids:
+            m, d = self.model_of(e), self.datas[e]
+            d.ctrl[:] = self._ctrl[e]
+            for _ in range(self._substeps):
+                mujoco.mj_step(m, d)
+            # mj_step leaves positions one step ahead of the derived quantities;
+            # recompute kinematics and velocities so observations see one instant.
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_comVel(m, d)
+            self._gather_one(e)
+
+    def _gather_range(self, ids: np.ndarray) -> None:
+        for e in ids:
+            self._gather_one(e)
+
+    def _gather_one(self, e: int) -> None:
+        d, b = self.datas[e], self._buf
+        b.qpos[e] = d.qpos
+        b.qvel[e] = d.qvel
+        b.xpos[e] = d.xpos[self.bodies]
+        b.xquat[e] = d.xquat[self.bodies]
+        self._cvel[e] = d.cvel[self.bodies]
+        self._com[e] = d.subtree_com[self.root_body]
+        b.actuator_force[e] = d.actuator_force
+        row = b.contact[e]
+        row[:] = False
+        if d.ncon:
+            geoms = d.contact.geom[: d.ncon]
+            cols = self._contact_col[self._geom_body[geoms]].ravel()
+            row[cols[cols >= 0]] = True
+
+    def state(self) -> SimState:
+        b = self._buf
+        b.body_lin_vel, b.body_ang_vel = body_velocities(self._cvel, b.xpos, self._com)
+        return b
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+            self.pool = None
+
+
+def _same_index(a, b) -> bool:
+    return np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
+    import copy
+
+    return copy.copy(model)
+
+
+def make_backend(name: str, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
+                 contact_bodies: np.ndarray, threads: int = 2, root_body: int = 1):
+    """The backend called ``name`` (one of BACKENDS)."""
+    if name == "cpu":
+        return NativeBackend(model, num_envs, bodies=bodies, contact_bodies=contact_bodies,
+                             threads=threads, root_body=root_body)
+    if name in ("cuda", "warp-cpu"):
+        from learning.warp_backend import WarpBackend
+
+        return WarpBackend(model, num_envs, bodies=bodies, contact_bodies=contact_bodies,
+                           device="cuda" if name == "cuda" else "cpu", root_body=root_body)
+    raise BackendError(f"unknown simulation backend {name!r}; choose one of {', '.join(BACKENDS)}")

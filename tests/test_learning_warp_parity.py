@@ -1,0 +1,177 @@
+"""WarpBackend (MuJoCo Warp, CPU device) against NativeBackend on the G1 scene.
+
+Both backends run the same short rollout: four standing G1s with different
+initial joint offsets and sinusoidal PD targets, a push (``set_qvel``), a
+low-friction world, a heavier-torso world and a mid-rollout reset of one world.
+The states must agree within tolerances (below) that cover float32 vs float64,
+including contacts that float32 distances switch on for a substep, while each randomization must change its
+world by much more than that, so a field that silently failed to reach the
+Warp model would be caught.
+
+Cold, Warp compiles its CPU kernels on first use (~30 s on two busy cores; cached
+under ``WARP_CACHE_PATH`` or ~/.cache/warp; the rollout takes ~4 s warm), so the test
+is not marked slow.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco_warp")
+
+from datagen import g1  # noqa: E402
+from datagen.rig import RigBuilder  # noqa: E402
+from learning.sim_backend import BackendError, NativeBackend, SimState  # noqa: E402
+from learning.warp_backend import WarpBackend  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+N = 4
+STEPS = 25  # control steps of SUBSTEPS physics steps: 25 × 4 × 5 ms = 0.5 s
+SUBSTEPS = 4
+PUSH_STEP = 10
+RESET_STEP = 15
+
+# Max |warp − native| over the rollout, measured on a 2-core x86 CPU (mujoco 3.11,
+# mujoco-warp 3.11.0, warp 1.19): qpos 1.9e-3, qvel 5.9e-2, xpos 1.2e-4, xquat
+# 9.6e-4, body_lin_vel 2.2e-3, body_ang_vel 5.2e-2, actuator_force 0.14 N·m, no
+# contact-flag mismatch. Smooth dynamics agree to ~1e-6 (float32 round-off; a
+# 1e-6 nudge of native's own start state moves it by only ~1e-5 over the rollout),
+# but the G1's foot capsules lie flat on the floor with an end at distance ~0,
+# and float32 distances (−3e-8 where native has +2e-5 at the capsule centre)
+# add a contact in Warp that native does not have, for a substep here and
+# there; that kicks velocities by a few cm/s and leaves mm-level position
+# offsets. The tolerances are ~4× those measurements (positions: a few mm/mrad
+# over the 0.5 s); a platform with other float32 rounding may toggle contacts at
+# other instants.
+TOL = {
+    "qpos": 8e-3,  # m / rad (quaternion components for the root)
+    "qvel": 0.25,  # m/s, rad/s
+    "xpos": 5e-4,  # m
+    "xquat": 4e-3,
+    "body_lin_vel": 1e-2,  # m/s
+    "body_ang_vel": 0.2,  # rad/s
+    "actuator_force": 0.6,  # N·m, of limits of 5–139 N·m
+}
+FIELDS = (*TOL, "contact")
+# Each randomization must move its world's qpos by at least this much vs. the
+# unrandomized native run (measured: 0.13 for the slippery feet, 0.086 for the
+# heavy torso), well above TOL["qpos"], so a field lost on the way to the Warp
+# model would show.
+MIN_EFFECT = 0.03
+# Contact flags may disagree at a make/break instant; allow one flip per state.
+MAX_CONTACT_MISMATCH = 1
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return RigBuilder().compile()
+
+
+def _setup(rig):
+    m = rig.model
+    rng = np.random.default_rng(0)
+    offsets = rng.uniform(-0.05, 0.05, (N, g1.NUM_JOINTS))
+    amp = rng.uniform(0.0, 0.15, (N, g1.NUM_JOINTS))
+    phase = rng.uniform(0.0, 2 * np.pi, (N, g1.NUM_JOINTS))
+    qpos, qvel, ctrl = np.zeros((N, m.nq)), np.zeros((N, m.nv)), np.zeros((N, m.nu))
+    for e in range(N):
+        d = mujoco.MjData(m)
+        rig.reset(d, joint_pos=g1.DEFAULT_JOINT_POS + offsets[e])
+        qpos[e], qvel[e], ctrl[e] = d.qpos, d.qvel, d.ctrl
+    return offsets, amp, phase, qpos, qvel, ctrl
+
+
+def _make(rig, *, warp: bool, randomize: bool):
+    """A 4-world backend; ``randomize``: world 2 gets slippery feet, world 3 a heavier torso."""
+    m = rig.model
+    kw = dict(bodies=rig.robot_body_ids,
+              contact_bodies=np.concatenate([rig.foot_ids, rig.hand_ids, [rig.pelvis_id]]),
+              root_body=rig.pelvis_id)
+    b = WarpBackend(m, N, device="cpu", **kw) if warp else NativeBackend(m, N, threads=1, **kw)
+    if randomize:
+        foot_geoms = np.flatnonzero(np.isin(m.geom_bodyid, rig.foot_ids) & (m.geom_contype > 0))
+        b.set_model_field([2], "geom_friction", foot_geoms,
+                          np.full((1, len(foot_geoms), 3), [0.1, 0.005, 1e-4]))
+        b.set_model_field([3], "body_mass", rig.torso_id, [m.body_mass[rig.torso_id] + 3.0])
+    return b
+
+
+def _rollout(rig, backends) -> list[list[SimState]]:
+    """Run every backend through the same scripted rollout; states after each step."""
+    m = rig.model
+    offsets, amp, phase, qpos, qvel, ctrl = _setup(rig)
+    for b in backends:
+        b.reset(np.arange(N), qpos, qvel, ctrl)
+    states: list[list[SimState]] = [[] for _ in backends]
+    for k in range(STEPS):
+        c = np.zeros((N, m.nu))
+        c[:, rig.ctrl_idx] = (g1.DEFAULT_JOINT_POS + offsets
+                              + amp * np.sin(2 * np.pi * 1.5 * k * 0.02 + phase))
+        for i, b in enumerate(backends):
+            if k == PUSH_STEP:  # push worlds 1 and 2 sideways/forwards
+                v = b.state().qvel[[1, 2]].copy()
+                v[:, 0:2] += [[0.4, -0.3], [0.6, 0.4]]
+                b.set_qvel([1, 2], v)
+            if k == RESET_STEP:  # world 0 back to its start; the others must not notice
+                b.reset([0], qpos[[0]], qvel[[0]], ctrl[[0]])
+            b.step(c, SUBSTEPS)
+            s = b.state()
+            states[i].append(SimState(**{f: np.array(getattr(s, f)) for f in FIELDS}))
+    return states
+
+
+def test_warp_matches_native(rig) -> None:
+    native = _make(rig, warp=False, randomize=True)
+    warp = _make(rig, warp=True, randomize=True)
+    plain = _make(rig, warp=False, randomize=False)
+    try:
+        ref, got, unrand = _rollout(rig, [native, warp, plain])
+    finally:
+        for b in (native, warp, plain):
+            b.close()
+    dev = {f: max(float(np.abs(getattr(a, f) - getattr(b, f)).max()) for a, b in zip(ref, got, strict=True))
+           for f in TOL}
+    mismatch = max(int((a.contact != b.contact).sum()) for a, b in zip(ref, got, strict=True))
+    log.info("max |warp - native| over %d steps: %s; contact mismatches %d", STEPS,
+             {f: f"{v:.2e}" for f, v in dev.items()}, mismatch)
+    for f, tol in TOL.items():
+        assert dev[f] <= tol, f"{f}: max deviation {dev[f]:.3g} > {tol}"
+    assert mismatch <= MAX_CONTACT_MISMATCH
+    # The randomized worlds really differ from the unrandomized ones, in both backends.
+    for e in (2, 3):
+        for run in (ref, got):
+            effect = max(float(np.abs(a.qpos[e] - u.qpos[e]).max()) for a, u in zip(run, unrand, strict=True))
+            assert effect >= MIN_EFFECT, f"world {e}: randomization moved qpos by {effect:.2g}"
+    # The watched feet touch the floor in every world at the end.
+    assert got[-1].contact[:, :2].all()
+
+
+def test_warp_steps_once(rig) -> None:
+    """Cheap smoke test: a one-world WarpBackend builds on the CPU and steps."""
+    m = rig.model
+    b = WarpBackend(m, 1, bodies=[rig.pelvis_id], contact_bodies=rig.foot_ids, device="cpu",
+                    root_body=rig.pelvis_id)
+    try:
+        _, _, _, qpos, qvel, ctrl = _setup(rig)
+        b.reset([0], qpos[[0]], qvel[[0]], ctrl[[0]])
+        b.step(ctrl[[0]], 1)
+        s = b.state()
+        assert s.qpos.shape == (1, m.nq) and s.contact.shape == (1, len(rig.foot_ids))
+        assert np.isfinite(s.qpos).all() and abs(s.qpos[0, 2] - qpos[0, 2]) < 0.01
+    finally:
+        b.close()
+
+
+def test_unknown_field_raises(rig) -> None:
+    b = WarpBackend(rig.model, 1, bodies=[rig.pelvis_id], contact_bodies=rig.foot_ids,
+                    device="cpu", root_body=rig.pelvis_id)
+    try:
+        with pytest.raises(BackendError, match="geom_friction"):
+            b.set_model_field([0], "geom_rgba", 0, [[1.0, 0.0, 0.0, 1.0]])
+    finally:
+        b.close()
