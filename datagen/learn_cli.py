@@ -21,7 +21,9 @@ def register(sub, rig_sub) -> None:
     t.add_argument("kind", choices=TRAIN_KINDS)
     t.add_argument("--dataset", required=True, action="append",
                    help="haul dataset of reference motions (base: may be repeated)")
-    t.add_argument("--base", default="loco", help="frozen base: loco (the locomotion prior)")
+    t.add_argument("--base", default="loco",
+                   help="frozen base: loco (the locomotion prior) or a Stage-2 tracker "
+                   "(policy.onnx or its run folder)")
     t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
     t.add_argument("--envs", type=int, help="parallel envs (base 64, others 32)")
     t.add_argument("--iterations", type=int, default=100)
@@ -36,11 +38,14 @@ def register(sub, rig_sub) -> None:
                    help="base: cuda trains on the GPU with MuJoCo Warp worlds")
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
-    e.add_argument("checkpoint", help="a model_*.pt of a haul run, or 'base' for the base alone")
+    e.add_argument("checkpoint", help="a model_*.pt of a haul run, 'base' for the base alone, "
+                   "or a tracker's policy.onnx (Stage 2: tracking on held-out episodes)")
     e.add_argument("--dataset", required=True)
     e.add_argument("--masses", default="1,3,5",
                    help="comma list, or a range lo:hi:step for the breaking mass")
     e.add_argument("--episodes", type=int, default=4, help="trials per mass")
+    e.add_argument("--base", default="loco",
+                   help="with 'base': which base runs alone (loco or a tracker policy.onnx)")
     e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
     e.add_argument("--out", help="folder for results.json, table.md and figure.png")
     e.add_argument("--json", action="store_true")
@@ -139,6 +144,8 @@ def _parse_masses(text: str) -> list[float]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.checkpoint.endswith(".onnx"):
+        return _eval_tracker(args)
     from learning.evaluate import as_json, evaluate, figure, strip, table
     from learning.train import TrainError
 
@@ -147,8 +154,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if cp is not None and not cp.is_file():
         raise CliError(f"checkpoint {cp} does not exist")
     try:
+        from learning.train import resolve_base
+
         res = evaluate(cp, dataset=Path(args.dataset), masses=masses, episodes=args.episodes,
-                       max_s=args.seconds)
+                       max_s=args.seconds, base=resolve_base(args.base) if cp is None else None)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))
@@ -183,4 +192,29 @@ def _cmd_rig_track(args: argparse.Namespace) -> int:
         print(f"episode {res.episode_index} from {res.start_s:.1f} s: {state}; torso error "
               f"{res.anchor_pos_error:.3f} m (max {res.anchor_pos_error_max:.3f}), joint error "
               f"{res.joint_pos_error:.3f} rad; {res.steps_per_s:.0f} control steps/s")
+    return 0
+
+
+def _eval_tracker(args: argparse.Namespace) -> int:
+    from datagen.tracking_policy import TrackingPolicyError
+    from learning.motion import MotionError, load_motions
+    from learning.replay import evaluate_tracker, tracker_table
+    from learning.train import TrainError, split_episodes
+
+    policy = Path(args.checkpoint)
+    try:
+        _, held = split_episodes(Path(args.dataset))
+        motions = load_motions(Path(args.dataset), episodes=held)
+        doc = evaluate_tracker(policy, motions)
+    except (TrackingPolicyError, MotionError, TrainError) as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out) if args.out else policy.parent / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tracking.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (out / "tracking.md").write_text(tracker_table(doc) + "\n")
+    if args.json:
+        _emit_json(doc)
+    else:
+        print(tracker_table(doc))
+        print(f"held-out episodes {held} of {args.dataset}; results in {out}")
     return 0

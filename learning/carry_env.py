@@ -27,6 +27,7 @@ from datagen.policy_config import builtin_policy
 from datagen.rig import CONTROL_DT, DECIMATION, RigConfig
 from datagen.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse
 from datagen.scene import build_scene, close_hands
+from datagen.tracking_policy import TrackerInputs, TrackingPolicy
 from learning import terms
 from learning.grasp import GraspMonitor, GripStrength
 from learning.loco_prior import LOOKAHEAD, LocoPrior
@@ -126,6 +127,9 @@ class CarryEnvConfig:
     seed: int = 0
     observe_object: bool = True  # False: the fine-tuning baseline's blind observation
     residual: bool = True  # False: the action is the whole joint target (scratch/fine-tune)
+    # The frozen base: "loco" (the locomotion prior) or the path of a Stage-2
+    # tracker's policy.onnx (``haul train base``).
+    base: str = "loco"
 
 
 class CarryEnv:
@@ -153,6 +157,8 @@ class CarryEnv:
         self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
         self._base_ipos = s0.rig.model.body_ipos[s0.object_body].copy()
         self.prior = LocoPrior(n)
+        self.tracker_base = (None if cfg.base == "loco"
+                             else TrackingPolicy(cfg.base, num_envs=n))
         self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)
         self.frames = MotionFrames(motions)
         self.curriculum = MassCurriculum(cfg.curriculum)
@@ -204,6 +210,8 @@ class CarryEnv:
         self.dropped[ids] = False
         self.ep_return[ids] = 0.0
         self.prior.reset(ids, self._ref(ids, 0)["root_pose"])
+        if self.tracker_base is not None:
+            self.tracker_base.reset(ids)
 
     def _reset_one(self, e: int) -> None:
         sc, d = self.scenes[e], self.datas[e]
@@ -277,17 +285,29 @@ class CarryEnv:
         return {"root_pose": root, "root_vel": rootv, "joint_pos": q, "joint_vel": qd,
                 "object_pose": obj, "object_vel": objv, "anchor_pose": anchor}
 
+    def _observe_state(self) -> None:
+        self.state = self._gather()
+        self.ref_now = self._ref(np.arange(self.num_envs))
+
     def _compute_base(self) -> None:
-        """The frozen base's joint targets for the current state."""
-        s = self._gather()
-        self.state = s
+        """The frozen base's joint targets for the current state. Call once per
+        control step: both bases advance internal state (gait phase, last action)."""
+        self._observe_state()
+        s, ref = self.state, self.ref_now
         ids = np.arange(self.num_envs)
-        ref = self._ref(ids)
-        rs = RobotState(s["joint_pos"], s["joint_vel"], s["root_pose"][:, 3:7],
-                        s["root_vel"][:, 3:6], s["root_vel"][:, :3])
-        self.base_targets = self.prior.targets(rs, s["root_pose"][:, :3], ref,
-                                               self._ref(ids, LOOKAHEAD))
-        self.ref_now = ref
+        if self.tracker_base is not None:
+            self.base_targets = self.tracker_base.act(TrackerInputs(
+                root_quat=s["root_pose"][:, 3:7], root_lin_vel=s["root_vel"][:, :3],
+                root_ang_vel=s["root_vel"][:, 3:6], joint_pos=s["joint_pos"],
+                joint_vel=s["joint_vel"], anchor_pos=s["anchor_pose"][:, :3],
+                anchor_quat=s["anchor_pose"][:, 3:], ref_joint_pos=ref["joint_pos"],
+                ref_joint_vel=ref["joint_vel"], ref_anchor_pos=ref["anchor_pose"][:, :3],
+                ref_anchor_quat=ref["anchor_pose"][:, 3:]))
+        else:
+            rs = RobotState(s["joint_pos"], s["joint_vel"], s["root_pose"][:, 3:7],
+                            s["root_vel"][:, 3:6], s["root_vel"][:, :3])
+            self.base_targets = self.prior.targets(rs, s["root_pose"][:, :3], ref,
+                                                   self._ref(ids, LOOKAHEAD))
 
     # -- observations ----------------------------------------------------------------
     def _observe(self) -> TensorDict:
@@ -364,7 +384,7 @@ class CarryEnv:
         self.physics(self.targets_for(a))
         self.last_action = a
         self.episode_length_buf += 1
-        self._compute_base()
+        self._observe_state()
         s, ref = self.state, self.ref_now
         rc = self.cfg.reward
         e_p, e_r = terms.relative_object_errors(s["root_pose"], s["object_pose"],
@@ -402,7 +422,8 @@ class CarryEnv:
                 if self.eval_mass is None:
                     self.curriculum.record(bool(f))
             self._reset(ids)
-            self._compute_base()
+        # Once per step, after the resets, so no base advances its gait twice.
+        self._compute_base()
         recent = self._ended[-200:]
         if recent:
             log_info = {

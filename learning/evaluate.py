@@ -64,12 +64,16 @@ class _Policy:
 
 
 def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], episodes: int = 4,
-             run_meta: dict | None = None, max_s: float = 120.0) -> dict:
+             run_meta: dict | None = None, max_s: float = 120.0, base: str | None = None
+             ) -> dict:
+    """``base``: the frozen base for ``checkpoint=None`` (the base alone); a
+    checkpoint's own run records its base."""
     from learning.train import dataset_build, kind_config, split_episodes
 
     dataset = Path(dataset)
     meta = run_meta or (json.loads((checkpoint.parent / "haul_run.json").read_text())
                         if checkpoint else {"kind": "base"})
+    base = (meta.get("env_config", {}).get("base", "loco") if checkpoint else base) or "loco"
     _, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=held)
     build = dataset_build(dataset)
@@ -77,13 +81,14 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
                      "kind": meta.get("kind", "base"), "masses": {},
                      "env_steps": meta.get("env_steps", 0),
-                     "iterations": meta.get("iterations", 0), "held_out_episodes": held}
+                     "iterations": meta.get("iterations", 0), "held_out_episodes": held,
+                     "base": base}
     traces = {}
     for mass in masses:
         # The base alone runs as a residual env fed zero residuals.
         cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
                           CarryEnvConfig(num_envs=len(trials), randomize=False,
-                                         episode_s=max_s,
+                                         episode_s=max_s, base=base,
                                          curriculum=CurriculumConfig(target_mass=max(mass, 0.1))))
         env = CarryEnv(motions, build, cfg, eval_mass=mass)
         env._reset(np.arange(len(trials)), starts=np.array([s for _, s in trials]),

@@ -136,3 +136,41 @@ def evaluate_tracker(policy_path: str | Path, motions: list[Motion], *, window_s
     return {"policy": str(policy_path), "episodes": [mo.episode_index for mo in motions],
             "full": summary(full), f"windows_{window_s:g}s": summary(windows),
             "full_runs": [r.to_dict() for r in full]}
+
+
+def tracker_table(doc: dict) -> str:
+    """Markdown table of an ``evaluate_tracker`` result."""
+    rows = ["| runs | references | fall rate | tracked (s) | of (s) | anchor pos error (m) "
+            "| joint pos error (rad) |", "|---|---|---|---|---|---|---|"]
+    for key in [k for k in doc if k == "full" or k.startswith("windows_")]:
+        s = doc[key]
+        label = "whole episodes" if key == "full" else key.replace("windows_", "") + " windows"
+        rows.append(f"| {s['runs']} | {label} | {s['fall_rate']:.0%} | {s['seconds_tracked']:.1f} "
+                    f"| {s['reference_seconds']:.1f} | {s['anchor_pos_error']:.3f} "
+                    f"| {s['joint_pos_error']:.3f} |")
+    return "\n".join(rows)
+
+
+def learning_curves(run_meta: dict, path: Path) -> Path:
+    """PNG of a run's curve (reward, episode length, fall rate against env-steps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve = run_meta.get("curve", [])
+    x = np.array([c["env_steps"] for c in curve]) / 1e6
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    for ax, key, label in zip(axes, ("reward", "episode_length_s", "fall_rate"),
+                              ("mean episode return", "mean episode length (s)",
+                               "episodes ending in a fall"), strict=True):
+        ax.plot(x, [c[key] for c in curve])
+        ax.set_xlabel("env-steps (M), warm start included")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"haul base tracker: {run_meta.get('iterations')} PPO iterations, "
+                 f"{run_meta.get('wall_s', 0) / 3600:.2f} h on {run_meta.get('device')}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

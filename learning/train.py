@@ -58,6 +58,24 @@ def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list
     return idx[:-held_out], idx[-held_out:]
 
 
+def resolve_base(base: str) -> str:
+    """"loco", or the absolute path of a Stage-2 tracker ONNX (a run folder of
+    ``haul train base`` names its policy.onnx), checked by loading it."""
+    if base == "loco":
+        return base
+    from datagen.tracking_policy import TrackingPolicy, TrackingPolicyError
+
+    path = Path(base)
+    if path.is_dir():
+        path = path / "policy.onnx"
+    try:
+        TrackingPolicy(path)
+    except TrackingPolicyError as exc:
+        raise TrainError(f"--base {base}: {exc}; use loco (the locomotion prior) or a "
+                         "tracker's policy.onnx from haul train base") from None
+    return str(path.resolve())
+
+
 def kind_config(kind: str, cfg: CarryEnvConfig) -> CarryEnvConfig:
     if kind not in KINDS:
         raise TrainError(f"unknown training kind {kind!r}; choose one of {', '.join(KINDS)}")
@@ -71,9 +89,7 @@ def kind_config(kind: str, cfg: CarryEnvConfig) -> CarryEnvConfig:
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
           mass_target: float = 5.0, base: str = "loco", resume: bool = False,
           seed: int = 0, ppo: PPOConfig | None = None) -> dict:
-    if base != "loco":
-        raise TrainError(f"base {base!r} is not available yet; the Stage-2 tracker is not "
-                         "trained. Use --base loco (the locomotion prior).")
+    base = resolve_base(base)
     dataset = Path(dataset)
     out = Path(out)
     if out.exists() and not resume and any(out.iterdir()):
@@ -82,7 +98,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     train_eps, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=train_eps)
     build = dataset_build(dataset)
-    cfg = kind_config(kind, env_config(num_envs=envs, seed=seed,
+    cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base,
                                        curriculum={"target_mass": mass_target}))
     env = CarryEnv(motions, build, cfg)
     ppo = ppo or PPOConfig(seed=seed)

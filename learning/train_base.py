@@ -32,6 +32,7 @@ from datagen.tracking_policy import policy_metadata
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import Motion, load_motions
 from learning.ppo import PPOConfig, latest_checkpoint, make_runner, save_run_meta
+from learning.replay import learning_curves
 from learning.track_env import TrackEnv, TrackEnvConfig, track_config
 
 log = logging.getLogger(__name__)
@@ -256,6 +257,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
         }
         save_run_meta(out, meta)
+        learning_curves(meta, out / "curves.png")
         export_onnx(runner, out / "policy.onnx", kp=kp, kd=kd,
                     extra={"iterations": it_total, "env_steps": env_steps})
         if n > 0:

@@ -259,13 +259,18 @@ def _three_episode_dataset(short_recipe_text, tmp_path) -> Path:
     return ds
 
 
-def test_tiny_base_run_trains_resumes_exports_and_replays(short_recipe_text, tmp_path):
+@pytest.fixture(scope="module")
+def ds3(short_recipe_text, tmp_path_factory) -> Path:
+    return _three_episode_dataset(short_recipe_text, tmp_path_factory.mktemp("ds3"))
+
+
+def test_tiny_base_run_trains_resumes_exports_and_replays(ds3, tmp_path):
     from datagen.tracking_policy import TrackingPolicy
     from learning.motion import load_motions
     from learning.replay import replay
     from learning.train_base import TrainBaseError, train_base
 
-    ds = _three_episode_dataset(short_recipe_text, tmp_path)
+    ds = ds3
     out = tmp_path / "run"
     lines: list[str] = []
     meta = train_base(datasets=[ds], out=out, iterations=2, envs=4, threads=1,
@@ -300,6 +305,31 @@ def test_tiny_base_run_trains_resumes_exports_and_replays(short_recipe_text, tmp
         want = runner.alg.get_policy()(obs).numpy()
     np.testing.assert_allclose(pol.infer(obs["actor"].numpy()), want, atol=1e-4)
     env.close()
+    assert (out / "curves.png").stat().st_size > 1000
+    # The tracker as Stage 3's frozen base: a zero residual replays it exactly.
+    from learning.carry_env import CarryEnv, env_config
+    from learning.train import dataset_build, resolve_base
+
+    base = resolve_base(str(out))
+    assert base.endswith("policy.onnx")
+    motions, build = load_motions(ds, episodes=[0]), dataset_build(ds)
+    cfg = env_config(num_envs=2, randomize=False, threads=1, base=base)
+    a = CarryEnv(motions, build, cfg, eval_mass=1.0)
+    b = CarryEnv(motions, build, cfg, eval_mass=1.0)
+    for _ in range(10):
+        a.step(torch.zeros(2, 29))
+        b.physics(b.base_targets)
+        b.episode_length_buf += 1
+        b._compute_base()
+    np.testing.assert_array_equal(a.state["joint_pos"], b.state["joint_pos"])
+    assert a.tracker_base is not None and a.tracker_base.path == Path(base)
+
+
+def test_residual_training_refuses_a_base_that_is_not_a_tracker(tmp_path):
+    from learning.train import TrainError, resolve_base
+
+    with pytest.raises(TrainError, match="use loco"):
+        resolve_base(str(tmp_path / "missing.onnx"))
 
 
 def test_rig_refuses_an_onnx_that_is_not_a_haul_tracker(tmp_path):
