@@ -32,7 +32,8 @@ def register(sub, rig_sub) -> None:
                    "(0: BeyondMimic from scratch)")
     t.add_argument("--threads", type=int, default=2, help="CPU simulation threads")
     t.add_argument("--out", help="run folder (default runs/<kind>)")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--resume", nargs="?", const="", metavar="RUN",
+                   help="continue a run: the folder RUN, or --out when RUN is left out")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="base: cuda trains on the GPU with MuJoCo Warp worlds")
@@ -92,6 +93,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / args.kind
+    if args.resume:
+        if args.out and Path(args.out) != Path(args.resume):
+            raise CliError(f"--resume {args.resume} and --out {args.out} name different runs")
+        out = Path(args.resume)
+    args.resume = args.resume is not None
     if args.kind == "base":
         return _train_base(args, out)
     if args.device != "cpu":

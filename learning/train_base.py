@@ -48,7 +48,8 @@ def base_ppo_config(*, seed: int = 0, warm: bool = True) -> PPOConfig:
     steps/env). A warm-started actor starts at std 0.1 instead of 1.0: one unit
     of action is up to 0.55 rad on the hips, and at std 0.3 the exploration
     noise alone halved the cloned policy's episodes (measured)."""
-    return PPOConfig(num_steps_per_env=24, learning_rate=1e-3, entropy_coef=0.005,
+    return PPOConfig(num_steps_per_env=24, learning_rate=1e-4 if warm else 1e-3,
+                     entropy_coef=0.005,
                      init_std=0.1 if warm else 1.0, hidden_dims=(512, 256, 128),
                      save_interval=25, seed=seed)
 
@@ -164,8 +165,9 @@ def export_onnx(runner, path: Path, *, kp: np.ndarray, kd: np.ndarray, extra: di
         p = model.metadata_props.add()
         p.key, p.value = k, v
     tmp = path.with_suffix(".onnx.tmp")
-    onnx.save(model, str(tmp))
+    onnx.save(model, str(tmp))  # weights inline: one self-contained file
     tmp.replace(path)
+    path.with_name(path.name + ".data").unlink(missing_ok=True)
     return path
 
 
@@ -187,7 +189,7 @@ def load_reference_motions(datasets: list[Path], *, held_out: int = 2
 
 def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 64,
                device: str = "cpu", threads: int = 2, resume: bool = False, seed: int = 0,
-               warm_start_iterations: int = 100, env_cfg: TrackEnvConfig | None = None,
+               warm_start_iterations: int = 100, critic_warmup: int = 20, env_cfg: TrackEnvConfig | None = None,
                ppo: PPOConfig | None = None, progress=print) -> dict:
     if device not in DEVICES:
         raise TrainBaseError(f"unknown device {device!r}; choose one of {', '.join(DEVICES)}")
@@ -203,10 +205,14 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     cfg = env_cfg or track_config(num_envs=envs, seed=seed, threads=threads,
                                   backend="cpu" if device == "cpu" else "cuda")
     env = TrackEnv(motions, cfg, device="cpu")
-    warm = warm_start_iterations > 0
-    ppo = ppo or base_ppo_config(seed=seed, warm=warm)
     meta_path = out / "haul_run.json"
     prev = json.loads(meta_path.read_text()) if resume and meta_path.is_file() else {}
+    # A resumed run keeps the schedule it started with.
+    warm = bool(prev.get("warm_start")) if resume else warm_start_iterations > 0
+    if ppo is None and "ppo" in prev:
+        ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in prev["ppo"].items()})
+    ppo = ppo or base_ppo_config(seed=seed, warm=warm)
     rsl_log = (out / "rsl_rl.log").open("a")
     with contextlib.redirect_stdout(rsl_log):
         runner = make_runner(env, ppo, out, zero_last_layer=False, device=device)
@@ -222,19 +228,50 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
         st = warm_start(env, runner.alg.actor, warm_start_iterations, seed=seed,
                         progress=progress)
         ws = dataclasses.asdict(st) | {"wall_s": time.perf_counter() - t0}
+        # Checkpoint the cloned policy: a run killed during PPO resumes after it.
+        runner.save(str(out / "model_0.pt"))
+        save_run_meta(out, {"kind": "base", "iterations": 0, "warm_start": ws,
+                            "env_steps": ws["env_steps"], "wall_s": ws["wall_s"],
+                            "ppo": dataclasses.asdict(ppo)})
     kp, kd = env.rig.kp, env.rig.kd
     chunk = max(1, ppo.save_interval)
     done = 0
+    # With a cloned actor, PPO's first advantages come from an untrained critic
+    # and push the actor in random directions (measured: episodes fell from 5.9 s
+    # to 0.7 s within 25 iterations). The first ``critic_warmup`` iterations
+    # train the critic alone.
+    warmup_end = critic_warmup if warm else 0
+    actor_params = list(runner.alg.actor.parameters())
     meta: dict = {}
     while True:
+        it_now = start_it + done
         n = min(chunk, iterations - done)
+        if it_now < warmup_end:
+            n = min(n, warmup_end - it_now)
         if n > 0:
+            frozen = it_now < warmup_end
+            for p in actor_params:
+                p.requires_grad_(not frozen)
             t_chunk = time.perf_counter()
+            before = set(out.glob("model_*.pt"))
             with contextlib.redirect_stdout(rsl_log):
                 runner.learn(n)
+            # rsl-rl saves its own model_<it>.pt files (numbered one lower than
+            # haul's); keep only haul's, so latest_checkpoint is unambiguous.
+            for extra in set(out.glob("model_*.pt")) - before:
+                extra.unlink()
             done += n
             rate = n * ppo.num_steps_per_env * envs / (time.perf_counter() - t_chunk)
             runner.save(str(out / f"model_{start_it + done}.pt"))
+            if frozen:
+                # KL is zero while the actor is frozen, so the adaptive schedule
+                # has been raising the learning rate every update (to 1e-2 in
+                # 20 iterations, which then blew the actor up): start PPO proper
+                # from the configured rate.
+                runner.alg.learning_rate = ppo.learning_rate
+                for g in runner.alg.optimizer.param_groups:
+                    g["lr"] = ppo.learning_rate
+                progress(f"critic warm-up to iteration {start_it + done} (actor frozen)")
         else:
             rate = float("nan")
         lg = runner.logger

@@ -276,6 +276,12 @@ def test_tiny_base_run_trains_resumes_exports_and_replays(ds3, tmp_path):
     meta = train_base(datasets=[ds], out=out, iterations=2, envs=4, threads=1,
                       warm_start_iterations=2, progress=lines.append)
     assert (out / "model_2.pt").is_file() and (out / "policy.onnx").is_file()
+    # The cloned actor is checkpointed, and the critic warm-up leaves it untouched.
+    w0 = torch.load(out / "model_0.pt", weights_only=False)["actor_state_dict"]
+    w2 = torch.load(out / "model_2.pt", weights_only=False)["actor_state_dict"]
+    for k in w0:
+        if "normalizer" not in k:
+            assert torch.equal(w0[k], w2[k]), k
     assert meta["iterations"] == 2 and meta["warm_start"]["iterations"] == 2
     assert any(x.startswith("iteration 2 ") and "env-steps/s" in x for x in lines)
     assert meta["held_out_episodes"] == {str(ds.resolve()): [1, 2]}
@@ -359,3 +365,17 @@ def test_bench_train_reports_ratios_against_bare_physics():
     assert doc["bare_mj_step_env_steps_per_s"] > 0
     assert 0 < doc["train_vs_bare"] and 0 < doc["rollout_vs_bare"]
     assert doc["train_env_steps_per_s"] <= doc["rollout_env_steps_per_s"] * 1.5
+
+
+def test_cli_train_base_and_eval_report_bad_inputs(tmp_path, capsys):
+    from datagen.cli import main
+
+    assert main(["train", "base", "--dataset", str(tmp_path / "nope"), "--out",
+                 str(tmp_path / "r")]) == 2
+    assert "not a haul dataset" in capsys.readouterr().err
+    assert main(["train", "base", "--dataset", str(tmp_path), "--resume", str(tmp_path / "a"),
+                 "--out", str(tmp_path / "b")]) == 2
+    assert "different runs" in capsys.readouterr().err
+    assert main(["train", "base", "--dataset", str(tmp_path), "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert "cuda" in err or "not a haul dataset" in err
