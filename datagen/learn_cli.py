@@ -49,6 +49,8 @@ def register(sub, rig_sub) -> None:
                    help="with 'base': which base runs alone (loco or a tracker policy.onnx)")
     e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
     e.add_argument("--out", help="folder for results.json, table.md and figure.png")
+    e.add_argument("--rollouts", metavar="DIR",
+                   help="also save every trial as a haul dataset (haul view DIR --compare REF)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
     b = sub.add_parser("bench", help="measure datagen or training throughput")
@@ -163,7 +165,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from learning.train import resolve_base
 
         res = evaluate(cp, dataset=Path(args.dataset), masses=masses, episodes=args.episodes,
-                       max_s=args.seconds, base=resolve_base(args.base) if cp is None else None)
+                       max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
+                       rollouts=Path(args.rollouts) if args.rollouts else None)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))

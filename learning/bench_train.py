@@ -50,12 +50,15 @@ def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
 
 
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
-                iterations: int = 3, seconds: float = 3.0) -> dict:
+                iterations: int = 8, seconds: float = 3.0) -> dict:
     from learning.motion import load_motions
-    from learning.ppo import make_runner
+    from learning.ppo import make_runner, update_with_threads
     from learning.track_env import TrackEnv, track_config, tracker_rig_config
     from learning.train_base import base_ppo_config
 
+    torch_threads = torch.get_num_threads()
+    # As in haul train base: torch's own thread pool fights the simulation threads.
+    torch.set_num_threads(1)
     motions = load_motions(dataset) if dataset else [_standing_motion()]
     env = TrackEnv(motions, track_config(num_envs=envs, threads=threads))
     model = RigBuilder(tracker_rig_config()).compile().model
@@ -63,6 +66,7 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     ppo = base_ppo_config(warm=False)
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False)
+        update_with_threads(runner, threads)
         policy = runner.alg.get_policy()
         obs = env.get_observations()
         n = 0
@@ -72,10 +76,14 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
                 obs, _, _, _ = env.step(policy(obs))
                 n += envs
         rollout = n / (time.perf_counter() - t0)
+        # rsl-rl's learn() opens a TensorBoard writer and snapshots git state on
+        # every call; one warm-up call keeps that out of the timed iterations.
+        runner.learn(1)
         t0 = time.perf_counter()
         runner.learn(iterations)
         train = iterations * ppo.num_steps_per_env * envs / (time.perf_counter() - t0)
     env.close()
+    torch.set_num_threads(torch_threads)
     return {
         "envs": envs, "threads": threads, "backend": "cpu",
         "bare_mj_step_env_steps_per_s": bare,

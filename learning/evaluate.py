@@ -1,9 +1,10 @@
 """``haul eval``: held-out references at fixed masses, the reference paper's metrics.
 
-Each trial starts at the beginning of a held-out reference (seeds never used
-in training), without randomization or noise, with the policy's mean action,
-and runs until the reference ends or a termination (fall, object lost,
-drop). Success is the reference paper's: the object carried for over 30 s
+Trials cycle through the held-out references (seeds never used in training)
+and through start points 0, 10, 20 s … into them (deterministic rollouts
+of the same reference from the same start would only repeat each other),
+without randomization or noise, with the policy's mean action, and run until
+the reference ends or a termination (fall, object lost, drop). Success is the reference paper's: the object carried for over 30 s
 without being dropped (or the robot falling). Completion: the whole reference.
 """
 
@@ -23,9 +24,25 @@ from datagen.rig import CONTROL_DT
 from datagen.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
 from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig
 from learning.motion import load_motions
+from learning.rollouts import RolloutRecorder
 
 log = logging.getLogger(__name__)
 SUCCESS_S = 30.0
+START_STRIDE_S = 10.0
+
+
+def trial_starts(lengths: list[int], trials: int) -> list[tuple[int, int]]:
+    """(motion, start frame) per trial: motions in turn, then later starts, each
+    start leaving more than the 30-s success window of reference."""
+    out = []
+    stride = int(START_STRIDE_S / CONTROL_DT)
+    need = int((SUCCESS_S + 1.0) / CONTROL_DT)
+    for i in range(trials):
+        m = i % len(lengths)
+        start = (i // len(lengths)) * stride
+        last = max(lengths[m] - need, 0)
+        out.append((m, start % (last + 1) if last else 0))
+    return out
 
 
 def is_success(carried_s: float, *, completed: bool = False) -> bool:
@@ -64,10 +81,11 @@ class _Policy:
 
 
 def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], episodes: int = 4,
-             run_meta: dict | None = None, max_s: float = 120.0, base: str | None = None
-             ) -> dict:
+             run_meta: dict | None = None, max_s: float = 120.0, base: str | None = None,
+             rollouts: Path | None = None) -> dict:
     """``base``: the frozen base for ``checkpoint=None`` (the base alone); a
-    checkpoint's own run records its base."""
+    checkpoint's own run records its base. ``rollouts``: also save every trial
+    as a haul dataset there."""
     from learning.train import dataset_build, kind_config, split_episodes
 
     dataset = Path(dataset)
@@ -77,13 +95,14 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     _, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=held)
     build = dataset_build(dataset)
-    trials = [(i % len(motions), 0) for i in range(episodes)]
+    trials = trial_starts([mo.length for mo in motions], episodes)
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
                      "kind": meta.get("kind", "base"), "masses": {},
                      "env_steps": meta.get("env_steps", 0),
                      "iterations": meta.get("iterations", 0), "held_out_episodes": held,
                      "base": base}
     traces = {}
+    saved: list[tuple[dict, dict]] = []
     for mass in masses:
         # The base alone runs as a residual env fed zero residuals.
         cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
@@ -104,9 +123,12 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
         counts = np.zeros(n)
         rpy = [[] for _ in range(n)]
         horizon = min(int(max_s / CONTROL_DT), max(mo.length for mo in motions))
+        recorder = RolloutRecorder(env, horizon) if rollouts is not None else None
         obs = env.obs
         for _ in range(horizon):
             act = policy(obs)
+            if recorder is not None:
+                recorder.record(alive, env.targets_for(act.numpy().astype(np.float64)))
             obs, _, done, extras = env.step(act)
             m = env.last_metrics
             s, ref = env.state, env.ref_now
@@ -129,6 +151,14 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
                 break
         length[alive] = counts[alive] * CONTROL_DT
         completed[alive] = True
+        if recorder is not None:
+            for e, (mi, st) in enumerate(trials):
+                saved.append((recorder.frames(e, mass), {
+                    "kind": results["kind"], "mass": mass, "trial": e,
+                    "reference_episode": motions[mi].episode_index,
+                    "reference_start_s": st * CONTROL_DT, "carried_s": float(length[e]),
+                    "completed": bool(completed[e]),
+                    "success": is_success(length[e], completed=completed[e])}))
         env.close()
         succ = [is_success(length[e], completed=completed[e]) for e in range(n)]
         c = np.maximum(counts, 1)
@@ -145,6 +175,13 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     per = {float(k): v["success_rate"] for k, v in results["masses"].items()}
     results["breaking_mass"] = breaking_mass(per)
     results["_traces"] = traces
+    results["trial_starts_s"] = [[motions[m].episode_index, st * CONTROL_DT] for m, st in trials]
+    if rollouts is not None:
+        from learning.rollouts import write_rollout_dataset
+
+        write_rollout_dataset(Path(rollouts), reference=dataset, episodes=saved,
+                              policy=results["checkpoint"])
+        results["rollouts"] = str(Path(rollouts).resolve())
     return results
 
 

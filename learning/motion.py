@@ -29,7 +29,8 @@ COLUMNS = {
     "action": "action",
 }
 # Columns a motion may lack (imported motions): filled with zeros.
-OPTIONAL_COLUMNS = {"policy_command": "observation.policy_command"}
+OPTIONAL_COLUMNS = {"policy_command": ("observation.policy_command", 3),
+                    "hand_poses": ("observation.hand_poses", 14)}
 
 
 POSE_COLUMNS = ("root_pose", "anchor_pose", "object_pose")  # position + wxyz quaternion
@@ -137,9 +138,9 @@ def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list
             continue
         arrays = {name: np.stack(group[col].to_numpy()).astype(np.float64)
                   for name, col in COLUMNS.items()}
-        for name, col in OPTIONAL_COLUMNS.items():
+        for name, (col, width) in OPTIONAL_COLUMNS.items():
             arrays[name] = (np.stack(group[col].to_numpy()).astype(np.float64)
-                            if col in group.columns else np.zeros((len(group), 3)))
+                            if col in group.columns else np.zeros((len(group), width)))
         arrays["hands_closed"] = arrays["hands_closed"].reshape(-1)
         if abs(fps - FPS) > 1e-9:
             arrays = resample(arrays, fps)

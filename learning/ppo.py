@@ -88,3 +88,25 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 def config_dict(cfg) -> dict:
     return asdict(cfg)
+
+
+def update_with_threads(runner, threads: int) -> None:
+    """Run PPO's update on ``threads`` torch threads and the rollout on one.
+
+    During the rollout the simulation threads own the cores and a torch pool
+    only contends with them; during the update the simulation is idle and the
+    backward passes of two 512-256-128 MLPs are the whole cost (measured on 2
+    cores: 0.30 s an iteration on two threads, 0.54 s on one)."""
+    import functools
+
+    update = runner.alg.update
+
+    @functools.wraps(update)
+    def threaded_update(*args, **kwargs):
+        torch.set_num_threads(threads)
+        try:
+            return update(*args, **kwargs)
+        finally:
+            torch.set_num_threads(1)
+
+    runner.alg.update = threaded_update

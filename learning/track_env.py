@@ -391,7 +391,10 @@ class TrackEnv:
         self._push()
         st, ref = self.robot_state(), self.ref()
         parts = self.reward_terms(st, ref, a, prev)
-        reward = sum(parts.values())
+        # Per-step rewards are weight × term × dt, as mjlab (and BeyondMimic)
+        # scale them; unscaled, returns of ~500 left the critic's value loss
+        # above 1000 and PPO drifted the cloned actor into falling (measured).
+        reward = CONTROL_DT * sum(parts.values())
         term = self.terminations(st, ref)
         terminated = np.any(np.stack(list(term.values())), axis=0)
         elapsed = self.episode_length_buf.numpy()

@@ -31,7 +31,13 @@ from datagen.locomotion import RobotState
 from datagen.tracking_policy import policy_metadata
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import Motion, load_motions
-from learning.ppo import PPOConfig, latest_checkpoint, make_runner, save_run_meta
+from learning.ppo import (
+    PPOConfig,
+    latest_checkpoint,
+    make_runner,
+    save_run_meta,
+    update_with_threads,
+)
 from learning.replay import learning_curves
 from learning.track_env import TrackEnv, TrackEnvConfig, track_config
 
@@ -189,7 +195,7 @@ def load_reference_motions(datasets: list[Path], *, held_out: int = 2
 
 def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 64,
                device: str = "cpu", threads: int = 2, resume: bool = False, seed: int = 0,
-               warm_start_iterations: int = 100, critic_warmup: int = 20, env_cfg: TrackEnvConfig | None = None,
+               warm_start_iterations: int = 100, critic_warmup: int = 50, env_cfg: TrackEnvConfig | None = None,
                ppo: PPOConfig | None = None, progress=print) -> dict:
     if device not in DEVICES:
         raise TrainBaseError(f"unknown device {device!r}; choose one of {', '.join(DEVICES)}")
@@ -201,6 +207,11 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     if resume and latest_checkpoint(out) is None:
         raise TrainBaseError(f"--resume: {out} has no model_*.pt checkpoint")
     out.mkdir(parents=True, exist_ok=True)
+    if device == "cpu":
+        # Measured (haul bench train): with torch's default pool the 64×163 MLP
+        # forward took ~2 ms a call against the simulation threads; one thread
+        # avoids the contention.
+        torch.set_num_threads(1)
     motions, held = load_reference_motions([Path(d) for d in datasets])
     cfg = env_cfg or track_config(num_envs=envs, seed=seed, threads=threads,
                                   backend="cpu" if device == "cpu" else "cuda")
@@ -216,6 +227,8 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     rsl_log = (out / "rsl_rl.log").open("a")
     with contextlib.redirect_stdout(rsl_log):
         runner = make_runner(env, ppo, out, zero_last_layer=False, device=device)
+    if device == "cpu":
+        update_with_threads(runner, threads)
     start_it = int(prev.get("iterations", 0))
     curve = list(prev.get("curve", []))
     wall0 = float(prev.get("wall_s", 0.0))

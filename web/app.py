@@ -229,10 +229,16 @@ class Viewer:
         ep = self.store.load(i)
         other = None
         if self.compare is not None:
-            if i < len(self.compare):
-                other = self.compare.load(i)
+            # A policy rollout (haul eval --rollouts) names the reference episode
+            # and the time it started from; compare against exactly that.
+            j = int(ep.meta.get("reference_episode", i))
+            if j < len(self.compare):
+                other = self.compare.load(j)
+                start = int(round(float(ep.meta.get("reference_start_s", 0.0)) * other.fps))
+                if start:
+                    other = other.from_frame(start)
             else:
-                log.warning("compared dataset %s has no episode %d", self.compare.name, i)
+                log.warning("compared dataset %s has no episode %d", self.compare.name, j)
         self.show_episode(ep, other=other)
         log.info("episode %d: %d frames loaded in %.2f s", i, ep.n_frames,
                  time.perf_counter() - t0)

@@ -76,6 +76,12 @@ class Episode:
     def get(self, name: str) -> np.ndarray | None:
         return self.arrays.get(name)
 
+    def from_frame(self, start: int) -> Episode:
+        """The same episode from frame ``start`` on (to line a reference up with a
+        policy rollout that started part-way into it)."""
+        return Episode(self.index, self.fps, {k: v[start:] for k, v in self.arrays.items()},
+                       dict(self.meta))
+
     @property
     def root_pose(self) -> np.ndarray:
         return self.arrays["observation.root_pose"]

@@ -1,0 +1,104 @@
+"""Policy rollouts saved as haul datasets, so ``haul view ROLLOUTS --compare REFERENCE``
+shows what a policy did next to the demonstration it tracked.
+
+Each evaluated trial is recorded with Stage 1's own recorder (``datagen.episode``)
+from the carry scene's state, so a rollout has every column a generated
+demonstration has (robot, object, hands, feet, contacts, CoM, capture point,
+support margin) and loads with ``LeRobotDataset`` like one. Its
+``haul_episodes.jsonl`` row names the policy, the mass, the reference episode
+and start, and how the trial ended.
+"""
+
+from __future__ import annotations
+
+import shutil
+import types
+from pathlib import Path
+
+import numpy as np
+
+from datagen.episode import _Contacts, _Recorder
+
+
+class RolloutRecorder:
+    """Frames of every env of an evaluation ``CarryEnv``, while each is alive."""
+
+    def __init__(self, env, steps: int) -> None:
+        self.env = env
+        self.recs = [_Recorder(steps + 1) for _ in range(env.num_envs)]
+        self.contacts = [_Contacts(sc) for sc in env.scenes]
+        self.k = np.zeros(env.num_envs, dtype=int)
+
+    def record(self, alive: np.ndarray, targets: np.ndarray) -> None:
+        """The current state of the live envs, with the joint targets about to be sent."""
+        env = self.env
+        ref = env.ref_now
+        for e in np.nonzero(alive)[0]:
+            rec, k = self.recs[e], self.k[e]
+            if k >= rec.n:
+                continue
+            sc, d = env.scenes[e], env.datas[e]
+            rec.observe(k, sc, d, self.contacts[e])
+            rec.action[k] = targets[e]
+            rec.torque[k] = sc.rig.joint_torques(d)
+            rec.command[k] = ref["command"][e]
+            rec.hands_closed[k] = not env.dropped[e]
+            if "hand_poses" in ref:
+                rec.targets[k] = ref["hand_poses"][e]
+            self.k[e] += 1
+
+    def frames(self, e: int, mass: float) -> dict[str, np.ndarray]:
+        rec = self.recs[e]
+        rec.truncate(max(int(self.k[e]), 1))
+        return rec.finish(self.env.scenes[e], self.env.build,
+                          types.SimpleNamespace(nominal_mass=mass))
+
+
+def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[dict, dict]],
+                          policy: str) -> Path:
+    """A haul dataset at ``out`` of ``(frames, info)`` rollouts, written like a
+    generated one (one shard per episode, aggregated, swapped in atomically)."""
+    from datagen.card import write_card
+    from datagen.dataset_io import read_jsonl, write_jsonl
+    from datagen.generate import REPO_PREFIX, _versions
+    from datagen.lerobot_writer import aggregate, swap_in, write_json, write_shard
+
+    out = Path(out)
+    work = out.with_name(out.name + ".work")
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    ref_meta = {int(e["episode_index"]): e
+                for e in read_jsonl(Path(reference) / "meta" / "haul_episodes.jsonl")}
+    repo = f"{REPO_PREFIX}/rollouts"
+    shards, rows = [], []
+    for i, (frames, info) in enumerate(episodes):
+        shard = work / f"ep{i:05d}"
+        write_shard(shard, repo_id=repo, frames=frames,
+                    task=f"policy rollout: {info.get('kind', 'policy')}")
+        shards.append(shard)
+        src = dict(ref_meta.get(int(info["reference_episode"]), {}))
+        src.update(info)
+        src["episode_index"] = i
+        src["frames"] = int(len(frames["timestamp"]))
+        src["duration_s"] = float(src["frames"]) / 50.0
+        src["simulated_mass"] = info["mass"]
+        rows.append(src)
+    staging = aggregate(shards, out, repo_id=repo)
+    meta = staging / "meta"
+    write_jsonl(meta / "haul_episodes.jsonl", rows)
+    write_json(meta / "haul.json", {
+        "format": "haul-dataset/1", "kind": "policy-rollouts", "policy": policy,
+        "reference_dataset": str(Path(reference).resolve()), "versions": _versions(),
+        "complete": True,
+    })
+    src_objects = Path(reference) / "meta" / "objects"
+    if src_objects.is_dir():
+        shutil.copytree(src_objects, meta / "objects")
+    recipe = Path(reference) / "recipe.toml"
+    if recipe.is_file():
+        shutil.copy(recipe, staging / "recipe.toml")
+    write_card(staging)
+    swap_in(staging, out)
+    shutil.rmtree(work, ignore_errors=True)
+    return out

@@ -1,0 +1,77 @@
+"""Evaluation trials and policy rollouts saved as haul datasets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+def test_trial_starts_cycle_references_then_later_starts():
+    from learning.evaluate import trial_starts
+
+    # 70 s and 40 s references: later starts leave more than 31 s.
+    assert trial_starts([3500, 2000], 5) == [(0, 0), (1, 0), (0, 500), (1, 500 % 451), (0, 1000)]
+    assert trial_starts([1000], 2) == [(0, 0), (0, 0)]  # too short for a later start
+
+
+@pytest.fixture(scope="module")
+def ds3(short_recipe_text, tmp_path_factory):
+    from datagen.generate import generate
+    from datagen.recipe import parse_recipe
+
+    ds = tmp_path_factory.mktemp("rollouts") / "ds3"
+    text = short_recipe_text.replace("episodes = 2", "episodes = 3")
+    generate(parse_recipe(text, name="short3"), out=ds, workers=1, progress=False)
+    return ds
+
+
+def test_eval_saves_rollouts_as_a_haul_dataset_lerobot_loads(ds3, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from datagen.dataset_check import validate
+    from datagen.dataset_io import read_jsonl
+    from learning.evaluate import evaluate
+
+    out = tmp_path / "roll"
+    res = evaluate(None, dataset=ds3, masses=[1.0, 3.0], episodes=2, max_s=1.5, rollouts=out)
+    rows = read_jsonl(out / "meta" / "haul_episodes.jsonl")
+    assert [(r["mass"], r["reference_episode"]) for r in rows] == [
+        (1.0, 1), (1.0, 2), (3.0, 1), (3.0, 2)]
+    ds = LeRobotDataset("haul/rollouts", root=out)
+    assert ds.num_episodes == 4
+    for r in rows:
+        assert r["frames"] == round(r["carried_s"] / 0.02)
+        assert r["kind"] == "base" and r["simulated_mass"] == r["mass"]
+    # The first recorded frame is the reference's state at the trial's start.
+    import pandas as pd
+
+    ref = pd.concat(pd.read_parquet(f) for f in sorted((ds3 / "data").rglob("*.parquet")))
+    roll = pd.concat(pd.read_parquet(f) for f in sorted((out / "data").rglob("*.parquet")))
+    r0 = ref[(ref.episode_index == 1) & (ref.frame_index == 0)].iloc[0]
+    o0 = roll[(roll.episode_index == 0) & (roll.frame_index == 0)].iloc[0]
+    np.testing.assert_allclose(o0["observation.state"], r0["observation.state"], atol=1e-6)
+    report = validate(out)
+    assert report["ok"], [c for c in report["checks"] if c["status"] == "fail"]
+    assert res["rollouts"] == str(out.resolve())
+    assert (out / "meta" / "objects").is_dir()
+
+
+def test_viewer_compares_a_rollout_with_the_reference_it_tracked(ds3, tmp_path):
+    from learning.evaluate import evaluate
+    from web.app import Viewer
+    from web.episode_store import EpisodeStore
+
+    out = tmp_path / "roll"
+    # Two trials on the two held-out references (episodes 1 and 2) from their start.
+    evaluate(None, dataset=ds3, masses=[1.0], episodes=2, max_s=1.0, rollouts=out)
+    v = Viewer(EpisodeStore(out), compare=EpisodeStore(ds3), port=0)
+    try:
+        v.load_episode(1)  # the rollout of reference episode 2
+        v.set_frame(0)
+        gpos, _ = v.ghost_robot.poses()
+        pos, _ = v.robot.poses()
+        # At frame 0 the rollout is the reference's own start state: the ghost
+        # (reference episode 2, not episode 1) coincides with the robot.
+        np.testing.assert_allclose(gpos, pos, atol=1e-5)
+    finally:
+        v.close()
