@@ -42,6 +42,9 @@ def _batched_session(path, input_name: str, output_name: str):
             dim = vi.type.tensor_type.shape.dim[0]
             dim.ClearField("dim_value")
             dim.dim_param = "batch"
+    # Traced intermediate shapes would pin the batch again (onnxruntime warns on
+    # every call); shape inference recomputes them.
+    del model.graph.value_info[:]
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1

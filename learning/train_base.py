@@ -166,6 +166,13 @@ def export_onnx(runner, path: Path, *, kp: np.ndarray, kd: np.ndarray, extra: di
     with contextlib.redirect_stdout(None):
         runner.export_policy_to_onnx(str(path.parent), filename=path.name)
     model = onnx.load(str(path))
+    # The exporter traces batch 1; make the batch dimension symbolic and drop the
+    # traced intermediate shapes, so one session runs any number of envs.
+    for vi in list(model.graph.input) + list(model.graph.output):
+        dim = vi.type.tensor_type.shape.dim[0]
+        dim.ClearField("dim_value")
+        dim.dim_param = "batch"
+    del model.graph.value_info[:]
     del model.metadata_props[:]
     for k, v in policy_metadata(kp=kp, kd=kd, extra=extra).items():
         p = model.metadata_props.add()
@@ -318,3 +325,25 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     env.close()
     rsl_log.close()
     return meta
+
+
+def export_checkpoint(checkpoint: Path, onnx_path: Path) -> Path:
+    """Export any ``model_K.pt`` of a base run as a tracker ONNX (the run keeps
+    only its latest as ``policy.onnx``)."""
+    from learning.bench_train import _standing_motion
+
+    checkpoint = Path(checkpoint)
+    meta = json.loads((checkpoint.parent / "haul_run.json").read_text())
+    ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
+                       for k, v in meta["ppo"].items()})
+    env = TrackEnv([_standing_motion()], track_config(num_envs=1, threads=1), evaluate=True)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
+        runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False)
+        runner.load(str(checkpoint))
+    it = int(checkpoint.stem.split("_")[1])
+    export_onnx(runner, Path(onnx_path), kp=env.rig.kp, kd=env.rig.kd,
+                extra={"iterations": it, "checkpoint": checkpoint.name})
+    env.close()
+    return Path(onnx_path)
