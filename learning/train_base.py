@@ -75,6 +75,15 @@ class Teacher:
         self.env = env
         self.prior = LocoPrior(env.num_envs)
         self.tracks = [self.prior.phase_track(m.arrays["policy_command"]) for m in env.motions]
+        blind = [m.episode_index for m in env.motions
+                 if not np.any(m.arrays["policy_command"])
+                 and np.ptp(m.arrays["root_pose"][:, :2], axis=0).max() > 0.5]
+        if blind:
+            # Imported motions carry no locomotion commands: the teacher cannot be
+            # put into their gait phase and will try to walk from a standstill.
+            log.warning("warm start: episodes %s move but record no policy commands "
+                        "(imported?); the teacher's gait phase cannot follow them, so "
+                        "prefer --warm-start 0 for such datasets", blind)
         self.reset(np.arange(env.num_envs))
 
     def reset(self, ids: np.ndarray) -> None:
@@ -312,6 +321,8 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             "wall_s": time.perf_counter() - t0 + wall0, "device": device,
             "backend": cfg.backend, "num_envs": envs, "warm_start": ws, "curve": curve,
             "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
+            # Hand edits of the PPO settings between resumes, with their reasons.
+            "schedule_changes": prev.get("schedule_changes", []),
         }
         save_run_meta(out, meta)
         learning_curves(meta, out / "curves.png")
