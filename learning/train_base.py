@@ -172,6 +172,9 @@ def export_onnx(runner, path: Path, *, kp: np.ndarray, kd: np.ndarray, extra: di
     import onnx
 
     path = Path(path)
+    # torch's ONNX exporter logs every optimization pass at INFO.
+    for name in ("onnx_ir", "onnxscript", "torch.onnx"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     with contextlib.redirect_stdout(None):
         runner.export_policy_to_onnx(str(path.parent), filename=path.name)
     model = onnx.load(str(path))
