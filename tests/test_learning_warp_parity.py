@@ -175,3 +175,35 @@ def test_unknown_field_raises(rig) -> None:
             b.set_model_field([0], "geom_rgba", 0, [[1.0, 0.0, 0.0, 1.0]])
     finally:
         b.close()
+
+
+def test_tracking_env_runs_the_same_code_on_warp(short_dataset):
+    """The tracking env on MuJoCo Warp (CPU device) feeds the same observation,
+    reward and termination code as on native MuJoCo, and agrees with it."""
+    import torch
+
+    from learning.motion import load_motions
+    from learning.track_env import TrackEnv, track_config
+
+    motions = load_motions(short_dataset)
+    envs = {b: TrackEnv(motions, track_config(num_envs=2, threads=1, backend=b), evaluate=True)
+            for b in ("cpu", "warp-cpu")}
+    try:
+        for e in envs.values():
+            e.reset(np.arange(2), motion_ids=np.array([0, 1]), starts=np.array([10, 30]))
+            e.obs = e._observe()
+        rewards = {b: [] for b in envs}
+        for _ in range(10):
+            for b, e in envs.items():
+                a = torch.as_tensor((e.ref()["joint_pos"] - g1.DEFAULT_JOINT_POS) / e.scale)
+                _, r, done, _ = e.step(a)
+                rewards[b].append(r.numpy())
+                assert not done.any()
+        obs = {b: e.get_observations()["actor"].numpy() for b, e in envs.items()}
+        # Joint positions (the obs's joint_pos slice) within a few mrad after 0.2 s.
+        np.testing.assert_allclose(obs["warp-cpu"][:, 76:105], obs["cpu"][:, 76:105], atol=5e-3)
+        np.testing.assert_allclose(np.array(rewards["warp-cpu"]), np.array(rewards["cpu"]),
+                                   rtol=0.02, atol=1e-3)
+    finally:
+        for e in envs.values():
+            e.close()
