@@ -27,7 +27,7 @@ from datagen.policy_config import builtin_policy
 from datagen.rig import CONTROL_DT, DECIMATION, RigConfig
 from datagen.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse
 from datagen.scene import build_scene, close_hands
-from datagen.tracking_policy import TrackerInputs, TrackingPolicy
+from datagen.tracking_policy import TrackerInputs, TrackingPolicy, action_scale, tracker_observation
 from learning import terms
 from learning.grasp import GraspMonitor, GripStrength
 from learning.loco_prior import LOOKAHEAD, LocoPrior
@@ -35,6 +35,7 @@ from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_count
 
 log = logging.getLogger(__name__)
 GRIP_GRACE_STEPS = 10
+ACTOR_OBS = ("carry", "tracker")
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,21 @@ class CarryEnvConfig:
     # The frozen base: "loco" (the locomotion prior) or the path of a Stage-2
     # tracker's policy.onnx (``haul train base``).
     base: str = "loco"
+    # "carry": the residual's observation (robot, references, base targets,
+    # object). "tracker": the Stage-2 tracker's own 163 numbers and action
+    # (default + its action scale · a), for fine-tuning the tracker itself.
+    actor_obs: str = "carry"
+
+    def __post_init__(self) -> None:
+        if self.actor_obs not in ACTOR_OBS:
+            raise ValueError(f"unknown actor_obs {self.actor_obs!r}; choose one of "
+                             f"{', '.join(ACTOR_OBS)}")
+        if self.actor_obs == "tracker" and (self.residual or self.base == "loco"):
+            raise ValueError("actor_obs='tracker' fine-tunes a Stage-2 tracker: it needs "
+                             "residual=False and a tracker ONNX as base, not 'loco'")
+        if self.num_envs < 1 or self.threads < 1 or self.episode_s <= 0:
+            raise ValueError(f"num_envs, threads and episode_s must be positive, got "
+                             f"{self.num_envs}, {self.threads}, {self.episode_s}")
 
 
 class CarryEnv:
@@ -151,7 +167,8 @@ class CarryEnv:
                                    weld_solref=cfg.weld_solref)
                        for _ in range(n)]
         self.datas = [mujoco.MjData(s.rig.model) for s in self.scenes]
-        self.grasps = [GraspMonitor(s.weld_ids, cfg.grip) for s in self.scenes]
+        self.grasps = [GraspMonitor(s.weld_ids, cfg.grip, grip_sites=s.grasp_site_ids)
+                       for s in self.scenes]
         s0 = self.scenes[0]
         self.rig = s0.rig
         self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
@@ -162,6 +179,7 @@ class CarryEnv:
         self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)
         self.frames = MotionFrames(motions)
         self.curriculum = MassCurriculum(cfg.curriculum)
+        self._tracker_scale = action_scale()
         self.scale = np.full(g1.NUM_JOINTS, cfg.leg_scale)
         self.scale[list(g1.ARM_JOINTS)] = cfg.arm_scale
         self.pool = ThreadPoolExecutor(cfg.threads) if cfg.threads > 1 else None
@@ -296,18 +314,22 @@ class CarryEnv:
         s, ref = self.state, self.ref_now
         ids = np.arange(self.num_envs)
         if self.tracker_base is not None:
-            self.base_targets = self.tracker_base.act(TrackerInputs(
-                root_quat=s["root_pose"][:, 3:7], root_lin_vel=s["root_vel"][:, :3],
-                root_ang_vel=s["root_vel"][:, 3:6], joint_pos=s["joint_pos"],
-                joint_vel=s["joint_vel"], anchor_pos=s["anchor_pose"][:, :3],
-                anchor_quat=s["anchor_pose"][:, 3:], ref_joint_pos=ref["joint_pos"],
-                ref_joint_vel=ref["joint_vel"], ref_anchor_pos=ref["anchor_pose"][:, :3],
-                ref_anchor_quat=ref["anchor_pose"][:, 3:]))
+            self.base_targets = self.tracker_base.act(self._tracker_inputs())
         else:
             rs = RobotState(s["joint_pos"], s["joint_vel"], s["root_pose"][:, 3:7],
                             s["root_vel"][:, 3:6], s["root_vel"][:, :3])
             self.base_targets = self.prior.targets(rs, s["root_pose"][:, :3], ref,
                                                    self._ref(ids, LOOKAHEAD))
+
+    def _tracker_inputs(self) -> TrackerInputs:
+        s, ref = self.state, self.ref_now
+        return TrackerInputs(
+            root_quat=s["root_pose"][:, 3:7], root_lin_vel=s["root_vel"][:, :3],
+            root_ang_vel=s["root_vel"][:, 3:6], joint_pos=s["joint_pos"],
+            joint_vel=s["joint_vel"], anchor_pos=s["anchor_pose"][:, :3],
+            anchor_quat=s["anchor_pose"][:, 3:], ref_joint_pos=ref["joint_pos"],
+            ref_joint_vel=ref["joint_vel"], ref_anchor_pos=ref["anchor_pose"][:, :3],
+            ref_anchor_quat=ref["anchor_pose"][:, 3:])
 
     # -- observations ----------------------------------------------------------------
     def _observe(self) -> TensorDict:
@@ -339,6 +361,10 @@ class CarryEnv:
                                                 ref["object_pose"])
         critic = np.concatenate([actor, self.mass[:, None], e_p[:, None], e_r[:, None],
                                  self.dropped[:, None].astype(float)], axis=1)
+        if self.cfg.actor_obs == "tracker":
+            # The fine-tuned tracker sees what it saw in Stage 2 (its own last
+            # action included); the critic keeps the full carry state.
+            actor = tracker_observation(self._tracker_inputs(), self.last_action)
         return TensorDict({"actor": torch.as_tensor(actor, dtype=torch.float32),
                            "critic": torch.as_tensor(critic, dtype=torch.float32)},
                           batch_size=[self.num_envs])
@@ -376,6 +402,8 @@ class CarryEnv:
     def targets_for(self, action: np.ndarray) -> np.ndarray:
         if self.cfg.residual:
             return self.base_targets + self.scale * action
+        if self.cfg.actor_obs == "tracker":
+            return g1.DEFAULT_JOINT_POS + self._tracker_scale * action
         return g1.DEFAULT_JOINT_POS + 0.25 * action
 
     def step(self, actions: torch.Tensor):

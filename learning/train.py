@@ -5,8 +5,12 @@
   zeroed so training starts at the base;
 - scratch: one policy with the residual's full observation, the action being
   the whole joint target (default + 0.25 · a), trained from nothing;
-- finetune: the base's own observation (no object), its action a residual
-  from the base — the closest this CPU set-up has to fine-tuning the base.
+- finetune: the base itself, fine-tuned with its original observation (it
+  cannot see the object). With a Stage-2 tracker as base this is the tracker's
+  own network, observation and action, initialized from its checkpoint (the
+  critic is new and sees the carry state). The locomotion prior is not one
+  network haul trained, so with ``--base loco`` the baseline is a residual on
+  the prior that sees only the base's observation (no object).
 
 All three share rewards, env-step budget and curriculum. Runs are folders
 under ``runs/`` holding rsl-rl checkpoints, TensorBoard logs and
@@ -82,8 +86,45 @@ def kind_config(kind: str, cfg: CarryEnvConfig) -> CarryEnvConfig:
     if kind == "scratch":
         return dataclasses.replace(cfg, residual=False)
     if kind == "finetune":
+        if cfg.base != "loco":
+            return dataclasses.replace(cfg, residual=False, actor_obs="tracker")
         return dataclasses.replace(cfg, observe_object=False)
     return cfg
+
+
+def tracker_checkpoint(onnx_path: str | Path) -> Path:
+    """The rsl-rl checkpoint a tracker ONNX was exported from (its metadata
+    names it; it lies beside the ONNX)."""
+    from datagen.tracking_policy import TrackingPolicy
+
+    pol = TrackingPolicy(onnx_path)
+    name = pol.meta.get("checkpoint")
+    cp = Path(onnx_path).parent / name if name else None
+    if cp is None or not cp.is_file():
+        raise TrainError(f"fine-tuning needs the checkpoint {onnx_path} was exported from "
+                         f"(metadata checkpoint={name!r}), beside it; export with haul train "
+                         "base or learning.train_base.export_checkpoint")
+    return cp
+
+
+def finetune_ppo(ppo: PPOConfig, onnx_path: str | Path) -> PPOConfig:
+    """The residual's PPO settings with the tracker's own network shape and std."""
+    import torch
+
+    sd = torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
+    dims = tuple(int(sd[k].shape[0]) for k in sorted(
+        (k for k in sd if k.startswith("mlp.") and k.endswith(".weight")),
+        key=lambda k: int(k.split(".")[1]))[:-1])
+    std = float(sd["distribution.std_param"].mean())
+    return dataclasses.replace(ppo, hidden_dims=dims, init_std=std)
+
+
+def load_tracker_actor(runner, onnx_path: str | Path) -> None:
+    """Start the fine-tuned actor (weights, std, observation normalizer) at the tracker."""
+    import torch
+
+    sd = torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
+    runner.alg.actor.load_state_dict(sd)
 
 
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
@@ -102,7 +143,12 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                                        curriculum={"target_mass": mass_target}))
     env = CarryEnv(motions, build, cfg)
     ppo = ppo or PPOConfig(seed=seed)
-    runner = make_runner(env, ppo, out, zero_last_layer=(kind != "scratch"))
+    tuned = cfg.actor_obs == "tracker"
+    if tuned:
+        ppo = finetune_ppo(ppo, base)
+    runner = make_runner(env, ppo, out, zero_last_layer=(kind != "scratch" and not tuned))
+    if tuned and not resume:
+        load_tracker_actor(runner, base)
     meta_path = out / "haul_run.json"
     start_it = 0
     if resume:

@@ -81,6 +81,48 @@ def test_grasp_releases_above_its_strength(mass, holds):
         assert d.qpos[2] < 0.5  # it fell
 
 
+def _lever(mass: float, lever: float, yaw_deg: float = 0.0):
+    """A load held by one weld at a palm point ``lever`` metres from its CoM."""
+    xml = f"""<mujoco><option timestep="0.005"/><worldbody>
+      <body name="hand" pos="0 0 1" mocap="true"><geom size="0.02" contype="0" conaffinity="0"/>
+      </body>
+      <body name="load" pos="0.1 0 1" euler="0 0 {yaw_deg}"><freejoint/>
+        <site name="palm" pos="-0.1 0 0"/>
+        <geom pos="{lever - 0.1} 0 0" size="0.03" mass="{mass}" contype="0" conaffinity="0"/>
+      </body></worldbody>
+      <equality><weld name="g" body1="hand" body2="load"/></equality></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    return m, mujoco.MjData(m)
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 90.0])
+def test_weld_wrench_is_the_moment_about_the_grip_point(yaw_deg):
+    mass, lever = 2.0, 0.3
+    m, d = _lever(mass, lever, yaw_deg)
+    mon = GraspMonitor(np.array([0]), GripStrength(force=1e3, torque=1e3),
+                       grip_sites=np.array([0]))
+    for _ in range(1200):  # the soft weld settles with the load tilted ~15°
+        mujoco.mj_step(m, d)
+    f, t = mon.wrench(m, d, 0)
+    np.testing.assert_allclose(f, mass * 9.81, rtol=1e-3)
+    # The load tilts under the soft weld; the horizontal lever is then shorter.
+    com = d.xipos[m.body("load").id]
+    arm = np.linalg.norm((com - d.site_xpos[0])[:2])
+    assert 0.8 * lever < arm < lever
+    np.testing.assert_allclose(t, mass * 9.81 * arm, rtol=5e-3)
+
+
+@pytest.mark.parametrize("mass, holds", [(1.2, True), (2.0, False)])
+def test_grasp_releases_above_its_torque(mass, holds):
+    m, d = _lever(mass, 0.3)  # ≈ 3.3 N·m (holds) or 5.4 N·m at the palm
+    mon = GraspMonitor(np.array([0]), GripStrength(force=100.0, torque=5.0),
+                       grip_sites=np.array([0]))
+    for _ in range(400):
+        mujoco.mj_step(m, d)
+        mon.check(m, d)
+    assert bool(d.eq_active[0]) is holds
+
+
 def test_curriculum_raises_only_when_its_condition_holds():
     c = MassCurriculum(CurriculumConfig(target_mass=3.0, width=1.0, step=0.5, window=10,
                                         max_failure=0.2))
@@ -130,6 +172,42 @@ def test_zero_residual_reproduces_the_base(carry_env_parts):
         b._compute_base()
     np.testing.assert_array_equal(a.state["joint_pos"], b.state["joint_pos"])
     np.testing.assert_array_equal(a.state["object_pose"], b.state["object_pose"])
+
+
+TRACKER = ROOT / "learning" / "checkpoints" / "base" / "policy.onnx"
+
+
+def test_finetuned_tracker_starts_at_the_tracker_base(carry_env_parts, tmp_path):
+    """Fine-tuning loads the tracker's own actor: before any update it acts as
+    the frozen tracker base does (ONNX vs torch, float32)."""
+    import dataclasses
+
+    from learning.carry_env import CarryEnv, env_config
+    from learning.ppo import PPOConfig, make_runner
+    from learning.train import finetune_ppo, kind_config, load_tracker_actor
+
+    motions, build = carry_env_parts
+    base_cfg = env_config(num_envs=2, randomize=False, threads=1, base=str(TRACKER))
+    tuned_cfg = kind_config("finetune", base_cfg)
+    assert tuned_cfg.actor_obs == "tracker" and not tuned_cfg.residual
+    a = CarryEnv(motions, build, base_cfg, eval_mass=1.0)  # the tracker base, zero residual
+    b = CarryEnv(motions, build, tuned_cfg, eval_mass=1.0)
+    assert b.obs["actor"].shape == (2, 163)
+    ppo = finetune_ppo(PPOConfig(), TRACKER)
+    assert ppo.hidden_dims == (512, 256, 128)
+    runner = make_runner(b, ppo, tmp_path, zero_last_layer=False)
+    load_tracker_actor(runner, TRACKER)
+    policy = runner.get_inference_policy()
+    for _ in range(10):
+        with torch.inference_mode():
+            act = policy(b.obs)
+        np.testing.assert_allclose(b.targets_for(act.numpy().astype(np.float64)),
+                                   a.base_targets, atol=2e-4)
+        a.step(torch.zeros(2, 29))
+        b.step(act)
+    np.testing.assert_allclose(b.state["joint_pos"], a.state["joint_pos"], atol=1e-3)
+    with pytest.raises(ValueError, match="tracker"):
+        dataclasses.replace(base_cfg, actor_obs="tracker")  # still a residual: refused
 
 
 def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_path):
