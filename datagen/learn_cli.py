@@ -112,7 +112,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         meta = train(args.kind, dataset=Path(args.dataset[0]), out=out,
                      iterations=args.iterations, envs=args.envs or 32,
                      mass_target=args.mass_target, base=args.base, resume=args.resume,
-                     seed=args.seed)
+                     seed=args.seed, threads=args.threads)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "

@@ -44,7 +44,9 @@ class CurriculumConfig:
     width: float = 1.0  # kg, masses are drawn from [lo, lo + width]
     start: float = 0.0
     step: float = 0.5
-    window: int = 60  # episodes judged
+    # Episodes judged per decision: at 10-s episodes, 40 of them take 40k
+    # env-steps, so eight raises (0 to 4-5 kg) fit a 400-iteration budget.
+    window: int = 40
     max_failure: float = 0.2  # raise when fewer than this fraction failed
     min_mass: float = 0.05
 
@@ -109,7 +111,9 @@ class RewardConfig:
 @dataclass(frozen=True)
 class CarryEnvConfig:
     num_envs: int = 32
-    episode_s: float = 20.0
+    # Training episodes from random start points; evaluation runs whole
+    # references. Short episodes give the curriculum more decisions per budget.
+    episode_s: float = 10.0
     leg_scale: float = 0.05  # rad per unit residual on legs and waist
     arm_scale: float = 0.3  # rad per unit residual on arms
     max_object_error: float = 0.25  # m, heading frame

@@ -20,6 +20,7 @@ and the object is free to drop.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -41,30 +42,61 @@ class GripStrength:
                              f"got {self}")
 
 
-def weld_wrench(model: mujoco.MjModel, data: mujoco.MjData, eq_id: int,
-                about: np.ndarray | None = None) -> tuple[float, float]:
-    """(force N, torque N·m) the weld ``eq_id`` applies to its second body, a free
-    body, with the torque taken about the world point ``about`` (default: that
-    body's origin). Zero when the weld is inactive."""
-    rows = np.nonzero((data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-                      & (data.efc_id[:data.nefc] == eq_id))[0]
-    if len(rows) < 6:
-        return 0.0, 0.0
-    lam = np.zeros(data.nefc)
-    lam[rows] = data.efc_force[rows]
-    qfrc = np.zeros(model.nv)
-    mujoco.mj_mulJacTVec(model, data, qfrc, lam)
-    body = int(model.eq_obj2id[eq_id])
+def _free_dof(model: mujoco.MjModel, body: int) -> int:
     if model.body_jntnum[body] != 1 or (
             model.jnt_type[model.body_jntadr[body]] != mujoco.mjtJoint.mjJNT_FREE):
-        raise ValueError(f"weld {eq_id}: its second body {model.body(body).name!r} must be "
-                         "a free body (the held object)")
-    dof = int(model.jnt_dofadr[model.body_jntadr[body]])
-    force = qfrc[dof:dof + 3]
-    torque = data.xmat[body].reshape(3, 3) @ qfrc[dof + 3:dof + 6]  # local -> world
-    if about is not None:
-        torque = torque + np.cross(data.xpos[body] - np.asarray(about), force)
-    return float(np.linalg.norm(force)), float(np.linalg.norm(torque))
+        raise ValueError(f"a weld's second body {model.body(body).name!r} must be a free "
+                         "body (the held object)")
+    return int(model.jnt_dofadr[model.body_jntadr[body]])
+
+
+def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
+                  about: np.ndarray | None = None) -> np.ndarray:
+    """(k, 2): force N and torque N·m each weld in ``eq_ids`` applies to its second
+    body, a free body, the torque taken about the world points ``about`` (k, 3)
+    (default: that body's origin). Zero for inactive welds.
+
+    Runs twice a control step for every env, so it reads the equality rows
+    (MuJoCo puts them first) and the object's six Jacobian columns only."""
+    out = np.zeros((len(eq_ids), 2))
+    ne, nv = data.ne, model.nv
+    if ne == 0:
+        return out
+    ids = data.efc_id[:ne]
+    lam = data.efc_force[:ne]
+    dense = not mujoco.mj_isSparse(model)
+    J = data.efc_J[:ne * nv].reshape(ne, nv) if dense else None
+    for i, eq in enumerate(eq_ids):
+        rows = ids == eq
+        if rows.sum() < 6:
+            continue
+        body = int(model.eq_obj2id[eq])
+        dof = _free_dof(model, body)
+        if dense:
+            w = J[rows, dof:dof + 6].T @ lam[rows]
+        else:
+            full = np.zeros(data.nefc)
+            full[:ne][rows] = lam[rows]
+            q = np.zeros(nv)
+            mujoco.mj_mulJacTVec(model, data, q, full)
+            w = q[dof:dof + 6]
+        fx, fy, fz = w[:3]
+        tx, ty, tz = data.xmat[body].reshape(3, 3) @ w[3:6]  # local -> world
+        if about is not None:
+            rx, ry, rz = data.xpos[body] - about[i]
+            tx += ry * fz - rz * fy
+            ty += rz * fx - rx * fz
+            tz += rx * fy - ry * fx
+        out[i] = math.sqrt(fx * fx + fy * fy + fz * fz), math.sqrt(tx * tx + ty * ty + tz * tz)
+    return out
+
+
+def weld_wrench(model: mujoco.MjModel, data: mujoco.MjData, eq_id: int,
+                about: np.ndarray | None = None) -> tuple[float, float]:
+    """(force N, torque N·m) of one weld; see ``weld_wrenches``."""
+    pts = None if about is None else np.asarray(about, dtype=float).reshape(1, 3)
+    f, t = weld_wrenches(model, data, np.array([eq_id]), pts)[0]
+    return float(f), float(t)
 
 
 class GraspMonitor:
@@ -89,18 +121,24 @@ class GraspMonitor:
         self.over[:] = 0
         self.peak[:] = 0
 
+    def wrenches(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """(hands, 2): force and torque each hand holds now."""
+        about = None if self.grip_sites is None else data.site_xpos[self.grip_sites]
+        return weld_wrenches(model, data, self.weld_ids, about)
+
     def wrench(self, model: mujoco.MjModel, data: mujoco.MjData, i: int) -> tuple[float, float]:
-        about = None if self.grip_sites is None else data.site_xpos[self.grip_sites[i]]
-        return weld_wrench(model, data, int(self.weld_ids[i]), about)
+        f, t = self.wrenches(model, data)[i]
+        return float(f), float(t)
 
     def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """After a physics step: release overloaded welds. True if any hand let go now."""
         released = False
         s = self.strength
+        w = self.wrenches(model, data)
         for i, eq in enumerate(self.weld_ids):
             if not data.eq_active[eq]:
                 continue
-            f, t = self.wrench(model, data, i)
+            f, t = w[i]
             self.peak[i] = np.maximum(self.peak[i], (f, t))
             if f > s.force or t > s.torque:
                 self.over[i] += 1

@@ -129,7 +129,7 @@ def load_tracker_actor(runner, onnx_path: str | Path) -> None:
 
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
           mass_target: float = 5.0, base: str = "loco", resume: bool = False,
-          seed: int = 0, ppo: PPOConfig | None = None) -> dict:
+          seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
     base = resolve_base(base)
     dataset = Path(dataset)
     out = Path(out)
@@ -139,7 +139,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     train_eps, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=train_eps)
     build = dataset_build(dataset)
-    cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base,
+    cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base, threads=threads,
                                        curriculum={"target_mass": mass_target}))
     env = CarryEnv(motions, build, cfg)
     ppo = ppo or PPOConfig(seed=seed)
