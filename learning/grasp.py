@@ -12,10 +12,17 @@ Dex3-1 / Inspire RH56 class: fingertip forces of order 10 N, five to seven
 actuated joints). A power grasp squeezing a scaffold tube with about 60 N of
 normal force and a rubber-on-steel friction coefficient of about 0.8 holds
 ≈ 2·µ·N ≈ 100 N of pull before slipping. Torque at the palm is resisted by
-that squeeze acting across the hand, whose fingers and palm span about
-0.1 m around and along a 48 mm tube: ≈ 100 N × 0.05 m = 5 N·m. Above either
+that squeeze acting over the grip's length along and around a 48 mm tube
+(fingers and palm span about 0.1 m): ≈ 100 N × 0.1 m = 10 N·m. Above either
 limit, for longer than an impact, the hand lets go: the weld is switched off
 and the object is free to drop.
+
+Measured on the default scaffold frame, the base alone (Stage-2 tracker, zero
+residual, held-out references, no randomization): per-hand palm torque
+p50/p95/p99 1.1/2.0/2.5 N·m at 1 kg, 2.5/4.3/5.0 at 3 kg, 4.5/7.2/7.4 at
+5 kg; force p95 11, 25, 42 N. Arm jitter adds internal wrenches on top (two
+hands welded to one rigid object): residual exploration at std 0.3 released
+0.4–0.9 kg frames at 5 N·m, which is why the limit is not set lower.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ import numpy as np
 @dataclass(frozen=True)
 class GripStrength:
     force: float = 100.0  # N, per hand
-    torque: float = 5.0  # N·m, per hand, about the grip point (the palm)
+    torque: float = 10.0  # N·m, per hand, about the grip point (the palm)
     # Impacts at footfall spike the constraint force for a few milliseconds;
     # the grip slips only if the overload lasts this many checks (two per
     # control step, 10 ms apart).
