@@ -77,6 +77,20 @@ def zero_actor_output(runner) -> None:
         last.bias.zero_()
 
 
+def set_actor_trainable(runner, trainable: bool) -> None:
+    """Freeze or free the actor (critic warm-up in front of a pretrained actor)."""
+    for p in actor_module(runner).parameters():
+        p.requires_grad_(trainable)
+
+
+def reset_learning_rate(runner, lr: float) -> None:
+    """Restart the adaptive schedule at ``lr``: with a frozen actor the KL is zero
+    and the schedule has raised the rate every update."""
+    runner.alg.learning_rate = lr
+    for g in runner.alg.optimizer.param_groups:
+        g["lr"] = lr
+
+
 def save_run_meta(run_dir: Path, meta: dict) -> None:
     (run_dir / "haul_run.json").write_text(json.dumps(meta, indent=2, default=str))
 

@@ -25,12 +25,29 @@ import logging
 import time
 from pathlib import Path
 
+import torch
+
 from learning.carry_env import CarryEnv, CarryEnvConfig, env_config
 from learning.motion import load_motions
-from learning.ppo import PPOConfig, latest_checkpoint, make_runner, save_run_meta
+from learning.ppo import (
+    PPOConfig,
+    latest_checkpoint,
+    make_runner,
+    reset_learning_rate,
+    save_run_meta,
+    set_actor_trainable,
+    update_with_threads,
+)
 
 log = logging.getLogger(__name__)
 KINDS = ("residual", "scratch", "finetune")
+# Fine-tuning a pretrained actor: PPO's first advantages come from a critic that
+# knows nothing yet, and at the residual's learning rate the first update
+# wrecked the tracker (measured: every episode lost the object within 1.3 s,
+# against none before the update). So the critic trains alone first, then PPO
+# runs at Stage 2's fine-tuning rate. The warm-up counts in the budget.
+FINETUNE_CRITIC_WARMUP = 40
+FINETUNE_LR = 1e-4
 
 
 class TrainError(ValueError):
@@ -109,8 +126,6 @@ def tracker_checkpoint(onnx_path: str | Path) -> Path:
 
 def finetune_ppo(ppo: PPOConfig, onnx_path: str | Path) -> PPOConfig:
     """The residual's PPO settings with the tracker's own network shape and std."""
-    import torch
-
     sd = torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
     dims = tuple(int(sd[k].shape[0]) for k in sorted(
         (k for k in sd if k.startswith("mlp.") and k.endswith(".weight")),
@@ -121,8 +136,6 @@ def finetune_ppo(ppo: PPOConfig, onnx_path: str | Path) -> PPOConfig:
 
 def load_tracker_actor(runner, onnx_path: str | Path) -> None:
     """Start the fine-tuned actor (weights, std, observation normalizer) at the tracker."""
-    import torch
-
     sd = torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
     runner.alg.actor.load_state_dict(sd)
 
@@ -144,9 +157,13 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     env = CarryEnv(motions, build, cfg)
     ppo = ppo or PPOConfig(seed=seed)
     tuned = cfg.actor_obs == "tracker"
+    warmup = FINETUNE_CRITIC_WARMUP if tuned else 0
     if tuned:
-        ppo = finetune_ppo(ppo, base)
+        ppo = dataclasses.replace(finetune_ppo(ppo, base), learning_rate=FINETUNE_LR)
+    # Simulation threads own the cores during rollouts; torch gets them for the update.
+    torch.set_num_threads(1)
     runner = make_runner(env, ppo, out, zero_last_layer=(kind != "scratch" and not tuned))
+    update_with_threads(runner, threads)
     if tuned and not resume:
         load_tracker_actor(runner, base)
     meta_path = out / "haul_run.json"
@@ -168,9 +185,16 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     chunk = max(1, ppo.save_interval)
     done = 0
     while done < iterations:
+        it_now = start_it + done
         n = min(chunk, iterations - done)
+        frozen = it_now < warmup
+        if frozen:
+            n = min(n, warmup - it_now)
+        set_actor_trainable(runner, not frozen)
         runner.learn(n)
         done += n
+        if frozen and start_it + done >= warmup:
+            reset_learning_rate(runner, ppo.learning_rate)
         runner.save(str(out / f"model_{start_it + done}.pt"))
         meta = {
             "kind": kind, "base": base, "dataset": str(dataset.resolve()),
@@ -182,6 +206,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             "curriculum_range": env.curriculum.range,
             "curriculum_schedule": env.curriculum.schedule,
             "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
+            "critic_warmup_iterations": warmup,
             "object_build": str(build.dir),
         }
         save_run_meta(out, meta)

@@ -35,7 +35,9 @@ from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
     make_runner,
+    reset_learning_rate,
     save_run_meta,
+    set_actor_trainable,
     update_with_threads,
 )
 from learning.replay import learning_curves
@@ -273,7 +275,6 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     # to 0.7 s within 25 iterations). The first ``critic_warmup`` iterations
     # train the critic alone.
     warmup_end = critic_warmup if warm else 0
-    actor_params = list(runner.alg.actor.parameters())
     meta: dict = {}
     while True:
         it_now = start_it + done
@@ -282,8 +283,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             n = min(n, warmup_end - it_now)
         if n > 0:
             frozen = it_now < warmup_end
-            for p in actor_params:
-                p.requires_grad_(not frozen)
+            set_actor_trainable(runner, not frozen)
             t_chunk = time.perf_counter()
             before = set(out.glob("model_*.pt"))
             with contextlib.redirect_stdout(rsl_log):
@@ -300,9 +300,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
                 # has been raising the learning rate every update (to 1e-2 in
                 # 20 iterations, which then blew the actor up): start PPO proper
                 # from the configured rate.
-                runner.alg.learning_rate = ppo.learning_rate
-                for g in runner.alg.optimizer.param_groups:
-                    g["lr"] = ppo.learning_rate
+                reset_learning_rate(runner, ppo.learning_rate)
                 progress(f"critic warm-up to iteration {start_it + done} (actor frozen)")
         else:
             rate = float("nan")
