@@ -245,3 +245,38 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
         assert f"{v['avg_length_s']:.2f}" in row
     assert table([doc]).strip() == md.strip()
     assert (out / "figure.png").stat().st_size > 1000
+
+
+def test_tiny_tracker_finetune_trains_and_evaluates(short_recipe_text, tmp_path):
+    """haul train finetune on a tracker base fine-tunes the tracker's own network
+    (163 observations, 512-256-128), critic warm-up first, and haul eval runs it."""
+    from datagen.generate import generate
+    from datagen.recipe import parse_recipe
+    from learning.train import FINETUNE_CRITIC_WARMUP, FINETUNE_LR
+
+    ds = tmp_path / "ds3"
+    generate(parse_recipe(short_recipe_text.replace("episodes = 2", "episodes = 3"),
+                          name="short"), out=ds, progress=False)
+    run = tmp_path / "ft"
+    r = subprocess.run([sys.executable, "-m", "datagen.cli", "train", "finetune", "--dataset",
+                        str(ds), "--base", str(TRACKER), "--envs", "4", "--iterations", "2",
+                        "--threads", "1", "--out", str(run)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    meta = json.loads((run / "haul_run.json").read_text())
+    assert meta["env_config"]["actor_obs"] == "tracker"
+    assert meta["ppo"]["hidden_dims"] == [512, 256, 128]
+    assert meta["ppo"]["learning_rate"] == FINETUNE_LR
+    assert meta["critic_warmup_iterations"] == FINETUNE_CRITIC_WARMUP
+    # Both iterations were critic warm-up: the actor is still the tracker's.
+    tuned = torch.load(run / "model_2.pt", weights_only=False)["actor_state_dict"]
+    tracker = torch.load(TRACKER.parent / "model_200.pt", weights_only=False)["actor_state_dict"]
+    for k in ("mlp.0.weight", "mlp.6.bias", "distribution.std_param"):
+        torch.testing.assert_close(tuned[k], tracker[k])
+    r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_2.pt"),
+                        "--dataset", str(ds), "--masses", "1", "--episodes", "1",
+                        "--seconds", "2", "--json"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["kind"] == "finetune"
+
