@@ -53,6 +53,12 @@ def register(sub, rig_sub) -> None:
                    help="also save every trial as a haul dataset (haul view DIR --compare REF)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
+    rp = sub.add_parser("report", help="one table and one Figure-2 over several haul evals")
+    rp.add_argument("evals", nargs="+", help="folders written by haul eval --out")
+    rp.add_argument("--out", required=True, help="folder for table.md and figure.png")
+    rp.add_argument("--mass", type=float, help="mass (kg) of the figure's traces "
+                    "(default: each evaluation's first)")
+    rp.set_defaults(func=_cmd_report)
     b = sub.add_parser("bench", help="measure datagen or training throughput")
     b.add_argument("what", choices=("datagen", "train"))
     b.add_argument("--workers", type=int, default=2, help="datagen: worker processes")
@@ -154,7 +160,7 @@ def _parse_masses(text: str) -> list[float]:
 def _cmd_eval(args: argparse.Namespace) -> int:
     if args.checkpoint.endswith(".onnx"):
         return _eval_tracker(args)
-    from learning.evaluate import as_json, evaluate, figure, strip, table
+    from learning.evaluate import evaluate, save, strip, table
     from learning.train import TrainError
 
     masses = _parse_masses(args.masses)
@@ -170,15 +176,24 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(as_json(res))
-    (out / "table.md").write_text(table([res]) + "\n")
-    figure([res], out / "figure.png")
+    save(res, out)
     if args.json:
         _emit_json(strip(res))
     else:
         print(table([res]))
         print(f"results in {out}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from learning.evaluate import report
+
+    try:
+        md = report([Path(f) for f in args.evals], Path(args.out), mass=args.mass)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    print(md)
+    print(f"table.md and figure.png in {args.out}")
     return 0
 
 

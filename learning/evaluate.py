@@ -185,6 +185,21 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     return results
 
 
+KIND_NAMES = {"base": "base alone", "residual": "residual", "scratch": "learn from scratch",
+              "finetune": "fine-tuning"}
+
+
+def method_label(r: dict) -> str:
+    """"residual on the Stage-2 tracker", "base alone: locomotion prior", …"""
+    base = "locomotion prior" if r.get("base", "loco") == "loco" else "Stage-2 tracker"
+    kind = r.get("kind", "residual")
+    if kind == "scratch":
+        return KIND_NAMES[kind]
+    if kind == "base":
+        return f"base alone: {base}"
+    return f"{KIND_NAMES.get(kind, kind)} ({base})"
+
+
 def table(results: list[dict]) -> str:
     lines = ["| method | mass (kg) | success | completion | avg length (s) | anchor pos (m) | "
              "joint pos (rad) | object rot (rad) | env-steps | iterations | breaking mass |",
@@ -193,7 +208,7 @@ def table(results: list[dict]) -> str:
         for mass, v in r["masses"].items():
             bm = r["breaking_mass"]
             lines.append(
-                f"| {r['kind']} | {mass} | {100 * v['success_rate']:.0f} % | "
+                f"| {method_label(r)} | {mass} | {100 * v['success_rate']:.0f} % | "
                 f"{100 * v['completion_rate']:.0f} % | {v['avg_length_s']:.2f} | "
                 f"{v['anchor_pos_error_m']:.3f} | {v['joint_pos_error_rad']:.3f} | "
                 f"{v['object_rot_error_rad']:.3f} | {r['env_steps']} | {r['iterations']} | "
@@ -201,8 +216,9 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def figure(results: list[dict], path: Path) -> Path:
-    """Object roll, pitch, yaw relative to the robot's base, one panel per method."""
+def figure(results: list[dict], path: Path, *, mass: float | None = None) -> Path:
+    """Object roll, pitch, yaw relative to the robot's base, one panel per method,
+    at ``mass`` (default: each result's first mass), the first trial's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -210,12 +226,17 @@ def figure(results: list[dict], path: Path) -> Path:
 
     fig, axes = plt.subplots(len(results), 1, figsize=(8, 2.5 * len(results)), squeeze=False)
     for ax, r in zip(axes[:, 0], results, strict=True):
-        mass, tr = next(iter(r["_traces"].items()))
+        traces = r["_traces"]
+        key = str(float(mass)) if mass is not None else next(iter(traces))
+        if key not in traces:
+            raise ValueError(f"{method_label(r)} was not evaluated at {mass} kg; it has "
+                             f"{', '.join(traces)}")
+        tr = traces[key]
         a = np.asarray(tr[0]) if tr and len(tr[0]) else np.zeros((1, 3))
         t = np.arange(len(a)) * CONTROL_DT
         for i, name in enumerate(("roll", "pitch", "yaw")):
             ax.plot(t, a[:, i], label=name)
-        ax.set_title(f"{r['kind']} ({mass} kg)")
+        ax.set_title(f"{method_label(r)} ({key} kg)")
         ax.set_ylabel("rad")
         ax.legend(loc="upper right")
     axes[-1, 0].set_xlabel("time (s)")
@@ -223,6 +244,40 @@ def figure(results: list[dict], path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def save(results: dict, out: Path) -> Path:
+    """results.json, traces.json (the figure's orientation traces), table.md, figure.png."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(as_json(results))
+    (out / "traces.json").write_text(json.dumps(results["_traces"]))
+    (out / "table.md").write_text(table([results]) + "\n")
+    figure([results], out / "figure.png")
+    return out
+
+
+def load(folder: Path) -> dict:
+    """An evaluation saved by ``save`` (``haul eval --out``)."""
+    folder = Path(folder)
+    try:
+        res = json.loads((folder / "results.json").read_text())
+        res["_traces"] = json.loads((folder / "traces.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{folder} does not hold a haul eval (results.json and traces.json): "
+                         f"{exc}") from None
+    return res
+
+
+def report(folders: list[Path], out: Path, *, mass: float | None = None) -> str:
+    """One table and one Figure-2 panel set over several evaluations."""
+    results = [load(f) for f in folders]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = table(results)
+    (out / "table.md").write_text(md + "\n")
+    figure(results, out / "figure.png", mass=mass)
+    return md
 
 
 def strip(results: dict) -> dict:

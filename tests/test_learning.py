@@ -245,6 +245,20 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
         assert f"{v['avg_length_s']:.2f}" in row
     assert table([doc]).strip() == md.strip()
     assert (out / "figure.png").stat().st_size > 1000
+    # haul report puts several evaluations in one table and one figure.
+    rep = tmp_path / "report"
+    r = subprocess.run([sys.executable, "-m", "datagen.cli", "report", str(out), str(out),
+                        "--out", str(rep), "--mass", "2"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = [line for line in (rep / "table.md").read_text().splitlines()
+            if line.startswith("| residual (locomotion prior) |")]
+    assert len(rows) == 4
+    assert (rep / "figure.png").stat().st_size > (out / "figure.png").stat().st_size
+    r = subprocess.run([sys.executable, "-m", "datagen.cli", "report", str(out), "--out",
+                        str(rep), "--mass", "4"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode != 0 and "not evaluated at 4" in r.stderr
 
 
 def test_tiny_tracker_finetune_trains_and_evaluates(short_recipe_text, tmp_path):
