@@ -25,6 +25,8 @@ def register(sub, rig_sub) -> None:
                    help="frozen base: loco (the locomotion prior) or a Stage-2 tracker "
                    "(policy.onnx or its run folder)")
     t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
+    t.add_argument("--mass-replay", type=float, default=0.25,
+                   help="share of episodes drawing any mass up to the curriculum's top")
     t.add_argument("--envs", type=int, help="parallel envs (base 64, others 32)")
     t.add_argument("--iterations", type=int, default=100)
     t.add_argument("--warm-start", type=int, default=150,
@@ -117,7 +119,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         meta = train(args.kind, dataset=Path(args.dataset[0]), out=out,
                      iterations=args.iterations, envs=args.envs or 32,
-                     mass_target=args.mass_target, base=args.base, resume=args.resume,
+                     mass_target=args.mass_target, mass_replay=args.mass_replay,
+                     base=args.base, resume=args.resume,
                      seed=args.seed, threads=args.threads)
     except TrainError as exc:
         raise CliError(str(exc)) from exc

@@ -49,10 +49,14 @@ class CurriculumConfig:
     window: int = 40
     max_failure: float = 0.2  # raise when fewer than this fraction failed
     min_mass: float = 0.05
+    # Share of episodes drawing from everything up to the current top mass, so
+    # lighter loads are not forgotten (session 3: at 2-3 kg a residual without
+    # it failed a quarter of 0.5-1 kg trials that its base alone completed).
+    replay: float = 0.25
 
     def __post_init__(self) -> None:
         if not (self.target_mass > 0 and self.width > 0 and self.step > 0
-                and 0 < self.max_failure < 1 and self.window >= 1):
+                and 0 < self.max_failure < 1 and self.window >= 1 and 0 <= self.replay <= 1):
             raise ValueError(f"invalid curriculum {self}")
 
 
@@ -89,7 +93,11 @@ class MassCurriculum:
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
         lo, hi = self.range
-        return rng.uniform(lo, hi, size=n)
+        m = rng.uniform(lo, hi, size=n)
+        if self.cfg.replay > 0:
+            light = rng.random(n) < self.cfg.replay
+            m[light] = rng.uniform(self.cfg.min_mass, hi, size=int(light.sum()))
+        return m
 
 
 @dataclass(frozen=True)

@@ -141,7 +141,8 @@ def load_tracker_actor(runner, onnx_path: str | Path) -> None:
 
 
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
-          mass_target: float = 5.0, base: str = "loco", resume: bool = False,
+          mass_target: float = 5.0, mass_replay: float = 0.25, base: str = "loco",
+          resume: bool = False,
           seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
     base = resolve_base(base)
     dataset = Path(dataset)
@@ -153,7 +154,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     motions = load_motions(dataset, episodes=train_eps)
     build = dataset_build(dataset)
     cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base, threads=threads,
-                                       curriculum={"target_mass": mass_target}))
+                                       curriculum={"target_mass": mass_target,
+                                                   "replay": mass_replay}))
     env = CarryEnv(motions, build, cfg)
     ppo = ppo or PPOConfig(seed=seed)
     tuned = cfg.actor_obs == "tracker"
@@ -191,7 +193,12 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         if frozen:
             n = min(n, warmup - it_now)
         set_actor_trainable(runner, not frozen)
+        before = set(out.glob("model_*.pt"))
         runner.learn(n)
+        # rsl-rl saves its own model_<it>.pt (numbered one lower than haul's);
+        # keep only haul's, so the latest checkpoint is unambiguous.
+        for extra in set(out.glob("model_*.pt")) - before:
+            extra.unlink()
         done += n
         if frozen and start_it + done >= warmup:
             reset_learning_rate(runner, ppo.learning_rate)

@@ -138,6 +138,18 @@ def test_curriculum_raises_only_when_its_condition_holds():
     assert [s[1] for s in c.schedule] == [0.0, 0.5, 1.0, 1.5, 2.0]
 
 
+def test_curriculum_replays_lighter_masses_when_asked():
+    rng = np.random.default_rng(0)
+    for replay, lo_seen in ((0.0, 2.0), (0.5, 0.05)):
+        c = MassCurriculum(CurriculumConfig(target_mass=5.0, start=2.0, replay=replay))
+        m = c.sample(rng, 4000)
+        assert m.max() <= 3.0 and abs(m.min() - lo_seen) < 0.02
+        if replay:
+            assert abs(np.mean(m < 2.0) - replay * 2 / 2.95) < 0.03
+    with pytest.raises(ValueError):
+        CurriculumConfig(replay=1.5)
+
+
 def test_success_counts_a_drop_at_29_s_as_failure():
     assert not is_success(29.0)
     assert is_success(31.0)
@@ -229,6 +241,7 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
     assert meta["iterations"] == 4 and (run / "model_4.pt").is_file()
+    assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
                         "--dataset", str(ds), "--masses", "1,2", "--episodes", "2",
