@@ -178,6 +178,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         if meta_path.is_file():
             prev = json.loads(meta_path.read_text())
             env.curriculum.lo = float(prev.get("curriculum_lo", env.curriculum.lo))
+            # Episode counts in the schedule continue across resumes.
+            env.curriculum.episodes = int(prev.get("curriculum_episodes", 0))
             env.curriculum.schedule = [tuple(x) for x in prev.get("curriculum_schedule", [])] \
                 or env.curriculum.schedule
             start_it = int(prev.get("iterations", 0))
@@ -210,6 +212,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             "env_steps": (start_it + done) * ppo.num_steps_per_env * envs,
             "wall_s": time.perf_counter() - t0 + prev_wall,
             "curriculum_lo": env.curriculum.lo,
+            "curriculum_episodes": env.curriculum.episodes,
             "curriculum_range": env.curriculum.range,
             "curriculum_schedule": env.curriculum.schedule,
             "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
