@@ -193,11 +193,12 @@ def method_label(r: dict) -> str:
     """"residual on the Stage-2 tracker", "base alone: locomotion prior", …"""
     base = "locomotion prior" if r.get("base", "loco") == "loco" else "Stage-2 tracker"
     kind = r.get("kind", "residual")
-    if kind == "scratch":
-        return KIND_NAMES[kind]
     if kind == "base":
         return f"base alone: {base}"
-    return f"{KIND_NAMES.get(kind, kind)} ({base})"
+    its = f", {r['iterations']} it" if r.get("iterations") else ""
+    if kind == "scratch":
+        return KIND_NAMES[kind] + its
+    return f"{KIND_NAMES.get(kind, kind)} ({base}){its}"
 
 
 def table(results: list[dict]) -> str:

@@ -265,7 +265,7 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     rows = [line for line in (rep / "table.md").read_text().splitlines()
-            if line.startswith("| residual (locomotion prior) |")]
+            if line.startswith("| residual (locomotion prior), 4 it |")]
     assert len(rows) == 4
     assert (rep / "figure.png").stat().st_size > (out / "figure.png").stat().st_size
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "report", str(out), "--out",
