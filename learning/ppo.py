@@ -91,6 +91,16 @@ def reset_learning_rate(runner, lr: float) -> None:
         g["lr"] = lr
 
 
+def learn(runner, iterations: int, run_dir: Path) -> None:
+    """``runner.learn`` that keeps only haul's checkpoints in ``run_dir``: rsl-rl
+    saves its own model_<it>.pt (numbered one lower than haul's), which would
+    make the latest checkpoint ambiguous."""
+    before = set(run_dir.glob("model_*.pt"))
+    runner.learn(iterations)
+    for extra in set(run_dir.glob("model_*.pt")) - before:
+        extra.unlink()
+
+
 def save_run_meta(run_dir: Path, meta: dict) -> None:
     (run_dir / "haul_run.json").write_text(json.dumps(meta, indent=2, default=str))
 

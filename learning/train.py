@@ -32,6 +32,7 @@ from learning.motion import load_motions
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
+    learn,
     make_runner,
     reset_learning_rate,
     save_run_meta,
@@ -124,20 +125,24 @@ def tracker_checkpoint(onnx_path: str | Path) -> Path:
     return cp
 
 
-def finetune_ppo(ppo: PPOConfig, onnx_path: str | Path) -> PPOConfig:
+def tracker_actor_state(onnx_path: str | Path) -> dict:
+    """The tracker's actor (weights, std, observation normalizer) from the
+    checkpoint its ONNX was exported from."""
+    return torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
+
+
+def finetune_ppo(ppo: PPOConfig, actor_state: dict) -> PPOConfig:
     """The residual's PPO settings with the tracker's own network shape and std."""
-    sd = torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
-    dims = tuple(int(sd[k].shape[0]) for k in sorted(
-        (k for k in sd if k.startswith("mlp.") and k.endswith(".weight")),
+    dims = tuple(int(actor_state[k].shape[0]) for k in sorted(
+        (k for k in actor_state if k.startswith("mlp.") and k.endswith(".weight")),
         key=lambda k: int(k.split(".")[1]))[:-1])
-    std = float(sd["distribution.std_param"].mean())
+    std = float(actor_state["distribution.std_param"].mean())
     return dataclasses.replace(ppo, hidden_dims=dims, init_std=std)
 
 
-def load_tracker_actor(runner, onnx_path: str | Path) -> None:
-    """Start the fine-tuned actor (weights, std, observation normalizer) at the tracker."""
-    sd = torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
-    runner.alg.actor.load_state_dict(sd)
+def load_tracker_actor(runner, actor_state: dict) -> None:
+    """Start the fine-tuned actor at the tracker."""
+    runner.alg.actor.load_state_dict(actor_state)
 
 
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
@@ -161,13 +166,14 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     tuned = cfg.actor_obs == "tracker"
     warmup = FINETUNE_CRITIC_WARMUP if tuned else 0
     if tuned:
-        ppo = dataclasses.replace(finetune_ppo(ppo, base), learning_rate=FINETUNE_LR)
+        tracker_state = tracker_actor_state(base)
+        ppo = dataclasses.replace(finetune_ppo(ppo, tracker_state), learning_rate=FINETUNE_LR)
     # Simulation threads own the cores during rollouts; torch gets them for the update.
     torch.set_num_threads(1)
     runner = make_runner(env, ppo, out, zero_last_layer=(kind != "scratch" and not tuned))
     update_with_threads(runner, threads)
     if tuned and not resume:
-        load_tracker_actor(runner, base)
+        load_tracker_actor(runner, tracker_state)
     meta_path = out / "haul_run.json"
     start_it = 0
     if resume:
@@ -195,12 +201,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         if frozen:
             n = min(n, warmup - it_now)
         set_actor_trainable(runner, not frozen)
-        before = set(out.glob("model_*.pt"))
-        runner.learn(n)
-        # rsl-rl saves its own model_<it>.pt (numbered one lower than haul's);
-        # keep only haul's, so the latest checkpoint is unambiguous.
-        for extra in set(out.glob("model_*.pt")) - before:
-            extra.unlink()
+        learn(runner, n, out)
         done += n
         if frozen and start_it + done >= warmup:
             reset_learning_rate(runner, ppo.learning_rate)

@@ -34,6 +34,7 @@ from learning.motion import Motion, load_motions
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
+    learn,
     make_runner,
     reset_learning_rate,
     save_run_meta,
@@ -285,13 +286,8 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             frozen = it_now < warmup_end
             set_actor_trainable(runner, not frozen)
             t_chunk = time.perf_counter()
-            before = set(out.glob("model_*.pt"))
             with contextlib.redirect_stdout(rsl_log):
-                runner.learn(n)
-            # rsl-rl saves its own model_<it>.pt files (numbered one lower than
-            # haul's); keep only haul's, so latest_checkpoint is unambiguous.
-            for extra in set(out.glob("model_*.pt")) - before:
-                extra.unlink()
+                learn(runner, n, out)
             done += n
             rate = n * ppo.num_steps_per_env * envs / (time.perf_counter() - t_chunk)
             runner.save(str(out / f"model_{start_it + done}.pt"))

@@ -196,7 +196,7 @@ def test_finetuned_tracker_starts_at_the_tracker_base(carry_env_parts, tmp_path)
 
     from learning.carry_env import CarryEnv, env_config
     from learning.ppo import PPOConfig, make_runner
-    from learning.train import finetune_ppo, kind_config, load_tracker_actor
+    from learning.train import finetune_ppo, kind_config, load_tracker_actor, tracker_actor_state
 
     motions, build = carry_env_parts
     base_cfg = env_config(num_envs=2, randomize=False, threads=1, base=str(TRACKER))
@@ -205,10 +205,11 @@ def test_finetuned_tracker_starts_at_the_tracker_base(carry_env_parts, tmp_path)
     a = CarryEnv(motions, build, base_cfg, eval_mass=1.0)  # the tracker base, zero residual
     b = CarryEnv(motions, build, tuned_cfg, eval_mass=1.0)
     assert b.obs["actor"].shape == (2, 163)
-    ppo = finetune_ppo(PPOConfig(), TRACKER)
+    state = tracker_actor_state(TRACKER)
+    ppo = finetune_ppo(PPOConfig(), state)
     assert ppo.hidden_dims == (512, 256, 128)
     runner = make_runner(b, ppo, tmp_path, zero_last_layer=False)
-    load_tracker_actor(runner, TRACKER)
+    load_tracker_actor(runner, state)
     policy = runner.get_inference_policy()
     for _ in range(10):
         with torch.inference_mode():
