@@ -214,4 +214,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Under ``python -m`` this file is __main__; the command modules import
+    # datagen.cli, whose CliError only datagen.cli.main catches.
+    from datagen import cli
+
+    sys.exit(cli.main())

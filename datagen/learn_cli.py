@@ -27,6 +27,16 @@ def register(sub, rig_sub) -> None:
     t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
     t.add_argument("--mass-replay", type=float, default=0.25,
                    help="share of episodes drawing any mass up to the curriculum's top")
+    for part, default in (("leg", 0.05), ("waist", 0.25), ("arm", 0.3)):
+        t.add_argument(f"--{part}-scale", type=float,
+                       help=f"residual: rad of joint target per unit action on the {part} "
+                       f"joints (default {default}; a resumed run keeps its own)")
+    t.add_argument("--curriculum-failure", type=float,
+                   help="raise the mass when fewer than this share of recent episodes "
+                   "failed (default 0.2; a resumed run keeps its own)")
+    t.add_argument("--init-from", metavar="CHECKPOINT",
+                   help="residual: start a new run at another residual run's model_*.pt "
+                   "(its iterations count in this run's budget), e.g. with new scales")
     t.add_argument("--envs", type=int, help="parallel envs (base 64, others 32)")
     t.add_argument("--iterations", type=int, default=100)
     t.add_argument("--warm-start", type=int, default=150,
@@ -121,7 +131,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                      iterations=args.iterations, envs=args.envs or 32,
                      mass_target=args.mass_target, mass_replay=args.mass_replay,
                      base=args.base, resume=args.resume,
-                     seed=args.seed, threads=args.threads)
+                     seed=args.seed, threads=args.threads,
+                     scales={"leg_scale": args.leg_scale, "waist_scale": args.waist_scale,
+                             "arm_scale": args.arm_scale},
+                     start_from=args.init_from, curriculum_failure=args.curriculum_failure)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "

@@ -122,8 +122,14 @@ class CarryEnvConfig:
     # Training episodes from random start points; evaluation runs whole
     # references. Short episodes give the curriculum more decisions per budget.
     episode_s: float = 10.0
-    leg_scale: float = 0.05  # rad per unit residual on legs and waist
+    leg_scale: float = 0.05  # rad per unit residual on hips, knees and ankles
     arm_scale: float = 0.3  # rad per unit residual on arms
+    # The waist carries the payload's moment: 5 kg held 0.35 m ahead is about
+    # 17 N·m at waist pitch (kp 28.5), a 0.6 rad target offset. At the legs'
+    # 0.05 rad per unit that is 12 units, past the ±10 action clip (session 4:
+    # the 400- and 1,000-iteration residuals lost 5 kg frames within 1.7 s,
+    # the waist bent and the frame sank). Runs before session 4 used leg_scale.
+    waist_scale: float = 0.25
     max_object_error: float = 0.25  # m, heading frame
     max_object_rot_error: float = 1.0  # rad
     min_pelvis_height: float = 0.55
@@ -155,9 +161,40 @@ class CarryEnvConfig:
         if self.actor_obs == "tracker" and (self.residual or self.base == "loco"):
             raise ValueError("actor_obs='tracker' fine-tunes a Stage-2 tracker: it needs "
                              "residual=False and a tracker ONNX as base, not 'loco'")
+        if min(self.leg_scale, self.arm_scale, self.waist_scale) <= 0:
+            raise ValueError(f"residual scales must be positive, got leg {self.leg_scale}, "
+                             f"arm {self.arm_scale}, waist {self.waist_scale}")
         if self.num_envs < 1 or self.threads < 1 or self.episode_s <= 0:
             raise ValueError(f"num_envs, threads and episode_s must be positive, got "
                              f"{self.num_envs}, {self.threads}, {self.episode_s}")
+
+
+def residual_scale(cfg: CarryEnvConfig) -> np.ndarray:
+    """Radians of joint target per unit of residual action, per joint."""
+    scale = np.full(g1.NUM_JOINTS, cfg.leg_scale)
+    scale[list(g1.WAIST_JOINTS)] = cfg.waist_scale
+    scale[list(g1.ARM_JOINTS)] = cfg.arm_scale
+    return scale
+
+
+# Where the last action sits in the carry observation (actor and critic alike):
+# after gravity, angular and linear velocity, joint positions and velocities.
+LAST_ACTION_OBS = slice(9 + 2 * g1.NUM_JOINTS, 9 + 3 * g1.NUM_JOINTS)
+
+# What a run's policy was trained against, beyond randomization and episode
+# settings: evaluation and --resume rebuild these from the run's record.
+RECORDED_FIELDS = ("leg_scale", "arm_scale", "waist_scale", "max_object_error",
+                   "max_object_rot_error", "min_pelvis_height", "weld_solref")
+
+
+def recorded_overrides(env_config: dict) -> dict:
+    """The RECORDED_FIELDS of a run's haul_run.json ``env_config``, so a policy
+    runs with the action scales and limits it was trained with."""
+    out = {k: (tuple(v) if isinstance(v, list) else v)
+           for k, v in env_config.items() if k in RECORDED_FIELDS}
+    if "leg_scale" in out and "waist_scale" not in out:
+        out["waist_scale"] = out["leg_scale"]  # runs before session 4
+    return out
 
 
 class CarryEnv:
@@ -192,8 +229,7 @@ class CarryEnv:
         self.frames = MotionFrames(motions)
         self.curriculum = MassCurriculum(cfg.curriculum)
         self._tracker_scale = action_scale()
-        self.scale = np.full(g1.NUM_JOINTS, cfg.leg_scale)
-        self.scale[list(g1.ARM_JOINTS)] = cfg.arm_scale
+        self.scale = residual_scale(cfg)
         self.pool = ThreadPoolExecutor(cfg.threads) if cfg.threads > 1 else None
         self.arm_dofs = self.rig.qvel_adr[list(g1.ARM_JOINTS)]
         mm = self.rig.model

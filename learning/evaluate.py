@@ -22,7 +22,7 @@ import torch
 
 from datagen.rig import CONTROL_DT
 from datagen.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
-from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig
+from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig, recorded_overrides
 from learning.motion import load_motions
 from learning.rollouts import RolloutRecorder
 
@@ -96,6 +96,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     motions = load_motions(dataset, episodes=held)
     build = dataset_build(dataset)
     trials = trial_starts([mo.length for mo in motions], episodes)
+    recorded = recorded_overrides(meta.get("env_config", {})) if checkpoint else {}
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
                      "kind": meta.get("kind", "base"), "masses": {},
                      "env_steps": meta.get("env_steps", 0),
@@ -108,7 +109,8 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
         cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
                           CarryEnvConfig(num_envs=len(trials), randomize=False,
                                          episode_s=max_s, base=base,
-                                         curriculum=CurriculumConfig(target_mass=max(mass, 0.1))))
+                                         curriculum=CurriculumConfig(target_mass=max(mass, 0.1)),
+                                         **recorded))
         env = CarryEnv(motions, build, cfg, eval_mass=mass)
         env._reset(np.arange(len(trials)), starts=np.array([s for _, s in trials]),
                    motion_ids=np.array([m for m, _ in trials]))

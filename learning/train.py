@@ -27,7 +27,14 @@ from pathlib import Path
 
 import torch
 
-from learning.carry_env import CarryEnv, CarryEnvConfig, env_config
+from learning.carry_env import (
+    LAST_ACTION_OBS,
+    CarryEnv,
+    CarryEnvConfig,
+    env_config,
+    recorded_overrides,
+    residual_scale,
+)
 from learning.motion import load_motions
 from learning.ppo import (
     PPOConfig,
@@ -145,9 +152,55 @@ def load_tracker_actor(runner, actor_state: dict) -> None:
     runner.alg.actor.load_state_dict(actor_state)
 
 
+def rescaled_residual_state(state: dict, ratio: torch.Tensor, *, eps: float,
+                            critic: bool = False) -> dict:
+    """A residual's actor (or critic) state for a new per-joint action scale:
+    ``ratio`` = old scale / new scale per joint. The actor's mean and std and
+    both networks' view of the last action are rescaled, so the policy acts
+    the same in radians as it did before. ``eps``: the observation
+    normalizer's, added to its std (rsl-rl), made up for in the first layer."""
+    out = {k: v.clone() for k, v in state.items()}
+    layers = sorted((k for k in out if k.startswith("mlp.") and k.endswith(".weight")),
+                    key=lambda k: int(k.split(".")[1]))
+    std = out["obs_normalizer._std"][0, LAST_ACTION_OBS].clone()
+    out[layers[0]][:, LAST_ACTION_OBS] *= (std * ratio + eps) / (ratio * (std + eps))
+    for key in ("obs_normalizer._mean", "obs_normalizer._std"):
+        out[key][..., LAST_ACTION_OBS] *= ratio
+    out["obs_normalizer._var"][..., LAST_ACTION_OBS] *= ratio ** 2
+    if not critic:
+        out[layers[-1]] *= ratio[:, None]
+        out[layers[-1].replace("weight", "bias")] *= ratio
+        out["distribution.std_param"] *= ratio
+    return out
+
+
+def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> dict:
+    """Start a residual run at another run's checkpoint, its action scales
+    carried over to ``cfg``'s; returns the parent's record."""
+    meta_path = Path(checkpoint).parent / "haul_run.json"
+    if not Path(checkpoint).is_file() or not meta_path.is_file():
+        raise TrainError(f"--init-from {checkpoint}: needs a model_*.pt beside its haul_run.json")
+    parent = json.loads(meta_path.read_text())
+    if kind != "residual" or parent.get("kind") != "residual":
+        raise TrainError(f"--init-from continues a residual run with new action scales; got "
+                         f"{kind} from a {parent.get('kind')} run")
+    if resolve_base(parent["env_config"].get("base", "loco")) != resolve_base(cfg.base):
+        raise TrainError(f"--init-from {checkpoint}: its base is {parent['env_config'].get('base')},"
+                         f" this run's is {cfg.base}")
+    old = dataclasses.replace(cfg, **recorded_overrides(parent["env_config"]))
+    ratio = torch.as_tensor(residual_scale(old) / residual_scale(cfg), dtype=torch.float32)
+    state = torch.load(checkpoint, weights_only=False)
+    for net, key, critic in ((runner.alg.actor, "actor_state_dict", False),
+                             (runner.alg.critic, "critic_state_dict", True)):
+        net.load_state_dict(rescaled_residual_state(state[key], ratio, critic=critic,
+                                                    eps=net.obs_normalizer.eps))
+    return parent
+
+
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
           mass_target: float = 5.0, mass_replay: float = 0.25, base: str = "loco",
-          resume: bool = False,
+          resume: bool = False, scales: dict[str, float] | None = None,
+          start_from: Path | None = None, curriculum_failure: float | None = None,
           seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
     base = resolve_base(base)
     dataset = Path(dataset)
@@ -158,9 +211,28 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     train_eps, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=train_eps)
     build = dataset_build(dataset)
-    cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base, threads=threads,
-                                       curriculum={"target_mass": mass_target,
-                                                   "replay": mass_replay}))
+    meta_path = out / "haul_run.json"
+    prev = json.loads(meta_path.read_text()) if resume and meta_path.is_file() else {}
+    if start_from is not None and resume:
+        raise TrainError("--init-from starts a new run; --resume continues one: pick one")
+    prev_cur = prev.get("env_config", {}).get("curriculum", {})
+    failure = ({"max_failure": curriculum_failure} if curriculum_failure is not None
+               else {"max_failure": prev_cur["max_failure"]} if prev_cur else {})
+    # A resumed policy keeps the action scales and limits it was trained with.
+    recorded = recorded_overrides(prev.get("env_config", {}))
+    asked = {k: v for k, v in (scales or {}).items() if v is not None}
+    changed = {k: (recorded[k], v) for k, v in asked.items() if k in recorded and recorded[k] != v}
+    if changed:
+        raise TrainError(f"--resume: {out} was trained with {changed} (recorded, asked); "
+                         "a residual's scale cannot change mid-run")
+    try:
+        cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base, threads=threads,
+                                           curriculum={"target_mass": mass_target,
+                                                       "replay": mass_replay,
+                                                       **failure},
+                                           **{**asked, **recorded}))
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
     env = CarryEnv(motions, build, cfg)
     ppo = ppo or PPOConfig(seed=seed)
     tuned = cfg.actor_obs == "tracker"
@@ -174,15 +246,30 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     update_with_threads(runner, threads)
     if tuned and not resume:
         load_tracker_actor(runner, tracker_state)
-    meta_path = out / "haul_run.json"
     start_it = 0
+    changes = list(prev.get("schedule_changes", []))
+    if start_from is not None:
+        parent = init_from(runner, Path(start_from), cfg, kind)
+        # The parent's iterations count in this run's budget and numbering.
+        start_it = int(parent["iterations"])
+        env.curriculum.lo = float(parent.get("curriculum_lo", env.curriculum.lo))
+        env.curriculum.episodes = int(parent.get("curriculum_episodes", 0))
+        env.curriculum.schedule = [tuple(x) for x in parent.get("curriculum_schedule", [])] \
+            or env.curriculum.schedule
+        changes = list(parent.get("schedule_changes", [])) + [{
+            "iteration": start_it,
+            "change": f"started from {start_from} (its {start_it} iterations counted here) with "
+                      f"residual scales {recorded_overrides(parent['env_config'])} -> "
+                      f"{recorded_overrides(dataclasses.asdict(cfg))}, curriculum "
+                      f"max_failure {parent['env_config']['curriculum']['max_failure']} -> "
+                      f"{cfg.curriculum.max_failure}"}]
+        prev = {"wall_s": parent.get("wall_s", 0.0)}
     if resume:
         cp = latest_checkpoint(out)
         if cp is None:
             raise TrainError(f"--resume: {out} has no model_*.pt checkpoint")
         runner.load(str(cp))
-        if meta_path.is_file():
-            prev = json.loads(meta_path.read_text())
+        if prev:
             env.curriculum.lo = float(prev.get("curriculum_lo", env.curriculum.lo))
             # Episode counts in the schedule continue across resumes.
             env.curriculum.episodes = int(prev.get("curriculum_episodes", 0))
@@ -190,8 +277,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                 or env.curriculum.schedule
             start_it = int(prev.get("iterations", 0))
     t0 = time.perf_counter()
-    prev_wall = (json.loads(meta_path.read_text()).get("wall_s", 0.0)
-                 if resume and meta_path.is_file() else 0.0)
+    prev_wall = float(prev.get("wall_s", 0.0))
     chunk = max(1, ppo.save_interval)
     done = 0
     while done < iterations:
@@ -218,6 +304,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             "curriculum_schedule": env.curriculum.schedule,
             "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
             "critic_warmup_iterations": warmup,
+            "schedule_changes": changes,
             "object_build": str(build.dir),
         }
         save_run_meta(out, meta)

@@ -161,6 +161,24 @@ def test_breaking_mass():
     assert breaking_mass({1.0: 0.25}) is None
 
 
+def test_residual_scales_per_joint_group_and_from_a_run_record():
+    from datagen import g1
+    from learning.carry_env import CarryEnvConfig, recorded_overrides, residual_scale
+
+    scale = residual_scale(CarryEnvConfig(leg_scale=0.1, waist_scale=0.2, arm_scale=0.3))
+    np.testing.assert_array_equal(scale[list(g1.LEG_JOINTS)], 0.1)
+    np.testing.assert_array_equal(scale[list(g1.WAIST_JOINTS)], 0.2)
+    np.testing.assert_array_equal(scale[list(g1.ARM_JOINTS)], 0.3)
+    # A record from before the waist had its own scale: the waist used the legs'.
+    old = recorded_overrides({"leg_scale": 0.05, "arm_scale": 0.3, "threads": 1,
+                              "weld_solref": [0.05, 1.0], "randomize": True})
+    assert old == {"leg_scale": 0.05, "arm_scale": 0.3, "waist_scale": 0.05,
+                   "weld_solref": (0.05, 1.0)}
+    assert recorded_overrides({"leg_scale": 0.05, "waist_scale": 0.25})["waist_scale"] == 0.25
+    with pytest.raises(ValueError, match="scales must be positive"):
+        CarryEnvConfig(waist_scale=0.0)
+
+
 @pytest.fixture(scope="module")
 def carry_env_parts(short_dataset):
     from learning.motion import load_motions
@@ -223,6 +241,46 @@ def test_finetuned_tracker_starts_at_the_tracker_base(carry_env_parts, tmp_path)
         dataclasses.replace(base_cfg, actor_obs="tracker")  # still a residual: refused
 
 
+def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts, tmp_path):
+    """--init-from with a larger waist scale: the started policy's joint targets
+    (mean action × scale) and its noise in radians are those of its parent."""
+    from learning.carry_env import CarryEnv, env_config, residual_scale
+    from learning.ppo import PPOConfig, make_runner
+    from learning.train import init_from
+
+    parent = ROOT / "learning" / "checkpoints" / "residual_tracker_1000" / "model_1000.pt"
+    meta = json.loads((parent.parent / "haul_run.json").read_text())
+    assert "waist_scale" not in meta["env_config"]  # recorded before the waist had its own
+    motions, build = carry_env_parts
+    old_cfg = env_config(num_envs=2, randomize=False, threads=1, base=str(TRACKER),
+                         waist_scale=meta["env_config"]["leg_scale"])
+    new_cfg = env_config(num_envs=2, randomize=False, threads=1, base=str(TRACKER),
+                         waist_scale=0.25)
+    a = CarryEnv(motions, build, old_cfg, eval_mass=2.0)
+    b = CarryEnv(motions, build, new_cfg, eval_mass=2.0)
+    ra = make_runner(a, PPOConfig(), tmp_path / "a", zero_last_layer=False)
+    ra.load(str(parent))
+    rb = make_runner(b, PPOConfig(), tmp_path / "b", zero_last_layer=False)
+    init_from(rb, parent, new_cfg, "residual")
+    pa, pb = ra.get_inference_policy(), rb.get_inference_policy()
+    ratio = torch.as_tensor(residual_scale(old_cfg) / residual_scale(new_cfg),
+                            dtype=torch.float32)
+    moved = 0.0
+    for _ in range(5):
+        with torch.inference_mode():
+            act_a, act_b = pa(a.obs), pb(b.obs)
+        ta = a.targets_for(act_a.numpy().astype(np.float64))
+        np.testing.assert_allclose(b.targets_for(act_b.numpy().astype(np.float64)), ta,
+                                   atol=1e-5)
+        moved = max(moved, float(np.abs(ta - a.base_targets).max()))
+        a.step(act_a)
+        b.step(act_a * ratio)  # the same targets, so both scenes stay identical
+    assert moved > 0.01  # the parent's residual is not zero: the check has teeth
+    std_a = ra.alg.actor.distribution.std_param.detach().numpy() * residual_scale(old_cfg)
+    std_b = rb.alg.actor.distribution.std_param.detach().numpy() * residual_scale(new_cfg)
+    np.testing.assert_allclose(std_b, std_a, rtol=1e-6)
+
+
 def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_path):
     # Training holds out the last 2 episodes for evaluation, so give it 3.
     from datagen.generate import generate
@@ -234,14 +292,21 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     run = tmp_path / "run"
     base = [sys.executable, "-m", "datagen.cli", "train", "residual", "--dataset", str(ds),
             "--envs", "4", "--iterations", "2", "--out", str(run)]
-    r = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(base + ["--waist-scale", "0.2"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (run / "model_2.pt").is_file()
+    # A resume cannot change the residual's scale; left out, the recorded one holds.
+    r = subprocess.run(base + ["--resume", "--waist-scale", "0.3"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2 and "waist_scale" in r.stderr, r.stderr[-3000:]
+    assert not (run / "model_4.pt").exists()
     r = subprocess.run(base + ["--resume"], cwd=ROOT, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
     assert meta["iterations"] == 4 and (run / "model_4.pt").is_file()
+    assert meta["env_config"]["waist_scale"] == 0.2
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
