@@ -201,6 +201,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
           mass_target: float = 5.0, mass_replay: float = 0.25, base: str = "loco",
           resume: bool = False, scales: dict[str, float] | None = None,
           start_from: Path | None = None, curriculum_failure: float | None = None,
+          episode_s: float | None = None,
           seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
     base = resolve_base(base)
     dataset = Path(dataset)
@@ -230,7 +231,9 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                                            curriculum={"target_mass": mass_target,
                                                        "replay": mass_replay,
                                                        **failure},
-                                           **{**asked, **recorded}))
+                                           **{**asked, **recorded},
+                                           episode_s=float(episode_s or prev.get(
+                                               "env_config", {}).get("episode_s", 10.0))))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
     env = CarryEnv(motions, build, cfg)
@@ -248,6 +251,16 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         load_tracker_actor(runner, tracker_state)
     start_it = 0
     changes = list(prev.get("schedule_changes", []))
+    prev_ep = prev.get("env_config", {}).get("episode_s")
+    if prev_ep is not None and prev_ep != cfg.episode_s:
+        changes.append({"iteration": int(prev.get("iterations", 0)),
+                        "change": f"resumed with training episodes of {cfg.episode_s} s "
+                                  f"(were {prev_ep} s)"})
+    for key in ("max_failure", "replay"):
+        if prev_cur and prev_cur.get(key) != getattr(cfg.curriculum, key):
+            changes.append({"iteration": int(prev.get("iterations", 0)),
+                            "change": f"resumed with curriculum {key} {prev_cur.get(key)} -> "
+                                      f"{getattr(cfg.curriculum, key)}"})
     if start_from is not None:
         parent = init_from(runner, Path(start_from), cfg, kind)
         # The parent's iterations count in this run's budget and numbering.

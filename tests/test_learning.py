@@ -301,12 +301,17 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "waist_scale" in r.stderr, r.stderr[-3000:]
     assert not (run / "model_4.pt").exists()
-    r = subprocess.run(base + ["--resume"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
     assert meta["iterations"] == 4 and (run / "model_4.pt").is_file()
     assert meta["env_config"]["waist_scale"] == 0.2
+    assert meta["env_config"]["episode_s"] == 3.0
+    assert meta["env_config"]["curriculum"]["max_failure"] == 0.3
+    changes = [c["change"] for c in meta["schedule_changes"]]
+    assert len(changes) == 2 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
+    assert "episodes of 3.0 s" in changes[0] and "max_failure 0.2 -> 0.3" in changes[1]
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
