@@ -275,7 +275,9 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                       f"residual scales {recorded_overrides(parent['env_config'])} -> "
                       f"{recorded_overrides(dataclasses.asdict(cfg))}, curriculum "
                       f"max_failure {parent['env_config']['curriculum']['max_failure']} -> "
-                      f"{cfg.curriculum.max_failure}"}]
+                      f"{cfg.curriculum.max_failure}, replay "
+                      f"{parent['env_config']['curriculum'].get('replay')} -> "
+                      f"{cfg.curriculum.replay}"}]
         prev = {"wall_s": parent.get("wall_s", 0.0)}
     if resume:
         cp = latest_checkpoint(out)
