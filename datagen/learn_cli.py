@@ -25,8 +25,9 @@ def register(sub, rig_sub) -> None:
                    help="frozen base: loco (the locomotion prior) or a Stage-2 tracker "
                    "(policy.onnx or its run folder)")
     t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
-    t.add_argument("--mass-replay", type=float, default=0.25,
-                   help="share of episodes drawing any mass up to the curriculum's top")
+    t.add_argument("--mass-replay", type=float,
+                   help="share of episodes drawing any mass up to the curriculum's top "
+                   "(default 0.25; a resumed run keeps its own)")
     for part, default in (("leg", 0.05), ("waist", 0.25), ("arm", 0.3)):
         t.add_argument(f"--{part}-scale", type=float,
                        help=f"residual: rad of joint target per unit action on the {part} "

@@ -198,7 +198,7 @@ def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> dict:
 
 
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
-          mass_target: float = 5.0, mass_replay: float = 0.25, base: str = "loco",
+          mass_target: float = 5.0, mass_replay: float | None = None, base: str = "loco",
           resume: bool = False, scales: dict[str, float] | None = None,
           start_from: Path | None = None, curriculum_failure: float | None = None,
           episode_s: float | None = None,
@@ -229,7 +229,10 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     try:
         cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base, threads=threads,
                                            curriculum={"target_mass": mass_target,
-                                                       "replay": mass_replay,
+                                                       # A resume keeps the run's share.
+                                                       "replay": float(
+                                                           mass_replay if mass_replay is not None
+                                                           else prev_cur.get("replay", 0.25)),
                                                        **failure},
                                            **{**asked, **recorded},
                                            episode_s=float(episode_s or prev.get(

@@ -292,8 +292,8 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     run = tmp_path / "run"
     base = [sys.executable, "-m", "datagen.cli", "train", "residual", "--dataset", str(ds),
             "--envs", "4", "--iterations", "2", "--out", str(run)]
-    r = subprocess.run(base + ["--waist-scale", "0.2"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(base + ["--waist-scale", "0.2", "--mass-replay", "0.4"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (run / "model_2.pt").is_file()
     # A resume cannot change the residual's scale; left out, the recorded one holds.
@@ -309,6 +309,7 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["env_config"]["waist_scale"] == 0.2
     assert meta["env_config"]["episode_s"] == 3.0
     assert meta["env_config"]["curriculum"]["max_failure"] == 0.3
+    assert meta["env_config"]["curriculum"]["replay"] == 0.4  # kept: not asked to change
     changes = [c["change"] for c in meta["schedule_changes"]]
     assert len(changes) == 2 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
     assert "episodes of 3.0 s" in changes[0] and "max_failure 0.2 -> 0.3" in changes[1]
