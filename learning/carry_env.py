@@ -91,6 +91,13 @@ class MassCurriculum:
             return True
         return False
 
+    def restore(self, record: dict) -> None:
+        """Continue from a run's haul_run.json: the range reached, and the
+        schedule with its episode counts."""
+        self.lo = float(record.get("curriculum_lo", self.lo))
+        self.episodes = int(record.get("curriculum_episodes", 0))
+        self.schedule = [tuple(x) for x in record.get("curriculum_schedule", [])] or self.schedule
+
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
         lo, hi = self.range
         m = rng.uniform(lo, hi, size=n)

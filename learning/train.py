@@ -31,6 +31,7 @@ from learning.carry_env import (
     LAST_ACTION_OBS,
     CarryEnv,
     CarryEnvConfig,
+    CurriculumConfig,
     env_config,
     recorded_overrides,
     residual_scale,
@@ -138,11 +139,15 @@ def tracker_actor_state(onnx_path: str | Path) -> dict:
     return torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
 
 
+def mlp_weight_keys(state: dict) -> list[str]:
+    """An rsl-rl MLPModel state's linear-layer weight keys, input layer first."""
+    return sorted((k for k in state if k.startswith("mlp.") and k.endswith(".weight")),
+                  key=lambda k: int(k.split(".")[1]))
+
+
 def finetune_ppo(ppo: PPOConfig, actor_state: dict) -> PPOConfig:
     """The residual's PPO settings with the tracker's own network shape and std."""
-    dims = tuple(int(actor_state[k].shape[0]) for k in sorted(
-        (k for k in actor_state if k.startswith("mlp.") and k.endswith(".weight")),
-        key=lambda k: int(k.split(".")[1]))[:-1])
+    dims = tuple(int(actor_state[k].shape[0]) for k in mlp_weight_keys(actor_state)[:-1])
     std = float(actor_state["distribution.std_param"].mean())
     return dataclasses.replace(ppo, hidden_dims=dims, init_std=std)
 
@@ -160,8 +165,7 @@ def rescaled_residual_state(state: dict, ratio: torch.Tensor, *, eps: float,
     the same in radians as it did before. ``eps``: the observation
     normalizer's, added to its std (rsl-rl), made up for in the first layer."""
     out = {k: v.clone() for k, v in state.items()}
-    layers = sorted((k for k in out if k.startswith("mlp.") and k.endswith(".weight")),
-                    key=lambda k: int(k.split(".")[1]))
+    layers = mlp_weight_keys(out)
     std = out["obs_normalizer._std"][0, LAST_ACTION_OBS].clone()
     out[layers[0]][:, LAST_ACTION_OBS] *= (std * ratio + eps) / (ratio * (std + eps))
     for key in ("obs_normalizer._mean", "obs_normalizer._std"):
@@ -216,27 +220,32 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     prev = json.loads(meta_path.read_text()) if resume and meta_path.is_file() else {}
     if start_from is not None and resume:
         raise TrainError("--init-from starts a new run; --resume continues one: pick one")
-    prev_cur = prev.get("env_config", {}).get("curriculum", {})
-    failure = ({"max_failure": curriculum_failure} if curriculum_failure is not None
-               else {"max_failure": prev_cur["max_failure"]} if prev_cur else {})
+    prev_cfg = prev.get("env_config", {})
+    prev_cur = prev_cfg.get("curriculum", {})
+
+    def kept(asked_value, recorded_value, default):
+        """A resume keeps the run's setting unless asked for another."""
+        if asked_value is not None:
+            return float(asked_value)
+        return float(recorded_value if recorded_value is not None else default)
+
+    defaults = CurriculumConfig()
+    replay = kept(mass_replay, prev_cur.get("replay"), defaults.replay)
+    max_failure = kept(curriculum_failure, prev_cur.get("max_failure"), defaults.max_failure)
+    episode_s = kept(episode_s, prev_cfg.get("episode_s"), CarryEnvConfig.episode_s)
     # A resumed policy keeps the action scales and limits it was trained with.
-    recorded = recorded_overrides(prev.get("env_config", {}))
+    recorded = recorded_overrides(prev_cfg)
     asked = {k: v for k, v in (scales or {}).items() if v is not None}
     changed = {k: (recorded[k], v) for k, v in asked.items() if k in recorded and recorded[k] != v}
     if changed:
         raise TrainError(f"--resume: {out} was trained with {changed} (recorded, asked); "
                          "a residual's scale cannot change mid-run")
     try:
-        cfg = kind_config(kind, env_config(num_envs=envs, seed=seed, base=base, threads=threads,
-                                           curriculum={"target_mass": mass_target,
-                                                       # A resume keeps the run's share.
-                                                       "replay": float(
-                                                           mass_replay if mass_replay is not None
-                                                           else prev_cur.get("replay", 0.25)),
-                                                       **failure},
-                                           **{**asked, **recorded},
-                                           episode_s=float(episode_s or prev.get(
-                                               "env_config", {}).get("episode_s", 10.0))))
+        cfg = kind_config(kind, env_config(
+            num_envs=envs, seed=seed, base=base, threads=threads, episode_s=episode_s,
+            curriculum={"target_mass": mass_target, "replay": replay,
+                        "max_failure": max_failure},
+            **{**asked, **recorded}))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
     env = CarryEnv(motions, build, cfg)
@@ -254,24 +263,22 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         load_tracker_actor(runner, tracker_state)
     start_it = 0
     changes = list(prev.get("schedule_changes", []))
-    prev_ep = prev.get("env_config", {}).get("episode_s")
+    resumed_at = int(prev.get("iterations", 0))
+    prev_ep = prev_cfg.get("episode_s")
     if prev_ep is not None and prev_ep != cfg.episode_s:
-        changes.append({"iteration": int(prev.get("iterations", 0)),
+        changes.append({"iteration": resumed_at,
                         "change": f"resumed with training episodes of {cfg.episode_s} s "
                                   f"(were {prev_ep} s)"})
     for key in ("max_failure", "replay"):
         if prev_cur and prev_cur.get(key) != getattr(cfg.curriculum, key):
-            changes.append({"iteration": int(prev.get("iterations", 0)),
+            changes.append({"iteration": resumed_at,
                             "change": f"resumed with curriculum {key} {prev_cur.get(key)} -> "
                                       f"{getattr(cfg.curriculum, key)}"})
     if start_from is not None:
         parent = init_from(runner, Path(start_from), cfg, kind)
         # The parent's iterations count in this run's budget and numbering.
         start_it = int(parent["iterations"])
-        env.curriculum.lo = float(parent.get("curriculum_lo", env.curriculum.lo))
-        env.curriculum.episodes = int(parent.get("curriculum_episodes", 0))
-        env.curriculum.schedule = [tuple(x) for x in parent.get("curriculum_schedule", [])] \
-            or env.curriculum.schedule
+        env.curriculum.restore(parent)
         changes = list(parent.get("schedule_changes", [])) + [{
             "iteration": start_it,
             "change": f"started from {start_from} (its {start_it} iterations counted here) with "
@@ -288,11 +295,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             raise TrainError(f"--resume: {out} has no model_*.pt checkpoint")
         runner.load(str(cp))
         if prev:
-            env.curriculum.lo = float(prev.get("curriculum_lo", env.curriculum.lo))
             # Episode counts in the schedule continue across resumes.
-            env.curriculum.episodes = int(prev.get("curriculum_episodes", 0))
-            env.curriculum.schedule = [tuple(x) for x in prev.get("curriculum_schedule", [])] \
-                or env.curriculum.schedule
+            env.curriculum.restore(prev)
             start_it = int(prev.get("iterations", 0))
     t0 = time.perf_counter()
     prev_wall = float(prev.get("wall_s", 0.0))
