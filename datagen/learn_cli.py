@@ -64,7 +64,8 @@ def register(sub, rig_sub) -> None:
     e.add_argument("--base", default="loco",
                    help="with 'base': which base runs alone (loco or a tracker policy.onnx)")
     e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
-    e.add_argument("--out", help="folder for results.json, table.md and figure.png")
+    e.add_argument("--out", help="folder for results.json, table.md and figure.png (default "
+                   "runs/eval/<run folder>-<checkpoint>, never a delivered run's eval/)")
     e.add_argument("--rollouts", metavar="DIR",
                    help="also save every trial as a haul dataset (haul view DIR --compare REF)")
     e.add_argument("--json", action="store_true")
@@ -196,7 +197,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                        rollouts=Path(args.rollouts) if args.rollouts else None)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
-    out = Path(args.out) if args.out else (cp.parent / "eval" if cp else Path("runs/base_eval"))
+    # The default stays under runs/ so a quick check never overwrites the
+    # evaluation committed beside a delivered checkpoint.
+    out = Path(args.out) if args.out else (
+        Path("runs/eval") / f"{cp.parent.name}-{cp.stem}" if cp else Path("runs/base_eval"))
     save(res, out)
     if args.json:
         _emit_json(strip(res))
@@ -253,7 +257,7 @@ def _eval_tracker(args: argparse.Namespace) -> int:
         doc = evaluate_tracker(policy, motions)
     except (TrackingPolicyError, MotionError, TrainError) as exc:
         raise CliError(str(exc)) from exc
-    out = Path(args.out) if args.out else policy.parent / "eval"
+    out = Path(args.out) if args.out else Path("runs/eval") / f"{policy.parent.name}-tracking"
     out.mkdir(parents=True, exist_ok=True)
     (out / "tracking.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out / "tracking.md").write_text(tracker_table(doc) + "\n")

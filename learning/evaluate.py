@@ -51,6 +51,27 @@ def is_success(carried_s: float, *, completed: bool = False) -> bool:
     return carried_s > SUCCESS_S or completed
 
 
+END_CAUSES = ("completed", "dropped", "fell", "object_position", "object_rotation")
+
+
+def end_cause(*, timed_out: bool, dropped: bool, fell: bool, pos_error: float,
+              rot_error: float, max_pos_error: float, max_rot_error: float) -> str:
+    """Why a trial ended, one of END_CAUSES. A drop (the grip let go) is named
+    before a fall, and a fall before the object drifting from its reference,
+    since each of the earlier ones brings the later ones with it."""
+    if timed_out:
+        return "completed"
+    if dropped:
+        return "dropped"
+    if fell:
+        return "fell"
+    if pos_error > max_pos_error:
+        return "object_position"
+    if rot_error > max_rot_error:
+        return "object_rotation"
+    raise ValueError("the trial ended without a timeout or a termination")
+
+
 def breaking_mass(per_mass: dict[float, float], *, threshold: float = 0.5) -> float | None:
     """Heaviest mass at which at least ``threshold`` of trials succeed."""
     ok = [m for m, s in per_mass.items() if s >= threshold]
@@ -121,6 +142,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
         alive = np.ones(n, dtype=bool)
         length = np.zeros(n)
         completed = np.zeros(n, dtype=bool)
+        ends = ["completed"] * n
         sums = {k: np.zeros(n) for k in ("anchor", "joint", "obj_rot")}
         counts = np.zeros(n)
         rpy = [[] for _ in range(n)]
@@ -149,6 +171,12 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
                     alive[e] = False
                     length[e] = counts[e] * CONTROL_DT
                     completed[e] = timeout
+                    ends[e] = end_cause(
+                        timed_out=timeout, dropped=bool(m["dropped"][e]),
+                        fell=bool(m["fell"][e]), pos_error=float(m["object_pos_error"][e]),
+                        rot_error=float(m["object_rot_error"][e]),
+                        max_pos_error=cfg.max_object_error,
+                        max_rot_error=cfg.max_object_rot_error)
             if not alive.any():
                 break
         length[alive] = counts[alive] * CONTROL_DT
@@ -172,6 +200,11 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
             "joint_pos_error_rad": float(np.mean(sums["joint"] / c)),
             "object_rot_error_rad": float(np.mean(sums["obj_rot"] / c)),
             "trials": n,
+            "ends": {c: ends.count(c) for c in END_CAUSES},
+            "trial_results": [{"reference_episode": motions[mi].episode_index,
+                               "start_s": st * CONTROL_DT, "carried_s": float(length[e]),
+                               "end": ends[e]}
+                              for e, (mi, st) in enumerate(trials)],
         }
         traces[str(mass)] = [np.asarray(r).tolist() for r in rpy[:1]]
     per = {float(k): v["success_rate"] for k, v in results["masses"].items()}
@@ -219,6 +252,24 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def ends_table(results: list[dict]) -> str:
+    """How the trials ended, per method and mass (evaluations saved before
+    end causes were recorded are left out)."""
+    names = [c.replace("_", " ") for c in END_CAUSES]
+    lines = ["| method | mass (kg) | " + " | ".join(names) + " | when they ended (s) |",
+             "|---|---|" + "---|" * (len(names) + 1)]
+    for r in results:
+        for mass, v in r["masses"].items():
+            if "ends" not in v:
+                continue
+            times = ", ".join(f"{t['carried_s']:.1f}" for t in v.get("trial_results", [])
+                              if t["end"] != "completed")
+            lines.append(f"| {method_label(r)} | {mass} | "
+                         + " | ".join(str(v["ends"][c]) for c in END_CAUSES)
+                         + f" | {times or '-'} |")
+    return "\n".join(lines)
+
+
 def figure(results: list[dict], path: Path, *, mass: float | None = None) -> Path:
     """Object roll, pitch, yaw relative to the robot's base, one panel per method,
     at ``mass`` (default: each result's first mass), the first trial's."""
@@ -255,7 +306,7 @@ def save(results: dict, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(as_json(results))
     (out / "traces.json").write_text(json.dumps(results["_traces"]))
-    (out / "table.md").write_text(table([results]) + "\n")
+    (out / "table.md").write_text(table([results]) + "\n\n" + ends_table([results]) + "\n")
     figure([results], out / "figure.png")
     return out
 
@@ -277,7 +328,7 @@ def report(folders: list[Path], out: Path, *, mass: float | None = None) -> str:
     results = [load(f) for f in folders]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    md = table(results)
+    md = table(results) + "\n\n" + ends_table(results)
     (out / "table.md").write_text(md + "\n")
     figure(results, out / "figure.png", mass=mass)
     return md

@@ -15,7 +15,7 @@ import torch
 from datagen.rotations import yaw_quat
 from learning import terms
 from learning.carry_env import CurriculumConfig, MassCurriculum
-from learning.evaluate import breaking_mass, is_success, table
+from learning.evaluate import END_CAUSES, breaking_mass, end_cause, is_success, table
 from learning.grasp import GraspMonitor, GripStrength
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -154,6 +154,23 @@ def test_success_counts_a_drop_at_29_s_as_failure():
     assert not is_success(29.0)
     assert is_success(31.0)
     assert is_success(20.0, completed=True)
+
+
+def test_end_cause_names_the_first_of_drop_fall_and_object_errors():
+    limits = {"max_pos_error": 0.25, "max_rot_error": 1.0}
+    ok = {"dropped": False, "fell": False, "pos_error": 0.1, "rot_error": 0.2}
+    assert end_cause(timed_out=True, **{**ok, "fell": True}, **limits) == "completed"
+    assert end_cause(timed_out=False, **{**ok, "dropped": True, "fell": True},
+                     **limits) == "dropped"
+    assert end_cause(timed_out=False, **{**ok, "fell": True, "pos_error": 0.3},
+                     **limits) == "fell"
+    assert end_cause(timed_out=False, **{**ok, "pos_error": 0.3, "rot_error": 1.2},
+                     **limits) == "object_position"
+    assert end_cause(timed_out=False, **{**ok, "rot_error": 1.2}, **limits) == "object_rotation"
+    with pytest.raises(ValueError, match="without a timeout or a termination"):
+        end_cause(timed_out=False, **ok, **limits)
+    assert set(END_CAUSES) == {"completed", "dropped", "fell", "object_position",
+                               "object_rotation"}
 
 
 def test_breaking_mass():
@@ -328,7 +345,14 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
         row = next(line for line in md.splitlines() if f"| {mass} |" in line)
         assert f"{100 * v['success_rate']:.0f} %" in row
         assert f"{v['avg_length_s']:.2f}" in row
-    assert table([doc]).strip() == md.strip()
+    main_md, ends_md = md.strip().split("\n\n")
+    assert table([doc]).strip() == main_md
+    # How each trial ended: the counts add up, the causes are the evaluator's.
+    for mass, v in doc["masses"].items():
+        assert sum(v["ends"].values()) == v["trials"] == len(v["trial_results"])
+        assert v["ends"]["completed"] == round(v["completion_rate"] * v["trials"])
+        row = next(line for line in ends_md.splitlines() if f"| {mass} |" in line)
+        assert row.split("|")[3].strip() == str(v["ends"]["completed"])
     assert (out / "figure.png").stat().st_size > 1000
     # haul report puts several evaluations in one table and one figure.
     rep = tmp_path / "report"
@@ -336,9 +360,11 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
                         "--out", str(rep), "--mass", "2"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    rows = [line for line in (rep / "table.md").read_text().splitlines()
-            if line.startswith("| residual (locomotion prior), 4 it |")]
-    assert len(rows) == 4
+    main_md, ends_md = (rep / "table.md").read_text().strip().split("\n\n")
+    for part in (main_md, ends_md):
+        rows = [line for line in part.splitlines()
+                if line.startswith("| residual (locomotion prior), 4 it |")]
+        assert len(rows) == 4
     assert (rep / "figure.png").stat().st_size > (out / "figure.png").stat().st_size
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "report", str(out), "--out",
                         str(rep), "--mass", "4"], cwd=ROOT, capture_output=True, text=True,
@@ -375,7 +401,11 @@ def test_tiny_tracker_finetune_trains_and_evaluates(short_recipe_text, tmp_path)
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_2.pt"),
                         "--dataset", str(ds), "--masses", "1", "--episodes", "1",
                         "--seconds", "2", "--json"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+                       cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(r.stdout)["kind"] == "finetune"
+    # Without --out the results go under runs/, not into the run folder, so a
+    # quick check cannot overwrite a delivered checkpoint's evaluation.
+    assert (tmp_path / "runs" / "eval" / "ft-model_2" / "results.json").is_file()
+    assert not (run / "eval").exists()
 
