@@ -38,6 +38,9 @@ def register(sub, rig_sub) -> None:
     t.add_argument("--episode-s", type=float,
                    help="residual/scratch/finetune: training episode length in seconds "
                    "(default 10; evaluation always runs whole references)")
+    t.add_argument("--grip-penalty", type=float, metavar="W",
+                   help="residual/scratch/finetune: reward weight on each hand's grip load "
+                   "above half its strength (default 0; a resumed run keeps its own)")
     t.add_argument("--init-from", metavar="CHECKPOINT",
                    help="residual: start a new run at another residual run's model_*.pt "
                    "(its iterations count in this run's budget), e.g. with new scales")
@@ -140,7 +143,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                      scales={"leg_scale": args.leg_scale, "waist_scale": args.waist_scale,
                              "arm_scale": args.arm_scale},
                      start_from=args.init_from, curriculum_failure=args.curriculum_failure,
-                     episode_s=args.episode_s)
+                     episode_s=args.episode_s, grip_penalty=args.grip_penalty)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "

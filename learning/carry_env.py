@@ -121,6 +121,16 @@ class RewardConfig:
     lin_vel_sigma: float = 0.5  # m/s
     action_rate: float = 0.05
     joint_limit: float = 1.0
+    # Off by default (runs before session 5 had no such term): a penalty on
+    # each hand's grip load above ``grip_onset`` of its strength. Session 5
+    # measured drops as the cause of most 5-kg failures.
+    grip_load: float = 0.0
+    grip_onset: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (self.grip_load >= 0 and 0 <= self.grip_onset < 1):
+            raise ValueError(f"reward grip_load must be >= 0 and grip_onset in [0, 1), got "
+                             f"{self.grip_load} and {self.grip_onset}")
 
 
 @dataclass(frozen=True)
@@ -433,6 +443,7 @@ class CarryEnv:
         m = sc.rig.model
         arm_dofs = self.arm_dofs
         d.ctrl[sc.rig.ctrl_idx] = targets
+        self.grasps[e].begin_step()
         for k in range(DECIMATION):
             d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
             mujoco.mj_step(m, d)
@@ -484,6 +495,9 @@ class CarryEnv:
                   - rc.action_rate * terms.action_rate(a, prev)
                   - rc.joint_limit * terms.joint_limit_violation(s["joint_pos"], self.q_lo,
                                                                  self.q_hi))
+        grip_load = np.stack([g.load for g in self.grasps])
+        if rc.grip_load:
+            reward = reward - rc.grip_load * terms.grip_overload(grip_load, onset=rc.grip_onset)
         fell = s["root_pose"][:, 2] < self.cfg.min_pelvis_height
         lost = (e_p > self.cfg.max_object_error) | (e_r > self.cfg.max_object_rot_error)
         terminated = fell | lost | self.dropped
@@ -492,6 +506,7 @@ class CarryEnv:
         self.ep_return += reward
         self.last_metrics = {"object_pos_error": e_p, "object_rot_error": e_r,
                              "joint_error": e_q, "fell": fell, "lost": lost,
+                             "grip_load": grip_load.max(axis=1),
                              "dropped": self.dropped.copy()}
         ids = np.nonzero(done)[0]
         log_info = {}
@@ -516,6 +531,7 @@ class CarryEnv:
                 "/carry/mass_lo": float(self.curriculum.range[0]),
                 "/carry/mass_hi": float(self.curriculum.range[1]),
             }
+        log_info["/carry/grip_load"] = float(np.mean(self.last_metrics["grip_load"]))
         self.obs = self._observe()
         extras = {"time_outs": torch.as_tensor(timeout & ~terminated), "log": log_info}
         return (self.obs, torch.as_tensor(reward, dtype=torch.float32),

@@ -122,11 +122,18 @@ class GraspMonitor:
         self.strength = strength or GripStrength()
         self.over = np.zeros(len(self.weld_ids), dtype=int)
         self.peak = np.zeros((len(self.weld_ids), 2))
+        # Largest wrench-to-strength ratio per hand since ``begin_step``.
+        self.load = np.zeros(len(self.weld_ids))
         self.last_release: tuple[int, float, float] | None = None
 
     def reset(self) -> None:
         self.over[:] = 0
         self.peak[:] = 0
+        self.load[:] = 0
+
+    def begin_step(self) -> None:
+        """Start a control step's ``load`` afresh."""
+        self.load[:] = 0
 
     def wrenches(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """(hands, 2): force and torque each hand holds now."""
@@ -147,6 +154,7 @@ class GraspMonitor:
                 continue
             f, t = w[i]
             self.peak[i] = np.maximum(self.peak[i], (f, t))
+            self.load[i] = max(self.load[i], f / s.force, t / s.torque)
             if f > s.force or t > s.torque:
                 self.over[i] += 1
             else:

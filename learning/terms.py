@@ -35,6 +35,17 @@ def action_rate(a: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
     return np.sum(np.square(a - a_prev), axis=-1)
 
 
+def grip_overload(load: np.ndarray, *, onset: float) -> np.ndarray:
+    """Penalty on how close each hand's grip is to letting go, summed over hands.
+
+    ``load`` (n, hands) is each hand's wrench over its grip strength (the larger
+    of force and torque ratios; 1 = the grip slips). Zero below ``onset``, then
+    quadratic, one per hand at the limit, so the policy learns to keep the
+    load off the grip before a drop ends the episode."""
+    x = np.maximum(np.asarray(load, dtype=float) - onset, 0.0) / (1.0 - onset)
+    return np.sum(np.square(x), axis=-1)
+
+
 def joint_limit_violation(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Radians beyond the (soft) joint limits, summed over joints."""
     return np.sum(np.maximum(q - hi, 0.0) + np.maximum(lo - q, 0.0), axis=-1)

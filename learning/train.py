@@ -32,6 +32,7 @@ from learning.carry_env import (
     CarryEnv,
     CarryEnvConfig,
     CurriculumConfig,
+    RewardConfig,
     env_config,
     recorded_overrides,
     residual_scale,
@@ -205,7 +206,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
           mass_target: float = 5.0, mass_replay: float | None = None, base: str = "loco",
           resume: bool = False, scales: dict[str, float] | None = None,
           start_from: Path | None = None, curriculum_failure: float | None = None,
-          episode_s: float | None = None,
+          episode_s: float | None = None, grip_penalty: float | None = None,
           seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
     base = resolve_base(base)
     dataset = Path(dataset)
@@ -233,6 +234,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     replay = kept(mass_replay, prev_cur.get("replay"), defaults.replay)
     max_failure = kept(curriculum_failure, prev_cur.get("max_failure"), defaults.max_failure)
     episode_s = kept(episode_s, prev_cfg.get("episode_s"), CarryEnvConfig.episode_s)
+    prev_grip = prev_cfg.get("reward", {}).get("grip_load")
+    grip = kept(grip_penalty, prev_grip, RewardConfig.grip_load)
     # A resumed policy keeps the action scales and limits it was trained with.
     recorded = recorded_overrides(prev_cfg)
     asked = {k: v for k, v in (scales or {}).items() if v is not None}
@@ -245,7 +248,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             num_envs=envs, seed=seed, base=base, threads=threads, episode_s=episode_s,
             curriculum={"target_mass": mass_target, "replay": replay,
                         "max_failure": max_failure},
-            **{**asked, **recorded}))
+            reward={"grip_load": grip}, **{**asked, **recorded}))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
     env = CarryEnv(motions, build, cfg)
@@ -269,6 +272,10 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         changes.append({"iteration": resumed_at,
                         "change": f"resumed with training episodes of {cfg.episode_s} s "
                                   f"(were {prev_ep} s)"})
+    if prev_cfg and (prev_grip or 0.0) != cfg.reward.grip_load:
+        changes.append({"iteration": resumed_at,
+                        "change": f"resumed with reward grip_load {prev_grip or 0.0} -> "
+                                  f"{cfg.reward.grip_load}"})
     for key in ("max_failure", "replay"):
         if prev_cur and prev_cur.get(key) != getattr(cfg.curriculum, key):
             changes.append({"iteration": resumed_at,
@@ -287,7 +294,9 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                       f"max_failure {parent['env_config']['curriculum']['max_failure']} -> "
                       f"{cfg.curriculum.max_failure}, replay "
                       f"{parent['env_config']['curriculum'].get('replay')} -> "
-                      f"{cfg.curriculum.replay}"}]
+                      f"{cfg.curriculum.replay}, reward grip_load "
+                      f"{parent['env_config'].get('reward', {}).get('grip_load', 0.0)} -> "
+                      f"{cfg.reward.grip_load}"}]
         prev = {"wall_s": parent.get("wall_s", 0.0)}
     if resume:
         cp = latest_checkpoint(out)

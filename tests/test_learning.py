@@ -95,6 +95,25 @@ def _lever(mass: float, lever: float, yaw_deg: float = 0.0):
     return m, mujoco.MjData(m)
 
 
+def test_grip_load_is_the_wrench_over_the_strength_within_a_step():
+    m, d = _hanging(5.0)
+    mon = GraspMonitor(np.array([0]), GripStrength(force=100.0, torque=10.0))
+    for _ in range(400):  # settle: the weld then holds the weight alone
+        mujoco.mj_step(m, d)
+    mon.begin_step()
+    for _ in range(2):
+        mujoco.mj_step(m, d)
+        mon.check(m, d)
+    np.testing.assert_allclose(mon.load[0], 5.0 * 9.81 / 100.0, rtol=1e-2)
+    mon.begin_step()
+    assert mon.load[0] == 0.0
+    # The penalty on it: zero below half the strength, one per hand at the limit.
+    np.testing.assert_allclose(
+        terms.grip_overload(np.array([[0.4, 0.75], [1.0, 1.0], [0.0, 0.5]]), onset=0.5),
+        [0.25, 2.0, 0.0])
+    np.testing.assert_allclose(terms.grip_overload(np.array([[0.5]]), onset=0.0), [0.25])
+
+
 @pytest.mark.parametrize("yaw_deg", [0.0, 90.0])
 def test_weld_wrench_is_the_moment_about_the_grip_point(yaw_deg):
     mass, lever = 2.0, 0.3
@@ -221,6 +240,26 @@ def test_zero_residual_reproduces_the_base(carry_env_parts):
     np.testing.assert_array_equal(a.state["object_pose"], b.state["object_pose"])
 
 
+def test_grip_penalty_enters_the_reward_as_its_weight_times_the_overload(carry_env_parts):
+    from learning.carry_env import CarryEnv, env_config
+
+    motions, build = carry_env_parts
+    plain = CarryEnv(motions, build, env_config(num_envs=2, randomize=False, threads=1),
+                     eval_mass=3.0)
+    cfg = env_config(num_envs=2, randomize=False, threads=1,
+                     reward={"grip_load": 2.0, "grip_onset": 0.0})
+    pen = CarryEnv(motions, build, cfg, eval_mass=3.0)
+    for _ in range(15):  # past the grip's 0.2-s grace after a reset
+        _, r0, _, _ = plain.step(torch.zeros(2, 29))
+        _, r1, _, _ = pen.step(torch.zeros(2, 29))
+    load = np.stack([g.load for g in pen.grasps])
+    assert (load > 0.05).all() and (load < 1).all()  # 3 kg held: a real, partial load
+    np.testing.assert_allclose((r0 - r1).numpy(), 2.0 * np.sum(load**2, axis=1), rtol=1e-5,
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="grip_onset"):
+        env_config(reward={"grip_onset": 1.0})
+
+
 TRACKER = ROOT / "learning" / "checkpoints" / "base" / "policy.onnx"
 
 
@@ -318,7 +357,8 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "waist_scale" in r.stderr, r.stderr[-3000:]
     assert not (run / "model_4.pt").exists()
-    r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3"],
+    r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3",
+                               "--grip-penalty", "0.5"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
@@ -327,9 +367,11 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["env_config"]["episode_s"] == 3.0
     assert meta["env_config"]["curriculum"]["max_failure"] == 0.3
     assert meta["env_config"]["curriculum"]["replay"] == 0.4  # kept: not asked to change
+    assert meta["env_config"]["reward"]["grip_load"] == 0.5
     changes = [c["change"] for c in meta["schedule_changes"]]
-    assert len(changes) == 2 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
-    assert "episodes of 3.0 s" in changes[0] and "max_failure 0.2 -> 0.3" in changes[1]
+    assert len(changes) == 3 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
+    assert "episodes of 3.0 s" in changes[0] and "grip_load 0.0 -> 0.5" in changes[1]
+    assert "max_failure 0.2 -> 0.3" in changes[2]
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
