@@ -185,7 +185,7 @@ def _parse_masses(text: str) -> list[float]:
 def _cmd_eval(args: argparse.Namespace) -> int:
     if args.checkpoint.endswith(".onnx"):
         return _eval_tracker(args)
-    from learning.evaluate import evaluate, save, strip, table
+    from learning.evaluate import ends_table, evaluate, save, strip, table
     from learning.train import TrainError
 
     masses = _parse_masses(args.masses)
@@ -209,6 +209,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         _emit_json(strip(res))
     else:
         print(table([res]))
+        print()
+        print(ends_table([res]))
         print(f"results in {out}")
     return 0
 

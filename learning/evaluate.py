@@ -78,6 +78,18 @@ def breaking_mass(per_mass: dict[float, float], *, threshold: float = 0.5) -> fl
     return max(ok) if ok else None
 
 
+def checkpoint_budget(checkpoint: Path, meta: dict) -> tuple[int, int]:
+    """(iterations, env-steps) behind ``checkpoint``. haul names checkpoints
+    model_<iterations>.pt; the run's haul_run.json holds its latest count,
+    which is later than an earlier checkpoint's while the run goes on."""
+    its, steps = int(meta.get("iterations", 0)), int(meta.get("env_steps", 0))
+    stem = Path(checkpoint).stem
+    if stem.startswith("model_") and stem[6:].isdigit() and its > 0:
+        n = int(stem[6:])
+        return n, steps // its * n
+    return its, steps
+
+
 class _Policy:
     def __init__(self, checkpoint: Path | None, env: CarryEnv) -> None:
         self.actor = None
@@ -120,9 +132,12 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     recorded = recorded_overrides(meta.get("env_config", {})) if checkpoint else {}
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
                      "kind": meta.get("kind", "base"), "masses": {},
-                     "env_steps": meta.get("env_steps", 0),
-                     "iterations": meta.get("iterations", 0), "held_out_episodes": held,
+                     "held_out_episodes": held,
                      "base": base}
+    if checkpoint:
+        results["iterations"], results["env_steps"] = checkpoint_budget(checkpoint, meta)
+    else:
+        results["iterations"], results["env_steps"] = 0, 0
     traces = {}
     saved: list[tuple[dict, dict]] = []
     for mass in masses:

@@ -15,7 +15,14 @@ import torch
 from datagen.rotations import yaw_quat
 from learning import terms
 from learning.carry_env import CurriculumConfig, MassCurriculum
-from learning.evaluate import END_CAUSES, breaking_mass, end_cause, is_success, table
+from learning.evaluate import (
+    END_CAUSES,
+    breaking_mass,
+    checkpoint_budget,
+    end_cause,
+    is_success,
+    table,
+)
 from learning.grasp import GraspMonitor, GripStrength
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -190,6 +197,13 @@ def test_end_cause_names_the_first_of_drop_fall_and_object_errors():
         end_cause(timed_out=False, **ok, **limits)
     assert set(END_CAUSES) == {"completed", "dropped", "fell", "object_position",
                                "object_rotation"}
+
+
+def test_an_earlier_checkpoint_reports_its_own_budget_not_the_runs_latest():
+    meta = {"iterations": 2180, "env_steps": 2180 * 48 * 32}
+    assert checkpoint_budget(Path("runs/r/model_2170.pt"), meta) == (2170, 2170 * 48 * 32)
+    assert checkpoint_budget(Path("runs/r/model_2180.pt"), meta) == (2180, 2180 * 48 * 32)
+    assert checkpoint_budget(Path("runs/r/best.pt"), meta) == (2180, 2180 * 48 * 32)
 
 
 def test_breaking_mass():
