@@ -24,6 +24,7 @@ from datagen.rig import CONTROL_DT
 from datagen.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
 from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig, recorded_overrides
 from learning.motion import load_motions
+from learning.ppo import run_record
 from learning.rollouts import RolloutRecorder
 
 log = logging.getLogger(__name__)
@@ -96,7 +97,7 @@ class _Policy:
         if checkpoint is not None:
             from learning.ppo import PPOConfig, make_runner
 
-            meta = json.loads((checkpoint.parent / "haul_run.json").read_text())
+            meta = run_record(checkpoint)
             ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
                                for k, v in meta["ppo"].items()})
             # rsl-rl prints its model summaries; keep stdout for --json.
@@ -122,8 +123,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     from learning.train import dataset_build, kind_config, split_episodes
 
     dataset = Path(dataset)
-    meta = run_meta or (json.loads((checkpoint.parent / "haul_run.json").read_text())
-                        if checkpoint else {"kind": "base"})
+    meta = run_meta or (run_record(checkpoint) if checkpoint else {"kind": "base"})
     base = (meta.get("env_config", {}).get("base", "loco") if checkpoint else base) or "loco"
     _, held = split_episodes(dataset)
     motions = load_motions(dataset, episodes=held)

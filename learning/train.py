@@ -44,6 +44,7 @@ from learning.ppo import (
     learn,
     make_runner,
     reset_learning_rate,
+    run_record,
     save_run_meta,
     set_actor_trainable,
     update_with_threads,
@@ -182,10 +183,12 @@ def rescaled_residual_state(state: dict, ratio: torch.Tensor, *, eps: float,
 def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> dict:
     """Start a residual run at another run's checkpoint, its action scales
     carried over to ``cfg``'s; returns the parent's record."""
-    meta_path = Path(checkpoint).parent / "haul_run.json"
-    if not Path(checkpoint).is_file() or not meta_path.is_file():
-        raise TrainError(f"--init-from {checkpoint}: needs a model_*.pt beside its haul_run.json")
-    parent = json.loads(meta_path.read_text())
+    if not Path(checkpoint).is_file():
+        raise TrainError(f"--init-from {checkpoint}: no such checkpoint")
+    try:
+        parent = run_record(Path(checkpoint))
+    except ValueError as exc:
+        raise TrainError(f"--init-from: {exc}") from None
     if kind != "residual" or parent.get("kind") != "residual":
         raise TrainError(f"--init-from continues a residual run with new action scales; got "
                          f"{kind} from a {parent.get('kind')} run")
@@ -318,11 +321,10 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         if frozen:
             n = min(n, warmup - it_now)
         set_actor_trainable(runner, not frozen)
-        learn(runner, n, out)
+        learn(runner, n)
         done += n
         if frozen and start_it + done >= warmup:
             reset_learning_rate(runner, ppo.learning_rate)
-        runner.save(str(out / f"model_{start_it + done}.pt"))
         meta = {
             "kind": kind, "base": base, "dataset": str(dataset.resolve()),
             "train_episodes": train_eps, "held_out_episodes": held,
@@ -338,6 +340,10 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             "schedule_changes": changes,
             "object_build": str(build.dir),
         }
+        # Each checkpoint carries the record as of itself: the folder's
+        # haul_run.json moves on with the run.
+        runner.save(str(out / f"model_{start_it + done}.pt"),
+                    infos={"haul_run": json.loads(json.dumps(meta, default=str))})
         save_run_meta(out, meta)
         log.info("%s: %d/%d iterations, mass range %s", kind, done, iterations,
                  env.curriculum.range)

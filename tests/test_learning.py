@@ -387,6 +387,12 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert "episodes of 3.0 s" in changes[0] and "grip_load 0.0 -> 0.5" in changes[1]
     assert "max_failure 0.2 -> 0.3" in changes[2]
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
+    # Each checkpoint carries the run's record as of itself.
+    from learning.ppo import run_record
+
+    first = run_record(run / "model_2.pt")
+    assert first["iterations"] == 2 and first["env_config"]["episode_s"] == 10.0
+    assert run_record(run / "model_4.pt") == json.loads(json.dumps(meta))
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
                         "--dataset", str(ds), "--masses", "1,2", "--episodes", "2",
