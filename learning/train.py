@@ -300,7 +300,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                       f"{cfg.curriculum.replay}, reward grip_load "
                       f"{parent['env_config'].get('reward', {}).get('grip_load', 0.0)} -> "
                       f"{cfg.reward.grip_load}"}]
-        prev = {"wall_s": parent.get("wall_s", 0.0)}
+        prev = {"wall_s": parent.get("wall_s", 0.0), "env_steps": parent.get("env_steps")}
     if resume:
         cp = latest_checkpoint(out)
         if cp is None:
@@ -312,6 +312,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             start_it = int(prev.get("iterations", 0))
     t0 = time.perf_counter()
     prev_wall = float(prev.get("wall_s", 0.0))
+    # Env-steps already spent, at whatever env count they were spent with.
+    prev_steps = int(prev.get("env_steps") or start_it * ppo.num_steps_per_env * envs)
     chunk = max(1, ppo.save_interval)
     done = 0
     while done < iterations:
@@ -329,7 +331,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             "kind": kind, "base": base, "dataset": str(dataset.resolve()),
             "train_episodes": train_eps, "held_out_episodes": held,
             "iterations": start_it + done,
-            "env_steps": (start_it + done) * ppo.num_steps_per_env * envs,
+            "env_steps": prev_steps + done * ppo.num_steps_per_env * envs,
             "wall_s": time.perf_counter() - t0 + prev_wall,
             "curriculum_lo": env.curriculum.lo,
             "curriculum_episodes": env.curriculum.episodes,

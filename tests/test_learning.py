@@ -372,11 +372,12 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert r.returncode == 2 and "waist_scale" in r.stderr, r.stderr[-3000:]
     assert not (run / "model_4.pt").exists()
     r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3",
-                               "--grip-penalty", "0.5"],
+                               "--grip-penalty", "0.5", "--envs", "2"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
     assert meta["iterations"] == 4 and (run / "model_4.pt").is_file()
+    assert meta["env_steps"] == 2 * 48 * 4 + 2 * 48 * 2  # 4 envs, then 2
     assert meta["env_config"]["waist_scale"] == 0.2
     assert meta["env_config"]["episode_s"] == 3.0
     assert meta["env_config"]["curriculum"]["max_failure"] == 0.3
