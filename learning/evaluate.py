@@ -92,12 +92,12 @@ def checkpoint_budget(checkpoint: Path, meta: dict) -> tuple[int, int]:
 
 
 class _Policy:
-    def __init__(self, checkpoint: Path | None, env: CarryEnv) -> None:
+    def __init__(self, checkpoint: Path | None, env: CarryEnv, meta: dict) -> None:
+        """``meta``: the checkpoint's run record (``run_record``)."""
         self.actor = None
         if checkpoint is not None:
             from learning.ppo import PPOConfig, make_runner
 
-            meta = run_record(checkpoint)
             ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
                                for k, v in meta["ppo"].items()})
             # rsl-rl prints its model summaries; keep stdout for --json.
@@ -134,10 +134,8 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
                      "kind": meta.get("kind", "base"), "masses": {},
                      "held_out_episodes": held,
                      "base": base}
-    if checkpoint:
-        results["iterations"], results["env_steps"] = checkpoint_budget(checkpoint, meta)
-    else:
-        results["iterations"], results["env_steps"] = 0, 0
+    results["iterations"], results["env_steps"] = (
+        checkpoint_budget(checkpoint, meta) if checkpoint else (0, 0))
     traces = {}
     saved: list[tuple[dict, dict]] = []
     for mass in masses:
@@ -152,7 +150,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
                    motion_ids=np.array([m for m, _ in trials]))
         env._compute_base()
         env.obs = env._observe()
-        policy = _Policy(checkpoint, env)
+        policy = _Policy(checkpoint, env, meta)
         n = len(trials)
         alive = np.ones(n, dtype=bool)
         length = np.zeros(n)

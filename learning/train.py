@@ -275,15 +275,14 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         changes.append({"iteration": resumed_at,
                         "change": f"resumed with training episodes of {cfg.episode_s} s "
                                   f"(were {prev_ep} s)"})
-    if prev_cfg and (prev_grip or 0.0) != cfg.reward.grip_load:
-        changes.append({"iteration": resumed_at,
-                        "change": f"resumed with reward grip_load {prev_grip or 0.0} -> "
-                                  f"{cfg.reward.grip_load}"})
-    for key in ("max_failure", "replay"):
-        if prev_cur and prev_cur.get(key) != getattr(cfg.curriculum, key):
+    # Records from before a setting existed ran with the value given here.
+    for section, key, absent in (("reward", "grip_load", 0.0), ("curriculum", "max_failure", None),
+                                 ("curriculum", "replay", None)):
+        was = prev_cfg.get(section, {}).get(key, absent)
+        now = getattr(getattr(cfg, section), key)
+        if prev_cfg.get(section) and was != now:
             changes.append({"iteration": resumed_at,
-                            "change": f"resumed with curriculum {key} {prev_cur.get(key)} -> "
-                                      f"{getattr(cfg.curriculum, key)}"})
+                            "change": f"resumed with {section} {key} {was} -> {now}"})
     if start_from is not None:
         parent = init_from(runner, Path(start_from), cfg, kind)
         # The parent's iterations count in this run's budget and numbering.
