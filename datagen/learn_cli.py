@@ -41,6 +41,10 @@ def register(sub, rig_sub) -> None:
     t.add_argument("--grip-penalty", type=float, metavar="W",
                    help="residual/scratch/finetune: reward weight on each hand's grip load "
                    "above half its strength (default 0; a resumed run keeps its own)")
+    t.add_argument("--anchor-pos-weight", type=float, metavar="W",
+                   help="residual/scratch/finetune: reward weight on the torso's distance "
+                   "from the reference's (exp(-e²/0.5²)); default 0; a resumed run keeps "
+                   "its own")
     t.add_argument("--init-from", metavar="CHECKPOINT",
                    help="residual: start a new run at another residual run's model_*.pt "
                    "(its iterations count in this run's budget), e.g. with new scales")
@@ -60,7 +64,9 @@ def register(sub, rig_sub) -> None:
     e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
     e.add_argument("checkpoint", help="a model_*.pt of a haul run, 'base' for the base alone, "
                    "or a tracker's policy.onnx (Stage 2: tracking on held-out episodes)")
-    e.add_argument("--dataset", required=True)
+    e.add_argument("--dataset", required=True, action="append",
+                   help="haul dataset whose held-out episodes are the references; repeat it "
+                   "to pool several of the same object (residual checkpoints and the base)")
     e.add_argument("--masses", default="1,3,5",
                    help="comma list, or a range lo:hi:step for the breaking mass")
     e.add_argument("--episodes", type=int, default=4, help="trials per mass")
@@ -143,7 +149,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                      scales={"leg_scale": args.leg_scale, "waist_scale": args.waist_scale,
                              "arm_scale": args.arm_scale},
                      start_from=args.init_from, curriculum_failure=args.curriculum_failure,
-                     episode_s=args.episode_s, grip_penalty=args.grip_penalty)
+                     episode_s=args.episode_s, grip_penalty=args.grip_penalty,
+                     anchor_pos=args.anchor_pos_weight)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "
@@ -195,7 +202,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     try:
         from learning.train import resolve_base
 
-        res = evaluate(cp, dataset=Path(args.dataset), masses=masses, episodes=args.episodes,
+        res = evaluate(cp, dataset=[Path(d) for d in args.dataset], masses=masses,
+                       episodes=args.episodes,
                        max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
                        rollouts=Path(args.rollouts) if args.rollouts else None)
     except TrainError as exc:
@@ -256,9 +264,12 @@ def _eval_tracker(args: argparse.Namespace) -> int:
     from learning.train import TrainError, split_episodes
 
     policy = Path(args.checkpoint)
+    if len(args.dataset) != 1:
+        raise CliError(f"haul eval of a tracker takes one --dataset, got {len(args.dataset)}")
+    dataset = Path(args.dataset[0])
     try:
-        _, held = split_episodes(Path(args.dataset))
-        motions = load_motions(Path(args.dataset), episodes=held)
+        _, held = split_episodes(dataset)
+        motions = load_motions(dataset, episodes=held)
         doc = evaluate_tracker(policy, motions)
     except (TrackingPolicyError, MotionError, TrainError) as exc:
         raise CliError(str(exc)) from exc
@@ -270,5 +281,5 @@ def _eval_tracker(args: argparse.Namespace) -> int:
         _emit_json(doc)
     else:
         print(tracker_table(doc))
-        print(f"held-out episodes {held} of {args.dataset}; results in {out}")
+        print(f"held-out episodes {held} of {dataset}; results in {out}")
     return 0

@@ -36,6 +36,7 @@ from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_count
 log = logging.getLogger(__name__)
 GRIP_GRACE_STEPS = 10
 ACTOR_OBS = ("carry", "tracker")
+BASE_GAITS = ("continue", "restart")
 
 
 @dataclass(frozen=True)
@@ -126,11 +127,22 @@ class RewardConfig:
     # measured drops as the cause of most 5-kg failures.
     grip_load: float = 0.0
     grip_onset: float = 0.5
+    # Off by default (runs before session 6 had no such term): BeyondMimic's
+    # global anchor (torso) position term, weight 0.5 there. The object errors
+    # are taken in the robot's heading frame, so nothing else rewards staying
+    # on the path: session 5's locomotion-prior residual ended 3.7-4.9 m short
+    # of it at 4-5 kg. σ is wider than BeyondMimic's 0.3 m so that a torso a
+    # metre off still feels a pull back (exp(-1/0.25) = 0.02, against 1e-5).
+    anchor_pos_weight: float = 0.0
+    anchor_pos_sigma: float = 0.5  # m
 
     def __post_init__(self) -> None:
         if not (self.grip_load >= 0 and 0 <= self.grip_onset < 1):
             raise ValueError(f"reward grip_load must be >= 0 and grip_onset in [0, 1), got "
                              f"{self.grip_load} and {self.grip_onset}")
+        if not (self.anchor_pos_weight >= 0 and self.anchor_pos_sigma > 0):
+            raise ValueError(f"reward anchor_pos_weight must be >= 0 and anchor_pos_sigma > 0, "
+                             f"got {self.anchor_pos_weight} and {self.anchor_pos_sigma}")
 
 
 @dataclass(frozen=True)
@@ -170,8 +182,17 @@ class CarryEnvConfig:
     # object). "tracker": the Stage-2 tracker's own 163 numbers and action
     # (default + its action scale · a), for fine-tuning the tracker itself.
     actor_obs: str = "carry"
+    # How the locomotion prior starts an episode mid-reference: "continue" puts
+    # it in the demonstration's gait phase and last action at the start frame
+    # (as Stage 2's teacher is); "restart" starts its gait afresh, which every
+    # run before session 6 did, so each episode began with the legs switching
+    # from the demonstration's step to a new one under the full payload.
+    base_gait: str = "continue"
 
     def __post_init__(self) -> None:
+        if self.base_gait not in BASE_GAITS:
+            raise ValueError(f"unknown base_gait {self.base_gait!r}; choose one of "
+                             f"{', '.join(BASE_GAITS)}")
         if self.actor_obs not in ACTOR_OBS:
             raise ValueError(f"unknown actor_obs {self.actor_obs!r}; choose one of "
                              f"{', '.join(ACTOR_OBS)}")
@@ -201,7 +222,7 @@ LAST_ACTION_OBS = slice(9 + 2 * g1.NUM_JOINTS, 9 + 3 * g1.NUM_JOINTS)
 # What a run's policy was trained against, beyond randomization and episode
 # settings: evaluation and --resume rebuild these from the run's record.
 RECORDED_FIELDS = ("leg_scale", "arm_scale", "waist_scale", "max_object_error",
-                   "max_object_rot_error", "min_pelvis_height", "weld_solref")
+                   "max_object_rot_error", "min_pelvis_height", "weld_solref", "base_gait")
 
 
 def recorded_overrides(env_config: dict) -> dict:
@@ -211,6 +232,8 @@ def recorded_overrides(env_config: dict) -> dict:
            for k, v in env_config.items() if k in RECORDED_FIELDS}
     if "leg_scale" in out and "waist_scale" not in out:
         out["waist_scale"] = out["leg_scale"]  # runs before session 4
+    if env_config and "base_gait" not in out:
+        out["base_gait"] = "restart"  # runs before session 6
     return out
 
 
@@ -240,6 +263,9 @@ class CarryEnv:
         self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
         self._base_ipos = s0.rig.model.body_ipos[s0.object_body].copy()
         self.prior = LocoPrior(n)
+        self._gait_tracks = ([self.prior.phase_track(mo.arrays["policy_command"])
+                              for mo in motions]
+                             if cfg.base == "loco" and cfg.base_gait == "continue" else None)
         self.tracker_base = (None if cfg.base == "loco"
                              else TrackingPolicy(cfg.base, num_envs=n))
         self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)
@@ -292,7 +318,12 @@ class CarryEnv:
         self.last_action[ids] = 0.0
         self.dropped[ids] = False
         self.ep_return[ids] = 0.0
-        self.prior.reset(ids, self._ref(ids, 0)["root_pose"])
+        if self._gait_tracks is not None:
+            self.prior.reset_along(ids, self._gait_tracks,
+                                   [mo.arrays["action"] for mo in self.motions],
+                                   self.motion_idx[ids], self.t0[ids], self._ref(ids, 0)["root_pose"])
+        else:
+            self.prior.reset(ids, self._ref(ids, 0)["root_pose"])
         if self.tracker_base is not None:
             self.tracker_base.reset(ids)
 
@@ -488,10 +519,12 @@ class CarryEnv:
         e_q = np.linalg.norm(s["joint_pos"] - ref["joint_pos"], axis=1)
         e_anchor = quat_geodesic(s["anchor_pose"][:, 3:], ref["anchor_pose"][:, 3:])
         e_v = np.linalg.norm(s["root_vel"][:, :2] - ref["root_vel"][:, :2], axis=1)
+        e_anchor_p = np.linalg.norm(s["anchor_pose"][:, :3] - ref["anchor_pose"][:, :3], axis=1)
         reward = (rc.object_weight * r_obj
                   + rc.joint_weight * terms.gaussian(e_q, rc.joint_sigma)
                   + rc.anchor_rot_weight * terms.gaussian(e_anchor, rc.anchor_rot_sigma)
                   + rc.lin_vel_weight * terms.gaussian(e_v, rc.lin_vel_sigma)
+                  + rc.anchor_pos_weight * terms.gaussian(e_anchor_p, rc.anchor_pos_sigma)
                   - rc.action_rate * terms.action_rate(a, prev)
                   - rc.joint_limit * terms.joint_limit_violation(s["joint_pos"], self.q_lo,
                                                                  self.q_hi))
@@ -505,7 +538,8 @@ class CarryEnv:
         done = terminated | timeout
         self.ep_return += reward
         self.last_metrics = {"object_pos_error": e_p, "object_rot_error": e_r,
-                             "joint_error": e_q, "fell": fell, "lost": lost,
+                             "joint_error": e_q, "anchor_pos_error": e_anchor_p,
+                             "fell": fell, "lost": lost,
                              "grip_load": grip_load.max(axis=1),
                              "dropped": self.dropped.copy()}
         ids = np.nonzero(done)[0]
@@ -532,6 +566,7 @@ class CarryEnv:
                 "/carry/mass_hi": float(self.curriculum.range[1]),
             }
         log_info["/carry/grip_load"] = float(np.mean(self.last_metrics["grip_load"]))
+        log_info["/carry/anchor_pos_error"] = float(np.mean(e_anchor_p))
         self.obs = self._observe()
         extras = {"time_outs": torch.as_tensor(timeout & ~terminated), "log": log_info}
         return (self.obs, torch.as_tensor(reward, dtype=torch.float32),

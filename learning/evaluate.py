@@ -114,26 +114,59 @@ class _Policy:
             return self.actor(obs)
 
 
-def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], episodes: int = 4,
-             run_meta: dict | None = None, max_s: float = 120.0, base: str | None = None,
-             rollouts: Path | None = None) -> dict:
-    """``base``: the frozen base for ``checkpoint=None`` (the base alone); a
-    checkpoint's own run records its base. ``rollouts``: also save every trial
-    as a haul dataset there."""
-    from learning.train import dataset_build, kind_config, split_episodes
+def held_out_references(datasets: list[Path]) -> tuple[list, list[int], dict, object]:
+    """The held-out motions of each dataset, each motion's dataset index, the
+    held-out episodes (a list for one dataset, by resolved path for several)
+    and the object build, which every dataset must share: one policy, one
+    object."""
+    from learning.train import TrainError, dataset_build, split_episodes
 
-    dataset = Path(dataset)
+    motions, source, held_by = [], [], {}
+    build = dataset_build(datasets[0])
+    for i, ds in enumerate(datasets):
+        other = dataset_build(ds)
+        if Path(other.dir).name != Path(build.dir).name:
+            raise TrainError(f"{ds} holds object build {Path(other.dir).name}, "
+                             f"{datasets[0]} holds {Path(build.dir).name}: evaluate one "
+                             "object at a time")
+        _, held = split_episodes(ds)
+        found = load_motions(ds, episodes=held)
+        motions += found
+        source += [i] * len(found)
+        held_by[str(Path(ds).resolve())] = held
+    held_out = next(iter(held_by.values())) if len(datasets) == 1 else held_by
+    return motions, source, held_out, build
+
+
+def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: list[float],
+             episodes: int = 4, run_meta: dict | None = None, max_s: float = 120.0,
+             base: str | None = None, rollouts: Path | None = None) -> dict:
+    """``dataset``: one or several datasets of the same object; trials cycle
+    through all their held-out references. ``base``: the frozen base for
+    ``checkpoint=None`` (the base alone); a checkpoint's own run records its
+    base. ``rollouts``: also save every trial as a haul dataset there."""
+    from learning.train import TrainError, kind_config
+
+    datasets = [Path(d) for d in dataset] if isinstance(dataset, list | tuple) else [Path(dataset)]
+    if rollouts is not None and len(datasets) > 1:
+        raise TrainError("--rollouts saves trials against one reference dataset; "
+                         f"got {len(datasets)}")
     meta = run_meta or (run_record(checkpoint) if checkpoint else {"kind": "base"})
     base = (meta.get("env_config", {}).get("base", "loco") if checkpoint else base) or "loco"
-    _, held = split_episodes(dataset)
-    motions = load_motions(dataset, episodes=held)
-    build = dataset_build(dataset)
+    motions, source, held, build = held_out_references(datasets)
     trials = trial_starts([mo.length for mo in motions], episodes)
     recorded = recorded_overrides(meta.get("env_config", {})) if checkpoint else {}
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
                      "kind": meta.get("kind", "base"), "masses": {},
                      "held_out_episodes": held,
                      "base": base}
+
+    def where(mi: int) -> dict:
+        """A trial's reference; its dataset too when there are several."""
+        ref = {"reference_episode": motions[mi].episode_index}
+        if len(datasets) > 1:
+            ref["reference_dataset"] = str(datasets[source[mi]])
+        return ref
     results["iterations"], results["env_steps"] = (
         checkpoint_budget(checkpoint, meta) if checkpoint else (0, 0))
     traces = {}
@@ -214,9 +247,8 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
             "object_rot_error_rad": float(np.mean(sums["obj_rot"] / c)),
             "trials": n,
             "ends": {c: ends.count(c) for c in END_CAUSES},
-            "trial_results": [{"reference_episode": motions[mi].episode_index,
-                               "start_s": st * CONTROL_DT, "carried_s": float(length[e]),
-                               "end": ends[e]}
+            "trial_results": [{**where(mi), "start_s": st * CONTROL_DT,
+                               "carried_s": float(length[e]), "end": ends[e]}
                               for e, (mi, st) in enumerate(trials)],
         }
         traces[str(mass)] = [np.asarray(r).tolist() for r in rpy[:1]]
@@ -224,10 +256,12 @@ def evaluate(checkpoint: Path | None, *, dataset: Path, masses: list[float], epi
     results["breaking_mass"] = breaking_mass(per)
     results["_traces"] = traces
     results["trial_starts_s"] = [[motions[m].episode_index, st * CONTROL_DT] for m, st in trials]
+    if len(datasets) > 1:
+        results["trial_datasets"] = [str(datasets[source[m]]) for m, _ in trials]
     if rollouts is not None:
         from learning.rollouts import write_rollout_dataset
 
-        write_rollout_dataset(Path(rollouts), reference=dataset, episodes=saved,
+        write_rollout_dataset(Path(rollouts), reference=datasets[0], episodes=saved,
                               policy=results["checkpoint"])
         results["rollouts"] = str(Path(rollouts).resolve())
     return results

@@ -45,6 +45,24 @@ class LocoPrior:
         policy commands."""
         return self.loco.phase_track(policy_command)
 
+    def reset_along(self, ids: np.ndarray, tracks: list[tuple[np.ndarray, np.ndarray]],
+                    actions: list[np.ndarray], motion_idx: np.ndarray, starts: np.ndarray,
+                    ref_root_pose: np.ndarray) -> None:
+        """``reset_into`` each env at frame ``starts`` of motion ``motion_idx``:
+        ``tracks`` are the motions' ``phase_track``s, ``actions`` their recorded
+        joint targets. Frame 0 starts standing, as the demonstration did."""
+        phase = np.empty((len(ids), 2))
+        standing = np.empty(len(ids), dtype=bool)
+        prev = np.empty((len(ids), 29))
+        for j, (m, t) in enumerate(zip(motion_idx, starts, strict=True)):
+            ph, st = tracks[m]
+            if t == 0:
+                phase[j], standing[j] = (np.pi, np.pi), True
+            else:
+                phase[j], standing[j] = ph[t - 1], st[t - 1]
+            prev[j] = actions[m][max(t - 1, 0)]
+        self.reset_into(ids, phase, standing, prev, ref_root_pose)
+
     def targets(self, state: RobotState, root_pos: np.ndarray, ref: dict, ahead: dict
                 ) -> np.ndarray:
         """Joint targets (N, 29). ``ref``/``ahead``: reference frames now and

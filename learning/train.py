@@ -210,7 +210,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
           resume: bool = False, scales: dict[str, float] | None = None,
           start_from: Path | None = None, curriculum_failure: float | None = None,
           episode_s: float | None = None, grip_penalty: float | None = None,
-          seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
+          anchor_pos: float | None = None, seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
     base = resolve_base(base)
     dataset = Path(dataset)
     out = Path(out)
@@ -239,6 +239,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     episode_s = kept(episode_s, prev_cfg.get("episode_s"), CarryEnvConfig.episode_s)
     prev_grip = prev_cfg.get("reward", {}).get("grip_load")
     grip = kept(grip_penalty, prev_grip, RewardConfig.grip_load)
+    anchor_w = kept(anchor_pos, prev_cfg.get("reward", {}).get("anchor_pos_weight"),
+                    RewardConfig.anchor_pos_weight)
     # A resumed policy keeps the action scales and limits it was trained with.
     recorded = recorded_overrides(prev_cfg)
     asked = {k: v for k, v in (scales or {}).items() if v is not None}
@@ -251,7 +253,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             num_envs=envs, seed=seed, base=base, threads=threads, episode_s=episode_s,
             curriculum={"target_mass": mass_target, "replay": replay,
                         "max_failure": max_failure},
-            reward={"grip_load": grip}, **{**asked, **recorded}))
+            reward={"grip_load": grip, "anchor_pos_weight": anchor_w},
+            **{**asked, **recorded}))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
     env = CarryEnv(motions, build, cfg)
@@ -276,7 +279,9 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                         "change": f"resumed with training episodes of {cfg.episode_s} s "
                                   f"(were {prev_ep} s)"})
     # Records from before a setting existed ran with the value given here.
-    for section, key, absent in (("reward", "grip_load", 0.0), ("curriculum", "max_failure", None),
+    for section, key, absent in (("reward", "grip_load", 0.0),
+                                 ("reward", "anchor_pos_weight", 0.0),
+                                 ("curriculum", "max_failure", None),
                                  ("curriculum", "replay", None)):
         was = prev_cfg.get(section, {}).get(key, absent)
         now = getattr(getattr(cfg, section), key)
@@ -298,7 +303,9 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                       f"{parent['env_config']['curriculum'].get('replay')} -> "
                       f"{cfg.curriculum.replay}, reward grip_load "
                       f"{parent['env_config'].get('reward', {}).get('grip_load', 0.0)} -> "
-                      f"{cfg.reward.grip_load}"}]
+                      f"{cfg.reward.grip_load}, reward anchor_pos_weight "
+                      f"{parent['env_config'].get('reward', {}).get('anchor_pos_weight', 0.0)}"
+                      f" -> {cfg.reward.anchor_pos_weight}"}]
         prev = {"wall_s": parent.get("wall_s", 0.0), "env_steps": parent.get("env_steps")}
     if resume:
         cp = latest_checkpoint(out)

@@ -93,18 +93,9 @@ class Teacher:
         env = self.env
         if len(ids) == 0:
             return
-        phase = np.empty((len(ids), 2))
-        standing = np.empty(len(ids), dtype=bool)
-        prev = np.empty((len(ids), 29))
-        for j, e in enumerate(ids):
-            mo, t = env.motions[env.motion_idx[e]], int(env.t0[e])
-            ph, st = self.tracks[env.motion_idx[e]]
-            if t == 0:
-                phase[j], standing[j] = (np.pi, np.pi), True
-            else:
-                phase[j], standing[j] = ph[t - 1], st[t - 1]
-            prev[j] = mo.arrays["action"][max(t - 1, 0)]
-        self.prior.reset_into(ids, phase, standing, prev, env.ref(ids)["root_pose"])
+        self.prior.reset_along(ids, self.tracks, [m.arrays["action"] for m in env.motions],
+                               env.motion_idx[ids], env.t0[ids].astype(int),
+                               env.ref(ids)["root_pose"])
 
     def action(self) -> np.ndarray:
         env = self.env

@@ -223,7 +223,7 @@ def test_residual_scales_per_joint_group_and_from_a_run_record():
     old = recorded_overrides({"leg_scale": 0.05, "arm_scale": 0.3, "threads": 1,
                               "weld_solref": [0.05, 1.0], "randomize": True})
     assert old == {"leg_scale": 0.05, "arm_scale": 0.3, "waist_scale": 0.05,
-                   "weld_solref": (0.05, 1.0)}
+                   "weld_solref": (0.05, 1.0), "base_gait": "restart"}
     assert recorded_overrides({"leg_scale": 0.05, "waist_scale": 0.25})["waist_scale"] == 0.25
     with pytest.raises(ValueError, match="scales must be positive"):
         CarryEnvConfig(waist_scale=0.0)
@@ -254,24 +254,78 @@ def test_zero_residual_reproduces_the_base(carry_env_parts):
     np.testing.assert_array_equal(a.state["object_pose"], b.state["object_pose"])
 
 
-def test_grip_penalty_enters_the_reward_as_its_weight_times_the_overload(carry_env_parts):
+def test_locomotion_prior_starts_in_the_demonstrations_gait(carry_env_parts):
+    """Reset mid-walk, the prior continues the demonstration's step: its first leg
+    targets are near the ones the demonstration's policy gave at that frame (they
+    differ by the command: Stage 3's path tracker starts afresh, the demonstration's
+    had run along the path), and a restarted gait's are far from them."""
+    from learning.carry_env import CarryEnv, env_config, recorded_overrides
+
+    motions, build = carry_env_parts
+    mo = motions[0]
+    cmd = np.linalg.norm(mo.arrays["policy_command"], axis=1)
+    t = int(np.argmax(cmd[: int(0.8 * len(cmd))]))
+    assert cmd[t] > 0.2 and t > 0  # walking there
+    legs = list(range(12))
+    err = {}
+    for gait in ("continue", "restart"):
+        env = CarryEnv(motions, build, env_config(num_envs=2, randomize=False, threads=1,
+                                                  base_gait=gait), eval_mass=1.0)
+        env._reset(np.arange(2), starts=np.array([t, t]), motion_ids=np.array([0, 0]))
+        env._compute_base()
+        err[gait] = float(np.abs(env.base_targets[0, legs] - mo.arrays["action"][t, legs]).max())
+    assert err["continue"] < 0.15, err
+    assert err["restart"] > 4 * err["continue"], err
+    # Runs recorded before the setting existed restarted their gait.
+    assert recorded_overrides({"leg_scale": 0.05})["base_gait"] == "restart"
+    assert recorded_overrides({}) == {}
+    with pytest.raises(ValueError, match="continue, restart"):
+        env_config(base_gait="resume")
+
+
+def _rewards_beside_plain(carry_env_parts, reward: dict, *, mass: float, steps: int):
+    """Two envs stepped alike at ``mass``, one with the default reward and one
+    with ``reward``'s terms: (env with them, plain rewards, their rewards)."""
     from learning.carry_env import CarryEnv, env_config
 
     motions, build = carry_env_parts
     plain = CarryEnv(motions, build, env_config(num_envs=2, randomize=False, threads=1),
-                     eval_mass=3.0)
-    cfg = env_config(num_envs=2, randomize=False, threads=1,
-                     reward={"grip_load": 2.0, "grip_onset": 0.0})
-    pen = CarryEnv(motions, build, cfg, eval_mass=3.0)
-    for _ in range(15):  # past the grip's 0.2-s grace after a reset
+                     eval_mass=mass)
+    other = CarryEnv(motions, build, env_config(num_envs=2, randomize=False, threads=1,
+                                                reward=reward), eval_mass=mass)
+    for _ in range(steps):
         _, r0, _, _ = plain.step(torch.zeros(2, 29))
-        _, r1, _, _ = pen.step(torch.zeros(2, 29))
+        _, r1, _, _ = other.step(torch.zeros(2, 29))
+    return other, r0, r1
+
+
+def test_grip_penalty_enters_the_reward_as_its_weight_times_the_overload(carry_env_parts):
+    from learning.carry_env import env_config
+
+    # 15 steps: past the grip's 0.2-s grace after a reset.
+    pen, r0, r1 = _rewards_beside_plain(carry_env_parts, {"grip_load": 2.0, "grip_onset": 0.0},
+                                        mass=3.0, steps=15)
     load = np.stack([g.load for g in pen.grasps])
     assert (load > 0.05).all() and (load < 1).all()  # 3 kg held: a real, partial load
     np.testing.assert_allclose((r0 - r1).numpy(), 2.0 * np.sum(load**2, axis=1), rtol=1e-5,
                                atol=1e-6)
     with pytest.raises(ValueError, match="grip_onset"):
         env_config(reward={"grip_onset": 1.0})
+
+
+def test_anchor_position_term_is_its_weight_times_the_torso_kernel(carry_env_parts):
+    from learning.carry_env import env_config
+
+    pulled, r0, r1 = _rewards_beside_plain(
+        carry_env_parts, {"anchor_pos_weight": 0.7, "anchor_pos_sigma": 0.05}, mass=1.0, steps=25)
+    s, ref = pulled.state, pulled.ref_now
+    err = np.linalg.norm(s["anchor_pose"][:, :3] - ref["anchor_pose"][:, :3], axis=1)
+    np.testing.assert_allclose(pulled.last_metrics["anchor_pos_error"], err)
+    assert (err > 0.005).all()  # the torso has left the reference a little: the kernel bites
+    np.testing.assert_allclose((r1 - r0).numpy(), 0.7 * np.exp(-(err / 0.05) ** 2), rtol=1e-5,
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="anchor_pos_sigma"):
+        env_config(reward={"anchor_pos_sigma": 0.0})
 
 
 TRACKER = ROOT / "learning" / "checkpoints" / "base" / "policy.onnx"
@@ -372,7 +426,8 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert r.returncode == 2 and "waist_scale" in r.stderr, r.stderr[-3000:]
     assert not (run / "model_4.pt").exists()
     r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3",
-                               "--grip-penalty", "0.5", "--envs", "2"],
+                               "--grip-penalty", "0.5", "--anchor-pos-weight", "0.25",
+                               "--envs", "2"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
@@ -383,10 +438,12 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["env_config"]["curriculum"]["max_failure"] == 0.3
     assert meta["env_config"]["curriculum"]["replay"] == 0.4  # kept: not asked to change
     assert meta["env_config"]["reward"]["grip_load"] == 0.5
+    assert meta["env_config"]["reward"]["anchor_pos_weight"] == 0.25
     changes = [c["change"] for c in meta["schedule_changes"]]
-    assert len(changes) == 3 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
+    assert len(changes) == 4 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
     assert "episodes of 3.0 s" in changes[0] and "grip_load 0.0 -> 0.5" in changes[1]
-    assert "max_failure 0.2 -> 0.3" in changes[2]
+    assert "anchor_pos_weight 0.0 -> 0.25" in changes[2]
+    assert "max_failure 0.2 -> 0.3" in changes[3]
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     # Each checkpoint carries the run's record as of itself.
     from learning.ppo import run_record

@@ -75,3 +75,33 @@ def test_viewer_compares_a_rollout_with_the_reference_it_tracked(ds3, tmp_path):
         np.testing.assert_allclose(gpos, pos, atol=1e-5)
     finally:
         v.close()
+
+
+def test_eval_pools_the_held_out_references_of_several_datasets(ds3, tmp_path):
+    import shutil
+
+    from learning.evaluate import evaluate
+    from learning.train import TrainError
+
+    twin = tmp_path / "twin"
+    shutil.copytree(ds3, twin)
+    one = evaluate(None, dataset=ds3, masses=[3.0], episodes=2, max_s=1.5)
+    both = evaluate(None, dataset=[ds3, twin], masses=[3.0], episodes=4, max_s=1.5)
+    assert both["held_out_episodes"] == {str(ds3.resolve()): [1, 2], str(twin.resolve()): [1, 2]}
+    rows = both["masses"]["3.0"]["trial_results"]
+    assert [(r["reference_dataset"], r["reference_episode"]) for r in rows] == [
+        (str(ds3), 1), (str(ds3), 2), (str(twin), 1), (str(twin), 2)]
+    assert both["trial_datasets"] == [str(ds3), str(ds3), str(twin), str(twin)]
+    # The twin's references are the same motions: its trials repeat the first
+    # dataset's exactly, and those are the single-dataset evaluation's.
+    alone = [(r["reference_episode"], r["carried_s"]) for r in one["masses"]["3.0"]["trial_results"]]
+    assert [(r["reference_episode"], r["carried_s"]) for r in rows[:2]] == alone
+    assert [(r["reference_episode"], r["carried_s"]) for r in rows[2:]] == alone
+    assert "reference_dataset" not in one["masses"]["3.0"]["trial_results"][0]
+    with pytest.raises(TrainError, match="one reference dataset"):
+        evaluate(None, dataset=[ds3, twin], masses=[1.0], episodes=2, rollouts=tmp_path / "r")
+    # Another object's references cannot be pooled with these.
+    (obj,) = (twin / "meta" / "objects").iterdir()
+    obj.rename(obj.with_name("0" * 16))
+    with pytest.raises(TrainError, match="evaluate one object at a time"):
+        evaluate(None, dataset=[ds3, twin], masses=[1.0], episodes=2, max_s=0.5)
