@@ -73,6 +73,8 @@ def register(sub, rig_sub) -> None:
     e.add_argument("--base", default="loco",
                    help="with 'base': which base runs alone (loco or a tracker policy.onnx)")
     e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
+    e.add_argument("--batch", type=int, default=8,
+                   help="trials simulated at once (each scene takes about 0.25 GB)")
     e.add_argument("--out", help="folder for results.json, table.md and figure.png (default "
                    "runs/eval/<run folder>-<checkpoint>, never a delivered run's eval/)")
     e.add_argument("--rollouts", metavar="DIR",
@@ -203,7 +205,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from learning.train import resolve_base
 
         res = evaluate(cp, dataset=[Path(d) for d in args.dataset], masses=masses,
-                       episodes=args.episodes,
+                       episodes=args.episodes, batch=args.batch,
                        max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
                        rollouts=Path(args.rollouts) if args.rollouts else None)
     except TrainError as exc:

@@ -29,6 +29,7 @@ from learning.rollouts import RolloutRecorder
 
 log = logging.getLogger(__name__)
 SUCCESS_S = 30.0
+EVAL_BATCH = 8  # trials per simulated batch (memory), the default --episodes of sessions 3-5
 START_STRIDE_S = 10.0
 
 
@@ -138,13 +139,87 @@ def held_out_references(datasets: list[Path]) -> tuple[list, list[int], dict, ob
     return motions, source, held_out, build
 
 
+
+@dataclasses.dataclass
+class _Trials:
+    """Per-trial outcomes of one batch of trials at one mass."""
+    length: np.ndarray
+    completed: np.ndarray
+    ends: list[str]
+    sums: dict[str, np.ndarray]
+    counts: np.ndarray
+    rpy: list[list[np.ndarray]]
+    frames: list[dict]
+
+
+def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: CarryEnvConfig,
+                mass: float, checkpoint: Path | None, meta: dict, max_s: float,
+                record: bool) -> _Trials:
+    """Run ``trials`` (motion, start frame) side by side in one env of as many
+    scenes, until each ends or ``max_s``."""
+    n = len(trials)
+    env = CarryEnv(motions, build, dataclasses.replace(cfg, num_envs=n), eval_mass=mass)
+    env._reset(np.arange(n), starts=np.array([s for _, s in trials]),
+               motion_ids=np.array([m for m, _ in trials]))
+    env._compute_base()
+    env.obs = env._observe()
+    policy = _Policy(checkpoint, env, meta)
+    alive = np.ones(n, dtype=bool)
+    length = np.zeros(n)
+    completed = np.zeros(n, dtype=bool)
+    ends = ["completed"] * n
+    sums = {k: np.zeros(n) for k in ("anchor", "joint", "obj_rot")}
+    counts = np.zeros(n)
+    rpy: list[list[np.ndarray]] = [[] for _ in range(n)]
+    horizon = min(int(max_s / CONTROL_DT), max(mo.length for mo in motions))
+    recorder = RolloutRecorder(env, horizon) if record else None
+    obs = env.obs
+    for _ in range(horizon):
+        act = policy(obs)
+        if recorder is not None:
+            recorder.record(alive, env.targets_for(act.numpy().astype(np.float64)))
+        obs, _, done, extras = env.step(act)
+        m = env.last_metrics
+        s = env.state
+        d = done.numpy()
+        for e in np.nonzero(alive)[0]:
+            sums["anchor"][e] += m["anchor_pos_error"][e]
+            sums["joint"][e] += m["joint_error"][e]
+            sums["obj_rot"][e] += m["object_rot_error"][e]
+            counts[e] += 1
+            hq = yaw_quat(yaw_of(s["root_pose"][e, 3:7]))
+            rel = quat_mul(quat_conj(hq), s["object_pose"][e, 3:7])
+            rpy[e].append(quat_to_euler_xyz(rel))
+            if d[e]:
+                timeout = bool(extras["time_outs"][e])
+                alive[e] = False
+                length[e] = counts[e] * CONTROL_DT
+                completed[e] = timeout
+                ends[e] = end_cause(
+                    timed_out=timeout, dropped=bool(m["dropped"][e]),
+                    fell=bool(m["fell"][e]), pos_error=float(m["object_pos_error"][e]),
+                    rot_error=float(m["object_rot_error"][e]),
+                    max_pos_error=cfg.max_object_error,
+                    max_rot_error=cfg.max_object_rot_error)
+        if not alive.any():
+            break
+    length[alive] = counts[alive] * CONTROL_DT
+    completed[alive] = True
+    frames = [recorder.frames(e, mass) for e in range(n)] if recorder is not None else []
+    env.close()
+    return _Trials(length, completed, ends, sums, counts, rpy, frames)
+
+
 def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: list[float],
              episodes: int = 4, run_meta: dict | None = None, max_s: float = 120.0,
-             base: str | None = None, rollouts: Path | None = None) -> dict:
+             base: str | None = None, rollouts: Path | None = None,
+             batch: int | None = EVAL_BATCH) -> dict:
     """``dataset``: one or several datasets of the same object; trials cycle
     through all their held-out references. ``base``: the frozen base for
     ``checkpoint=None`` (the base alone); a checkpoint's own run records its
-    base. ``rollouts``: also save every trial as a haul dataset there."""
+    base. ``rollouts``: also save every trial as a haul dataset there.
+    ``batch``: trials simulated at once (None: all); each scene holds about a
+    quarter of a GB, so 24 trials at once took 6 GB beside two training runs."""
     from learning.train import TrainError, kind_config
 
     datasets = [Path(d) for d in dataset] if isinstance(dataset, list | tuple) else [Path(dataset)]
@@ -169,73 +244,39 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
         return ref
     results["iterations"], results["env_steps"] = (
         checkpoint_budget(checkpoint, meta) if checkpoint else (0, 0))
+    if batch is not None and batch < 1:
+        raise TrainError(f"evaluation batch must be at least 1 trial, got {batch}")
+    results["trial_batch"] = min(batch or len(trials), len(trials))
     traces = {}
     saved: list[tuple[dict, dict]] = []
+    size = batch or len(trials)
     for mass in masses:
         # The base alone runs as a residual env fed zero residuals.
         cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
-                          CarryEnvConfig(num_envs=len(trials), randomize=False,
+                          CarryEnvConfig(num_envs=1, randomize=False,
                                          episode_s=max_s, base=base,
                                          curriculum=CurriculumConfig(target_mass=max(mass, 0.1)),
                                          **recorded))
-        env = CarryEnv(motions, build, cfg, eval_mass=mass)
-        env._reset(np.arange(len(trials)), starts=np.array([s for _, s in trials]),
-                   motion_ids=np.array([m for m, _ in trials]))
-        env._compute_base()
-        env.obs = env._observe()
-        policy = _Policy(checkpoint, env, meta)
+        parts = [_run_trials(trials[i:i + size], motions=motions, build=build, cfg=cfg,
+                             mass=mass, checkpoint=checkpoint, meta=meta, max_s=max_s,
+                             record=rollouts is not None)
+                 for i in range(0, len(trials), size)]
         n = len(trials)
-        alive = np.ones(n, dtype=bool)
-        length = np.zeros(n)
-        completed = np.zeros(n, dtype=bool)
-        ends = ["completed"] * n
-        sums = {k: np.zeros(n) for k in ("anchor", "joint", "obj_rot")}
-        counts = np.zeros(n)
-        rpy = [[] for _ in range(n)]
-        horizon = min(int(max_s / CONTROL_DT), max(mo.length for mo in motions))
-        recorder = RolloutRecorder(env, horizon) if rollouts is not None else None
-        obs = env.obs
-        for _ in range(horizon):
-            act = policy(obs)
-            if recorder is not None:
-                recorder.record(alive, env.targets_for(act.numpy().astype(np.float64)))
-            obs, _, done, extras = env.step(act)
-            m = env.last_metrics
-            s, ref = env.state, env.ref_now
-            d = done.numpy()
-            for e in np.nonzero(alive)[0]:
-                sums["anchor"][e] += np.linalg.norm(s["anchor_pose"][e, :3]
-                                                    - ref["anchor_pose"][e, :3])
-                sums["joint"][e] += m["joint_error"][e]
-                sums["obj_rot"][e] += m["object_rot_error"][e]
-                counts[e] += 1
-                hq = yaw_quat(yaw_of(s["root_pose"][e, 3:7]))
-                rel = quat_mul(quat_conj(hq), s["object_pose"][e, 3:7])
-                rpy[e].append(quat_to_euler_xyz(rel))
-                if d[e]:
-                    timeout = bool(extras["time_outs"][e])
-                    alive[e] = False
-                    length[e] = counts[e] * CONTROL_DT
-                    completed[e] = timeout
-                    ends[e] = end_cause(
-                        timed_out=timeout, dropped=bool(m["dropped"][e]),
-                        fell=bool(m["fell"][e]), pos_error=float(m["object_pos_error"][e]),
-                        rot_error=float(m["object_rot_error"][e]),
-                        max_pos_error=cfg.max_object_error,
-                        max_rot_error=cfg.max_object_rot_error)
-            if not alive.any():
-                break
-        length[alive] = counts[alive] * CONTROL_DT
-        completed[alive] = True
-        if recorder is not None:
+        length = np.concatenate([p.length for p in parts])
+        completed = np.concatenate([p.completed for p in parts])
+        counts = np.concatenate([p.counts for p in parts])
+        ends = [x for p in parts for x in p.ends]
+        rpy = [x for p in parts for x in p.rpy]
+        sums = {k: np.concatenate([p.sums[k] for p in parts]) for k in parts[0].sums}
+        if rollouts is not None:
+            frames = [f for p in parts for f in p.frames]
             for e, (mi, st) in enumerate(trials):
-                saved.append((recorder.frames(e, mass), {
+                saved.append((frames[e], {
                     "kind": results["kind"], "mass": mass, "trial": e,
                     "reference_episode": motions[mi].episode_index,
                     "reference_start_s": st * CONTROL_DT, "carried_s": float(length[e]),
                     "completed": bool(completed[e]),
                     "success": is_success(length[e], completed=completed[e])}))
-        env.close()
         succ = [is_success(length[e], completed=completed[e]) for e in range(n)]
         c = np.maximum(counts, 1)
         results["masses"][str(mass)] = {

@@ -98,6 +98,15 @@ def test_eval_pools_the_held_out_references_of_several_datasets(ds3, tmp_path):
     assert [(r["reference_episode"], r["carried_s"]) for r in rows[:2]] == alone
     assert [(r["reference_episode"], r["carried_s"]) for r in rows[2:]] == alone
     assert "reference_dataset" not in one["masses"]["3.0"]["trial_results"][0]
+    # Run three trials at a time instead of four: the same trials, the same outcomes.
+    split = evaluate(None, dataset=[ds3, twin], masses=[3.0], episodes=4, max_s=1.5, batch=3)
+    assert split["trial_batch"] == 3 and both["trial_batch"] == 4
+    assert split["masses"]["3.0"]["trial_results"] == rows
+    for key in ("anchor_pos_error_m", "joint_pos_error_rad", "object_rot_error_rad"):
+        np.testing.assert_allclose(split["masses"]["3.0"][key], both["masses"]["3.0"][key],
+                                   rtol=1e-6)
+    with pytest.raises(TrainError, match="at least 1 trial"):
+        evaluate(None, dataset=ds3, masses=[1.0], episodes=2, batch=0)
     with pytest.raises(TrainError, match="one reference dataset"):
         evaluate(None, dataset=[ds3, twin], masses=[1.0], episodes=2, rollouts=tmp_path / "r")
     # Another object's references cannot be pooled with these.
