@@ -130,8 +130,8 @@ class RewardConfig:
     # Off by default (runs before session 6 had no such term): BeyondMimic's
     # global anchor (torso) position term, weight 0.5 there. The object errors
     # are taken in the robot's heading frame, so nothing else rewards staying
-    # on the path: session 5's locomotion-prior residual ended 3.7-4.9 m short
-    # of it at 4-5 kg. σ is wider than BeyondMimic's 0.3 m so that a torso a
+    # on the path: session 5's locomotion-prior residual's torso was 3.7-4.9 m
+    # from it on average at 4-5 kg. σ is wider than BeyondMimic's 0.3 m so that a torso a
     # metre off still feels a pull back (exp(-1/0.25) = 0.02, against 1e-5).
     anchor_pos_weight: float = 0.0
     anchor_pos_sigma: float = 0.5  # m
