@@ -45,6 +45,10 @@ def register(sub, rig_sub) -> None:
                    help="residual/scratch/finetune: reward weight on the torso's distance "
                    "from the reference's (exp(-e²/0.5²)); default 0; a resumed run keeps "
                    "its own")
+    t.add_argument("--path-boost", type=float, metavar="M_S",
+                   help="locomotion prior: largest correction of its velocity command "
+                   "toward the reference path (default 0.3 m/s, Stage 1's; a run keeps "
+                   "its own)")
     t.add_argument("--init-from", metavar="CHECKPOINT",
                    help="residual: start a new run at another residual run's model_*.pt "
                    "(its iterations count in this run's budget), e.g. with new scales")
@@ -149,7 +153,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                      base=args.base, resume=args.resume,
                      seed=args.seed, threads=args.threads,
                      scales={"leg_scale": args.leg_scale, "waist_scale": args.waist_scale,
-                             "arm_scale": args.arm_scale},
+                             "arm_scale": args.arm_scale, "path_boost": args.path_boost},
                      start_from=args.init_from, curriculum_failure=args.curriculum_failure,
                      episode_s=args.episode_s, grip_penalty=args.grip_penalty,
                      anchor_pos=args.anchor_pos_weight)

@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDict
 
 from datagen import g1
+from datagen.command_tracking import TrackerGains
 from datagen.locomotion import RobotState
 from datagen.policy_config import builtin_policy
 from datagen.rig import CONTROL_DT, DECIMATION, RigConfig
@@ -188,6 +189,11 @@ class CarryEnvConfig:
     # run before session 6 did, so each episode began with the legs switching
     # from the demonstration's step to a new one under the full payload.
     base_gait: str = "continue"
+    # The locomotion prior's largest correction of its velocity command toward
+    # the reference path (m/s), Stage 1's 0.3 by default. Carrying 3 kg the
+    # policy walks 0.4-0.5 m/s on a zero command, so 0.3 left the robot metres
+    # ahead of its reference (session 7); 0.8 lets the command go below zero.
+    path_boost: float = TrackerGains.max_pos_boost
 
     def __post_init__(self) -> None:
         if self.base_gait not in BASE_GAITS:
@@ -202,6 +208,8 @@ class CarryEnvConfig:
         if min(self.leg_scale, self.arm_scale, self.waist_scale) <= 0:
             raise ValueError(f"residual scales must be positive, got leg {self.leg_scale}, "
                              f"arm {self.arm_scale}, waist {self.waist_scale}")
+        if not 0 <= self.path_boost <= 2:
+            raise ValueError(f"path_boost must be within 0..2 m/s, got {self.path_boost}")
         if self.num_envs < 1 or self.threads < 1 or self.episode_s <= 0:
             raise ValueError(f"num_envs, threads and episode_s must be positive, got "
                              f"{self.num_envs}, {self.threads}, {self.episode_s}")
@@ -222,7 +230,8 @@ LAST_ACTION_OBS = slice(9 + 2 * g1.NUM_JOINTS, 9 + 3 * g1.NUM_JOINTS)
 # What a run's policy was trained against, beyond randomization and episode
 # settings: evaluation and --resume rebuild these from the run's record.
 RECORDED_FIELDS = ("leg_scale", "arm_scale", "waist_scale", "max_object_error",
-                   "max_object_rot_error", "min_pelvis_height", "weld_solref", "base_gait")
+                   "max_object_rot_error", "min_pelvis_height", "weld_solref", "base_gait",
+                   "path_boost")
 
 
 def recorded_overrides(env_config: dict) -> dict:
@@ -234,6 +243,8 @@ def recorded_overrides(env_config: dict) -> dict:
         out["waist_scale"] = out["leg_scale"]  # runs before session 4
     if env_config and "base_gait" not in out:
         out["base_gait"] = "restart"  # runs before session 6
+    if env_config and "path_boost" not in out:
+        out["path_boost"] = TrackerGains.max_pos_boost  # runs before session 7
     return out
 
 
@@ -241,7 +252,10 @@ class CarryEnv:
     """rsl-rl VecEnv interface (``get_observations``, ``step``) over N scenes."""
 
     def __init__(self, motions: list[Motion], build, cfg: CarryEnvConfig, *,
-                 device: str = "cpu", eval_mass: float | None = None) -> None:
+                 device: str = "cpu", eval_mass: float | None = None,
+                 gait_tracks: list | None = None) -> None:
+        """``gait_tracks``: the motions' ``LocoPrior.phase_track``s when already
+        replayed (an evaluation's later batches), else replayed here."""
         self.cfg = cfg
         self.motions = motions
         self.build = build
@@ -262,10 +276,11 @@ class CarryEnv:
         self.rig = s0.rig
         self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
         self._base_ipos = s0.rig.model.body_ipos[s0.object_body].copy()
-        self.prior = LocoPrior(n)
-        self._gait_tracks = ([self.prior.phase_track(mo.arrays["policy_command"])
-                              for mo in motions]
-                             if cfg.base == "loco" and cfg.base_gait == "continue" else None)
+        self.prior = LocoPrior(n, path_boost=cfg.path_boost)
+        self._gait_tracks = None
+        if cfg.base == "loco" and cfg.base_gait == "continue":
+            self._gait_tracks = gait_tracks or [
+                self.prior.phase_track(mo.arrays["policy_command"]) for mo in motions]
         self.tracker_base = (None if cfg.base == "loco"
                              else TrackingPolicy(cfg.base, num_envs=n))
         self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)

@@ -4,8 +4,11 @@ Trials cycle through the held-out references (seeds never used in training)
 and through start points 0, 10, 20 s … into them (deterministic rollouts
 of the same reference from the same start would only repeat each other),
 without randomization or noise, with the policy's mean action, and run until
-the reference ends or a termination (fall, object lost, drop). Success is the reference paper's: the object carried for over 30 s
-without being dropped (or the robot falling). Completion: the whole reference.
+the reference ends or a termination (fall, object lost, drop). Success is the
+reference paper's: the object carried for over 30 s without being dropped (or the
+robot falling). Completion: the whole reference. On path: a success with the
+torso never more than PATH_BOUND_M from the reference's, which the paper's
+criterion does not ask (the object is judged in the robot's heading frame).
 """
 
 from __future__ import annotations
@@ -23,7 +26,6 @@ import torch
 from datagen.rig import CONTROL_DT
 from datagen.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
 from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig, recorded_overrides
-from learning.motion import load_motions
 from learning.ppo import run_record
 from learning.rollouts import RolloutRecorder
 
@@ -31,6 +33,9 @@ log = logging.getLogger(__name__)
 SUCCESS_S = 30.0
 EVAL_BATCH = 8  # trials per simulated batch (memory), the default --episodes of sessions 3-5
 START_STRIDE_S = 10.0
+# A success on the path: the torso never farther than this from the reference's
+# (session 6's policies carried 5 kg with the torso 5-7 m away on average).
+PATH_BOUND_M = 1.0
 
 
 def trial_starts(lengths: list[int], trials: int) -> list[tuple[int, int]]:
@@ -120,24 +125,17 @@ def held_out_references(datasets: list[Path]) -> tuple[list, list[int], dict, ob
     held-out episodes (a list for one dataset, by resolved path for several)
     and the object build, which every dataset must share: one policy, one
     object."""
-    from learning.train import TrainError, dataset_build, split_episodes
+    from learning.train import TrainError, dataset_build, split_motions
 
-    motions, source, held_by = [], [], {}
-    build = dataset_build(datasets[0])
-    for i, ds in enumerate(datasets):
-        other = dataset_build(ds)
-        if Path(other.dir).name != Path(build.dir).name:
+    builds = [dataset_build(ds) for ds in datasets]
+    for ds, other in zip(datasets[1:], builds[1:], strict=True):
+        if Path(other.dir).name != Path(builds[0].dir).name:
             raise TrainError(f"{ds} holds object build {Path(other.dir).name}, "
-                             f"{datasets[0]} holds {Path(build.dir).name}: evaluate one "
+                             f"{datasets[0]} holds {Path(builds[0].dir).name}: evaluate one "
                              "object at a time")
-        _, held = split_episodes(ds)
-        found = load_motions(ds, episodes=held)
-        motions += found
-        source += [i] * len(found)
-        held_by[str(Path(ds).resolve())] = held
+    motions, source, held_by = split_motions(datasets, held_out_side=True)
     held_out = next(iter(held_by.values())) if len(datasets) == 1 else held_by
-    return motions, source, held_out, build
-
+    return motions, source, held_out, builds[0]
 
 
 @dataclasses.dataclass
@@ -148,28 +146,42 @@ class _Trials:
     ends: list[str]
     sums: dict[str, np.ndarray]
     counts: np.ndarray
+    max_anchor: np.ndarray
     rpy: list[list[np.ndarray]]
     frames: list[dict]
 
 
+@dataclasses.dataclass
+class _Shared:
+    """Built by an evaluation's first batch, used by the rest: the loaded
+    policy and the references' replayed gait phases."""
+    policy: _Policy | None = None
+    gait_tracks: list | None = None
+
+
 def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: CarryEnvConfig,
                 mass: float, checkpoint: Path | None, meta: dict, max_s: float,
-                record: bool) -> _Trials:
+                record: bool, shared: _Shared) -> _Trials:
     """Run ``trials`` (motion, start frame) side by side in one env of as many
     scenes, until each ends or ``max_s``."""
     n = len(trials)
-    env = CarryEnv(motions, build, dataclasses.replace(cfg, num_envs=n), eval_mass=mass)
+    env = CarryEnv(motions, build, dataclasses.replace(cfg, num_envs=n), eval_mass=mass,
+                   gait_tracks=shared.gait_tracks)
+    shared.gait_tracks = env._gait_tracks
     env._reset(np.arange(n), starts=np.array([s for _, s in trials]),
                motion_ids=np.array([m for m, _ in trials]))
     env._compute_base()
     env.obs = env._observe()
-    policy = _Policy(checkpoint, env, meta)
+    if shared.policy is None:
+        shared.policy = _Policy(checkpoint, env, meta)
+    policy = shared.policy
     alive = np.ones(n, dtype=bool)
     length = np.zeros(n)
     completed = np.zeros(n, dtype=bool)
     ends = ["completed"] * n
     sums = {k: np.zeros(n) for k in ("anchor", "joint", "obj_rot")}
     counts = np.zeros(n)
+    max_anchor = np.zeros(n)
     rpy: list[list[np.ndarray]] = [[] for _ in range(n)]
     horizon = min(int(max_s / CONTROL_DT), max(mo.length for mo in motions))
     recorder = RolloutRecorder(env, horizon) if record else None
@@ -184,6 +196,7 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
         d = done.numpy()
         for e in np.nonzero(alive)[0]:
             sums["anchor"][e] += m["anchor_pos_error"][e]
+            max_anchor[e] = max(max_anchor[e], m["anchor_pos_error"][e])
             sums["joint"][e] += m["joint_error"][e]
             sums["obj_rot"][e] += m["object_rot_error"][e]
             counts[e] += 1
@@ -207,7 +220,7 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
     completed[alive] = True
     frames = [recorder.frames(e, mass) for e in range(n)] if recorder is not None else []
     env.close()
-    return _Trials(length, completed, ends, sums, counts, rpy, frames)
+    return _Trials(length, completed, ends, sums, counts, max_anchor, rpy, frames)
 
 
 def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: list[float],
@@ -250,6 +263,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     traces = {}
     saved: list[tuple[dict, dict]] = []
     size = batch or len(trials)
+    shared = _Shared()
     for mass in masses:
         # The base alone runs as a residual env fed zero residuals.
         cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
@@ -259,12 +273,13 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
                                          **recorded))
         parts = [_run_trials(trials[i:i + size], motions=motions, build=build, cfg=cfg,
                              mass=mass, checkpoint=checkpoint, meta=meta, max_s=max_s,
-                             record=rollouts is not None)
+                             record=rollouts is not None, shared=shared)
                  for i in range(0, len(trials), size)]
         n = len(trials)
         length = np.concatenate([p.length for p in parts])
         completed = np.concatenate([p.completed for p in parts])
         counts = np.concatenate([p.counts for p in parts])
+        max_anchor = np.concatenate([p.max_anchor for p in parts])
         ends = [x for p in parts for x in p.ends]
         rpy = [x for p in parts for x in p.rpy]
         sums = {k: np.concatenate([p.sums[k] for p in parts]) for k in parts[0].sums}
@@ -278,9 +293,11 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
                     "completed": bool(completed[e]),
                     "success": is_success(length[e], completed=completed[e])}))
         succ = [is_success(length[e], completed=completed[e]) for e in range(n)]
+        on_path = [succ[e] and max_anchor[e] <= PATH_BOUND_M for e in range(n)]
         c = np.maximum(counts, 1)
         results["masses"][str(mass)] = {
             "success_rate": float(np.mean(succ)),
+            "on_path_rate": float(np.mean(on_path)),
             "completion_rate": float(np.mean(completed)),
             "avg_length_s": float(np.mean(length)),
             "anchor_pos_error_m": float(np.mean(sums["anchor"] / c)),
@@ -289,7 +306,8 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
             "trials": n,
             "ends": {c: ends.count(c) for c in END_CAUSES},
             "trial_results": [{**where(mi), "start_s": st * CONTROL_DT,
-                               "carried_s": float(length[e]), "end": ends[e]}
+                               "carried_s": float(length[e]), "end": ends[e],
+                               "max_anchor_pos_error_m": float(max_anchor[e])}
                               for e, (mi, st) in enumerate(trials)],
         }
         traces[str(mass)] = [np.asarray(r).tolist() for r in rpy[:1]]
@@ -324,16 +342,22 @@ def method_label(r: dict) -> str:
     return f"{KIND_NAMES.get(kind, kind)} ({base}){its}"
 
 
+def on_path(v: dict) -> str:
+    """The share of successes on the path, '-' for evaluations saved before it."""
+    return f"{100 * v['on_path_rate']:.0f} %" if "on_path_rate" in v else "-"
+
+
 def table(results: list[dict]) -> str:
-    lines = ["| method | mass (kg) | success | completion | avg length (s) | anchor pos (m) | "
-             "joint pos (rad) | object rot (rad) | env-steps | iterations | breaking mass |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| method | mass (kg) | success | completion | on path | avg length (s) | "
+             "anchor pos (m) | joint pos (rad) | object rot (rad) | env-steps | iterations | "
+             "breaking mass |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for mass, v in r["masses"].items():
             bm = r["breaking_mass"]
             lines.append(
                 f"| {method_label(r)} | {mass} | {100 * v['success_rate']:.0f} % | "
-                f"{100 * v['completion_rate']:.0f} % | {v['avg_length_s']:.2f} | "
+                f"{100 * v['completion_rate']:.0f} % | {on_path(v)} | {v['avg_length_s']:.2f} | "
                 f"{v['anchor_pos_error_m']:.3f} | {v['joint_pos_error_rad']:.3f} | "
                 f"{v['object_rot_error_rad']:.3f} | {r['env_steps']} | {r['iterations']} | "
                 f"{'-' if bm is None else f'{bm:.1f}'} |")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from datagen import g1
-from datagen.command_tracking import CommandTracker
+from datagen.command_tracking import CommandTracker, TrackerGains
 from datagen.locomotion import LocomotionPolicy, RobotState
 from datagen.policy_config import builtin_policy
 from datagen.rig import CONTROL_DT
@@ -23,9 +23,12 @@ ARMS = list(g1.ARM_JOINTS)
 
 
 class LocoPrior:
-    def __init__(self, num_envs: int) -> None:
+    def __init__(self, num_envs: int, *, path_boost: float = TrackerGains.max_pos_boost) -> None:
+        """``path_boost``: the largest correction (m/s) the command tracker adds
+        to the reference's velocity to steer back onto its path."""
         self.loco = LocomotionPolicy(builtin_policy("ppo"), num_envs=num_envs, arm_mask=True)
-        self.tracker = CommandTracker(num_envs, dt=CONTROL_DT)
+        self.tracker = CommandTracker(num_envs, dt=CONTROL_DT,
+                                      gains=TrackerGains(max_pos_boost=path_boost))
 
     def reset(self, ids: np.ndarray, ref_root_pose: np.ndarray) -> None:
         self.loco.reset(ids)

@@ -90,6 +90,21 @@ def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list
     return idx[:-held_out], idx[-held_out:]
 
 
+def split_motions(datasets: list[Path], *, held_out_side: bool, held_out: int = 2
+                  ) -> tuple[list, list[int], dict[str, list[int]]]:
+    """The training motions of each dataset, or with ``held_out_side`` its
+    held-out ones; each motion's dataset index; and each dataset's held-out
+    episodes, keyed by resolved path."""
+    motions, source, split = [], [], {}
+    for i, ds in enumerate(datasets):
+        train_eps, held = split_episodes(ds, held_out=held_out)
+        found = load_motions(ds, episodes=held if held_out_side else train_eps)
+        motions += found
+        source += [i] * len(found)
+        split[str(Path(ds).resolve())] = held
+    return motions, source, split
+
+
 def resolve_base(base: str) -> str:
     """"loco", or the absolute path of a Stage-2 tracker ONNX (a run folder of
     ``haul train base`` names its policy.onnx), checked by loading it."""
@@ -243,11 +258,12 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                     RewardConfig.anchor_pos_weight)
     # A resumed policy keeps the action scales and limits it was trained with.
     recorded = recorded_overrides(prev_cfg)
+    # Settings asked for that a run records (action scales, path_boost).
     asked = {k: v for k, v in (scales or {}).items() if v is not None}
     changed = {k: (recorded[k], v) for k, v in asked.items() if k in recorded and recorded[k] != v}
     if changed:
         raise TrainError(f"--resume: {out} was trained with {changed} (recorded, asked); "
-                         "a residual's scale cannot change mid-run")
+                         "a run's action scales and base cannot change mid-run")
     try:
         cfg = kind_config(kind, env_config(
             num_envs=envs, seed=seed, base=base, threads=threads, episode_s=episode_s,

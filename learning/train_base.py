@@ -30,7 +30,7 @@ import torch
 from datagen.locomotion import RobotState
 from datagen.tracking_policy import policy_metadata
 from learning.loco_prior import LOOKAHEAD, LocoPrior
-from learning.motion import Motion, load_motions
+from learning.motion import Motion
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
@@ -193,16 +193,12 @@ def export_onnx(runner, path: Path, *, kp: np.ndarray, kd: np.ndarray, extra: di
 def load_reference_motions(datasets: list[Path], *, held_out: int = 2
                            ) -> tuple[list[Motion], dict[str, list[int]]]:
     """Training motions from each dataset (all but its last ``held_out`` episodes)."""
-    from learning.train import TrainError, split_episodes
+    from learning.train import TrainError, split_motions
 
-    motions, split = [], {}
-    for ds in datasets:
-        try:
-            train_eps, held = split_episodes(ds, held_out=held_out)
-        except TrainError as exc:
-            raise TrainBaseError(str(exc)) from None
-        motions += load_motions(ds, episodes=train_eps)
-        split[str(Path(ds).resolve())] = held
+    try:
+        motions, _, split = split_motions(datasets, held_out_side=False, held_out=held_out)
+    except TrainError as exc:
+        raise TrainBaseError(str(exc)) from None
     return motions, split
 
 

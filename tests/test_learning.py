@@ -17,6 +17,7 @@ from learning import terms
 from learning.carry_env import CurriculumConfig, MassCurriculum
 from learning.evaluate import (
     END_CAUSES,
+    PATH_BOUND_M,
     breaking_mass,
     checkpoint_budget,
     end_cause,
@@ -223,7 +224,8 @@ def test_residual_scales_per_joint_group_and_from_a_run_record():
     old = recorded_overrides({"leg_scale": 0.05, "arm_scale": 0.3, "threads": 1,
                               "weld_solref": [0.05, 1.0], "randomize": True})
     assert old == {"leg_scale": 0.05, "arm_scale": 0.3, "waist_scale": 0.05,
-                   "weld_solref": (0.05, 1.0), "base_gait": "restart"}
+                   "weld_solref": (0.05, 1.0), "base_gait": "restart", "path_boost": 0.3}
+    assert recorded_overrides({"leg_scale": 0.05, "path_boost": 0.8})["path_boost"] == 0.8
     assert recorded_overrides({"leg_scale": 0.05, "waist_scale": 0.25})["waist_scale"] == 0.25
     with pytest.raises(ValueError, match="scales must be positive"):
         CarryEnvConfig(waist_scale=0.0)
@@ -416,14 +418,17 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     run = tmp_path / "run"
     base = [sys.executable, "-m", "datagen.cli", "train", "residual", "--dataset", str(ds),
             "--envs", "4", "--iterations", "2", "--out", str(run)]
-    r = subprocess.run(base + ["--waist-scale", "0.2", "--mass-replay", "0.4"], cwd=ROOT,
+    r = subprocess.run(base + ["--waist-scale", "0.2", "--mass-replay", "0.4",
+                               "--path-boost", "0.6"], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (run / "model_2.pt").is_file()
-    # A resume cannot change the residual's scale; left out, the recorded one holds.
-    r = subprocess.run(base + ["--resume", "--waist-scale", "0.3"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 2 and "waist_scale" in r.stderr, r.stderr[-3000:]
+    # A resume cannot change the residual's scale or its base's path
+    # correction; left out, the recorded ones hold.
+    for flag, value in (("--waist-scale", "0.3"), ("--path-boost", "0.3")):
+        r = subprocess.run(base + ["--resume", flag, value], cwd=ROOT,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 2 and flag[2:].replace("-", "_") in r.stderr, r.stderr[-3000:]
     assert not (run / "model_4.pt").exists()
     r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3",
                                "--grip-penalty", "0.5", "--anchor-pos-weight", "0.25",
@@ -434,6 +439,7 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["iterations"] == 4 and (run / "model_4.pt").is_file()
     assert meta["env_steps"] == 2 * 48 * 4 + 2 * 48 * 2  # 4 envs, then 2
     assert meta["env_config"]["waist_scale"] == 0.2
+    assert meta["env_config"]["path_boost"] == 0.6
     assert meta["env_config"]["episode_s"] == 3.0
     assert meta["env_config"]["curriculum"]["max_failure"] == 0.3
     assert meta["env_config"]["curriculum"]["replay"] == 0.4  # kept: not asked to change
@@ -465,6 +471,13 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
         row = next(line for line in md.splitlines() if f"| {mass} |" in line)
         assert f"{100 * v['success_rate']:.0f} %" in row
         assert f"{v['avg_length_s']:.2f}" in row
+        assert f"| {100 * v['on_path_rate']:.0f} % |" in row
+        # On the path: the successes whose torso stayed within the bound.
+        on = [t["max_anchor_pos_error_m"] <= PATH_BOUND_M
+              and is_success(t["carried_s"], completed=t["end"] == "completed")
+              for t in v["trial_results"]]
+        assert v["on_path_rate"] == pytest.approx(np.mean(on))
+        assert v["on_path_rate"] <= v["success_rate"]
     main_md, ends_md = md.strip().split("\n\n")
     assert table([doc]).strip() == main_md
     # How each trial ended: the counts add up, the causes are the evaluator's.
