@@ -21,9 +21,9 @@ def register(sub, rig_sub) -> None:
     t.add_argument("kind", choices=TRAIN_KINDS)
     t.add_argument("--dataset", required=True, action="append",
                    help="haul dataset of reference motions (base: may be repeated)")
-    t.add_argument("--base", default="loco",
-                   help="frozen base: loco (the locomotion prior) or a Stage-2 tracker "
-                   "(policy.onnx or its run folder)")
+    t.add_argument("--base",
+                   help="frozen base: loco (the locomotion prior, the default) or a Stage-2 "
+                   "tracker (policy.onnx or its run folder); a resumed run keeps its own")
     t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
     t.add_argument("--mass-replay", type=float,
                    help="share of episodes drawing any mass up to the curriculum's top "
@@ -45,6 +45,10 @@ def register(sub, rig_sub) -> None:
                    help="residual/scratch/finetune: reward weight on the torso's distance "
                    "from the reference's (exp(-e²/0.5²)); default 0; a resumed run keeps "
                    "its own")
+    t.add_argument("--max-path-error", type=float, metavar="M",
+                   help="residual/scratch/finetune: end a training episode (a failure) when "
+                   "the torso is farther than this from the reference's (default: no bound; "
+                   "evaluation never applies it; a resumed run keeps its own)")
     t.add_argument("--path-boost", type=float, metavar="M_S",
                    help="locomotion prior: largest correction of its velocity command "
                    "toward the reference path (default 0.3 m/s, Stage 1's; a run keeps "
@@ -156,7 +160,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                              "arm_scale": args.arm_scale, "path_boost": args.path_boost},
                      start_from=args.init_from, curriculum_failure=args.curriculum_failure,
                      episode_s=args.episode_s, grip_penalty=args.grip_penalty,
-                     anchor_pos=args.anchor_pos_weight)
+                     anchor_pos=args.anchor_pos_weight, max_path_error=args.max_path_error)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
     print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "

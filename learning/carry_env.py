@@ -163,6 +163,10 @@ class CarryEnvConfig:
     max_object_error: float = 0.25  # m, heading frame
     max_object_rot_error: float = 1.0  # rad
     min_pelvis_height: float = 0.55
+    # Training only: an episode also ends (a failure) when the torso is farther
+    # than this from the reference's (m; None: no bound). Evaluation leaves it
+    # out, as it is not the paper's criterion, and reports successes on the path.
+    max_path_error: float | None = None
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     grip: GripStrength = field(default_factory=GripStrength)
@@ -208,6 +212,8 @@ class CarryEnvConfig:
         if min(self.leg_scale, self.arm_scale, self.waist_scale) <= 0:
             raise ValueError(f"residual scales must be positive, got leg {self.leg_scale}, "
                              f"arm {self.arm_scale}, waist {self.waist_scale}")
+        if self.max_path_error is not None and not self.max_path_error > 0:
+            raise ValueError(f"max_path_error must be positive (m), got {self.max_path_error}")
         if not 0 <= self.path_boost <= 2:
             raise ValueError(f"path_boost must be within 0..2 m/s, got {self.path_boost}")
         if self.num_envs < 1 or self.threads < 1 or self.episode_s <= 0:
@@ -548,13 +554,15 @@ class CarryEnv:
             reward = reward - rc.grip_load * terms.grip_overload(grip_load, onset=rc.grip_onset)
         fell = s["root_pose"][:, 2] < self.cfg.min_pelvis_height
         lost = (e_p > self.cfg.max_object_error) | (e_r > self.cfg.max_object_rot_error)
-        terminated = fell | lost | self.dropped
+        off_path = (np.zeros(len(e_anchor_p), dtype=bool) if self.cfg.max_path_error is None
+                    else e_anchor_p > self.cfg.max_path_error)
+        terminated = fell | lost | self.dropped | off_path
         timeout = (self.episode_length_buf.numpy() >= self.max_episode_length) | self._ref_done()
         done = terminated | timeout
         self.ep_return += reward
         self.last_metrics = {"object_pos_error": e_p, "object_rot_error": e_r,
                              "joint_error": e_q, "anchor_pos_error": e_anchor_p,
-                             "fell": fell, "lost": lost,
+                             "fell": fell, "lost": lost, "off_path": off_path,
                              "grip_load": grip_load.max(axis=1),
                              "dropped": self.dropped.copy()}
         ids = np.nonzero(done)[0]
@@ -565,7 +573,8 @@ class CarryEnv:
             for e, f in zip(ids, failed, strict=True):
                 self._ended.append({"length_s": float(self.episode_length_buf[e]) * CONTROL_DT,
                                     "failed": bool(f), "mass": float(self.mass[e]),
-                                    "dropped": bool(self.dropped[e]), "fell": bool(fell[e])})
+                                    "dropped": bool(self.dropped[e]), "fell": bool(fell[e]),
+                                    "off_path": bool(off_path[e])})
                 if self.eval_mass is None:
                     self.curriculum.record(bool(f))
             self._reset(ids)
@@ -577,6 +586,7 @@ class CarryEnv:
                 "/carry/episode_length_s": float(np.mean([x["length_s"] for x in recent])),
                 "/carry/failure_rate": float(np.mean([x["failed"] for x in recent])),
                 "/carry/drop_rate": float(np.mean([x["dropped"] for x in recent])),
+                "/carry/off_path_rate": float(np.mean([x["off_path"] for x in recent])),
                 "/carry/mass_lo": float(self.curriculum.range[0]),
                 "/carry/mass_hi": float(self.curriculum.range[1]),
             }

@@ -221,12 +221,15 @@ def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> dict:
 
 
 def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
-          mass_target: float = 5.0, mass_replay: float | None = None, base: str = "loco",
+          mass_target: float = 5.0, mass_replay: float | None = None, base: str | None = None,
           resume: bool = False, scales: dict[str, float] | None = None,
           start_from: Path | None = None, curriculum_failure: float | None = None,
           episode_s: float | None = None, grip_penalty: float | None = None,
-          anchor_pos: float | None = None, seed: int = 0, ppo: PPOConfig | None = None, threads: int = 2) -> dict:
-    base = resolve_base(base)
+          anchor_pos: float | None = None, max_path_error: float | None = None,
+          seed: int = 0, ppo: PPOConfig | None = None,
+          threads: int = 2) -> dict:
+    """``base``: "loco" or a tracker's ONNX; None is "loco" for a new run and
+    the recorded base for a resumed one."""
     dataset = Path(dataset)
     out = Path(out)
     if out.exists() and not resume and any(out.iterdir()):
@@ -240,6 +243,12 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     if start_from is not None and resume:
         raise TrainError("--init-from starts a new run; --resume continues one: pick one")
     prev_cfg = prev.get("env_config", {})
+    if prev and prev.get("kind") != kind:
+        raise TrainError(f"--resume: {out} holds a {prev.get('kind')} run, not {kind}")
+    base = resolve_base(base or prev_cfg.get("base") or "loco")
+    if prev_cfg.get("base") and resolve_base(prev_cfg["base"]) != base:
+        raise TrainError(f"--resume: {out} was trained on the base {prev_cfg['base']}, asked "
+                         f"for {base}; a run's base cannot change mid-run")
     prev_cur = prev_cfg.get("curriculum", {})
 
     def kept(asked_value, recorded_value, default):
@@ -256,6 +265,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     grip = kept(grip_penalty, prev_grip, RewardConfig.grip_load)
     anchor_w = kept(anchor_pos, prev_cfg.get("reward", {}).get("anchor_pos_weight"),
                     RewardConfig.anchor_pos_weight)
+    # None (no bound) unless asked; a resume keeps the run's own.
+    path_bound = max_path_error if max_path_error is not None else prev_cfg.get("max_path_error")
     # A resumed policy keeps the action scales and limits it was trained with.
     recorded = recorded_overrides(prev_cfg)
     # Settings asked for that a run records (action scales, path_boost).
@@ -270,6 +281,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
             curriculum={"target_mass": mass_target, "replay": replay,
                         "max_failure": max_failure},
             reward={"grip_load": grip, "anchor_pos_weight": anchor_w},
+            max_path_error=path_bound,
             **{**asked, **recorded}))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
@@ -294,6 +306,10 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         changes.append({"iteration": resumed_at,
                         "change": f"resumed with training episodes of {cfg.episode_s} s "
                                   f"(were {prev_ep} s)"})
+    if prev_cfg and prev_cfg.get("max_path_error") != cfg.max_path_error:
+        changes.append({"iteration": resumed_at,
+                        "change": f"resumed with max_path_error {prev_cfg.get('max_path_error')} "
+                                  f"-> {cfg.max_path_error} m"})
     # Records from before a setting existed ran with the value given here.
     for section, key, absent in (("reward", "grip_load", 0.0),
                                  ("reward", "anchor_pos_weight", 0.0),
@@ -321,7 +337,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
                       f"{parent['env_config'].get('reward', {}).get('grip_load', 0.0)} -> "
                       f"{cfg.reward.grip_load}, reward anchor_pos_weight "
                       f"{parent['env_config'].get('reward', {}).get('anchor_pos_weight', 0.0)}"
-                      f" -> {cfg.reward.anchor_pos_weight}"}]
+                      f" -> {cfg.reward.anchor_pos_weight}, max_path_error "
+                      f"{parent['env_config'].get('max_path_error')} -> {cfg.max_path_error}"}]
         prev = {"wall_s": parent.get("wall_s", 0.0), "env_steps": parent.get("env_steps")}
     if resume:
         cp = latest_checkpoint(out)

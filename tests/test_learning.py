@@ -330,6 +330,29 @@ def test_anchor_position_term_is_its_weight_times_the_torso_kernel(carry_env_par
         env_config(reward={"anchor_pos_sigma": 0.0})
 
 
+def test_path_bound_ends_a_training_episode_as_a_failure(carry_env_parts):
+    from learning.carry_env import CarryEnv, env_config
+
+    motions, build = carry_env_parts
+    ended = {}
+    for bound in (None, 1e-4):
+        env = CarryEnv(motions, build, env_config(num_envs=2, randomize=False, threads=1,
+                                                  max_path_error=bound), eval_mass=1.0)
+        _, _, done, _ = env.step(torch.zeros(2, 29))
+        m = env.last_metrics
+        assert not (m["fell"] | m["lost"] | m["dropped"]).any()
+        ended[bound] = (done.numpy(), m["off_path"], list(env._ended))
+        env.close()
+    done, off, eps = ended[None]
+    assert not done.any() and not off.any() and not eps
+    # A tenth of a millimetre: one step off the reference is past it.
+    done, off, eps = ended[1e-4]
+    assert done.all() and off.all()
+    assert [(e["failed"], e["off_path"]) for e in eps] == [(True, True)] * 2
+    with pytest.raises(ValueError, match="max_path_error"):
+        env_config(max_path_error=0.0)
+
+
 TRACKER = ROOT / "learning" / "checkpoints" / "base" / "policy.onnx"
 
 
@@ -423,16 +446,21 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (run / "model_2.pt").is_file()
-    # A resume cannot change the residual's scale or its base's path
-    # correction; left out, the recorded ones hold.
-    for flag, value in (("--waist-scale", "0.3"), ("--path-boost", "0.3")):
+    # A resume cannot change the residual's scale, its base's path correction,
+    # its base or its kind; left out, the recorded ones hold.
+    tracker = str(ROOT / "learning" / "checkpoints" / "base" / "policy.onnx")
+    for flag, value in (("--waist-scale", "0.3"), ("--path-boost", "0.3"), ("--base", tracker)):
         r = subprocess.run(base + ["--resume", flag, value], cwd=ROOT,
                            capture_output=True, text=True, timeout=600)
         assert r.returncode == 2 and flag[2:].replace("-", "_") in r.stderr, r.stderr[-3000:]
+    as_scratch = [a if a != "residual" else "scratch" for a in base]
+    r = subprocess.run(as_scratch + ["--resume"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 2 and "holds a residual run" in r.stderr, r.stderr[-3000:]
     assert not (run / "model_4.pt").exists()
     r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3",
                                "--grip-penalty", "0.5", "--anchor-pos-weight", "0.25",
-                               "--envs", "2"],
+                               "--max-path-error", "1.5", "--envs", "2"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((run / "haul_run.json").read_text())
@@ -446,10 +474,11 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["env_config"]["reward"]["grip_load"] == 0.5
     assert meta["env_config"]["reward"]["anchor_pos_weight"] == 0.25
     changes = [c["change"] for c in meta["schedule_changes"]]
-    assert len(changes) == 4 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
-    assert "episodes of 3.0 s" in changes[0] and "grip_load 0.0 -> 0.5" in changes[1]
-    assert "anchor_pos_weight 0.0 -> 0.25" in changes[2]
-    assert "max_failure 0.2 -> 0.3" in changes[3]
+    assert len(changes) == 5 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
+    assert "episodes of 3.0 s" in changes[0] and "max_path_error None -> 1.5 m" in changes[1]
+    assert "grip_load 0.0 -> 0.5" in changes[2] and "anchor_pos_weight 0.0 -> 0.25" in changes[3]
+    assert "max_failure 0.2 -> 0.3" in changes[4]
+    assert meta["env_config"]["max_path_error"] == 1.5
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     # Each checkpoint carries the run's record as of itself.
     from learning.ppo import run_record
