@@ -293,11 +293,11 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
                     "completed": bool(completed[e]),
                     "success": is_success(length[e], completed=completed[e])}))
         succ = [is_success(length[e], completed=completed[e]) for e in range(n)]
-        on_path = [succ[e] and max_anchor[e] <= PATH_BOUND_M for e in range(n)]
+        kept_path = [succ[e] and max_anchor[e] <= PATH_BOUND_M for e in range(n)]
         c = np.maximum(counts, 1)
         results["masses"][str(mass)] = {
             "success_rate": float(np.mean(succ)),
-            "on_path_rate": float(np.mean(on_path)),
+            "on_path_rate": float(np.mean(kept_path)),
             "completion_rate": float(np.mean(completed)),
             "avg_length_s": float(np.mean(length)),
             "anchor_pos_error_m": float(np.mean(sums["anchor"] / c)),
@@ -343,7 +343,8 @@ def method_label(r: dict) -> str:
 
 
 def on_path(v: dict) -> str:
-    """The share of successes on the path, '-' for evaluations saved before it."""
+    """The share of trials that succeed on the path, '-' for evaluations saved
+    before it was measured."""
     return f"{100 * v['on_path_rate']:.0f} %" if "on_path_rate" in v else "-"
 
 
