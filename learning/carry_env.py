@@ -554,8 +554,8 @@ class CarryEnv:
             reward = reward - rc.grip_load * terms.grip_overload(grip_load, onset=rc.grip_onset)
         fell = s["root_pose"][:, 2] < self.cfg.min_pelvis_height
         lost = (e_p > self.cfg.max_object_error) | (e_r > self.cfg.max_object_rot_error)
-        off_path = (np.zeros(len(e_anchor_p), dtype=bool) if self.cfg.max_path_error is None
-                    else e_anchor_p > self.cfg.max_path_error)
+        bound = np.inf if self.cfg.max_path_error is None else self.cfg.max_path_error
+        off_path = e_anchor_p > bound
         terminated = fell | lost | self.dropped | off_path
         timeout = (self.episode_length_buf.numpy() >= self.max_episode_length) | self._ref_done()
         done = terminated | timeout

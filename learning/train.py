@@ -245,8 +245,9 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     prev_cfg = prev.get("env_config", {})
     if prev and prev.get("kind") != kind:
         raise TrainError(f"--resume: {out} holds a {prev.get('kind')} run, not {kind}")
-    base = resolve_base(base or prev_cfg.get("base") or "loco")
-    if prev_cfg.get("base") and resolve_base(prev_cfg["base"]) != base:
+    recorded_base = resolve_base(prev_cfg["base"]) if prev_cfg.get("base") else None
+    base = resolve_base(base) if base else recorded_base or "loco"
+    if recorded_base is not None and recorded_base != base:
         raise TrainError(f"--resume: {out} was trained on the base {prev_cfg['base']}, asked "
                          f"for {base}; a run's base cannot change mid-run")
     prev_cur = prev_cfg.get("curriculum", {})
@@ -274,7 +275,8 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
     changed = {k: (recorded[k], v) for k, v in asked.items() if k in recorded and recorded[k] != v}
     if changed:
         raise TrainError(f"--resume: {out} was trained with {changed} (recorded, asked); "
-                         "a run's action scales and base cannot change mid-run")
+                         "a run's action scales and its base's path_boost cannot change "
+                         "mid-run")
     try:
         cfg = kind_config(kind, env_config(
             num_envs=envs, seed=seed, base=base, threads=threads, episode_s=episode_s,
