@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 import torch
 
-from datagen.rig import DECIMATION, RigBuilder
+from datagen.sim.rig import DECIMATION, RigBuilder
 
 
 def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
@@ -51,7 +51,7 @@ def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
 
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
                 iterations: int = 8, seconds: float = 3.0) -> dict:
-    from learning.motion import load_motions
+    from learning.motion import load_motions, standing_motion
     from learning.ppo import make_runner, update_with_threads
     from learning.track_env import TrackEnv, track_config, tracker_rig_config
     from learning.train_base import base_ppo_config
@@ -59,7 +59,7 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     torch_threads = torch.get_num_threads()
     # As in haul train base: torch's own thread pool fights the simulation threads.
     torch.set_num_threads(1)
-    motions = load_motions(dataset) if dataset else [_standing_motion()]
+    motions = load_motions(dataset) if dataset else [standing_motion()]
     env = TrackEnv(motions, track_config(num_envs=envs, threads=threads))
     model = RigBuilder(tracker_rig_config()).compile().model
     bare = bare_env_steps_per_s(model, envs, threads, seconds=seconds)
@@ -93,19 +93,3 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     }
 
 
-def _standing_motion():
-    """A 20-s standing reference, so the bench needs no dataset."""
-    from datagen import g1
-    from learning.motion import Motion
-
-    T = 1000
-    root = np.tile([0.0, 0.0, 0.76, 1.0, 0.0, 0.0, 0.0], (T, 1))
-    arrays = {
-        "root_pose": root, "root_vel": np.zeros((T, 6)),
-        "joint_pos": np.tile(g1.DEFAULT_JOINT_POS, (T, 1)), "joint_vel": np.zeros((T, 29)),
-        "anchor_pose": root.copy(), "object_pose": root.copy(), "object_vel": np.zeros((T, 6)),
-        "hands_closed": np.zeros(T), "command": np.zeros((T, 3)),
-        "policy_command": np.zeros((T, 3)),
-        "action": np.tile(g1.DEFAULT_JOINT_POS, (T, 1)),
-    }
-    return Motion(0, None, "none", arrays)

@@ -21,14 +21,19 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from datagen import g1
-from datagen.command_tracking import TrackerGains
-from datagen.locomotion import RobotState
-from datagen.policy_config import builtin_policy
-from datagen.rig import CONTROL_DT, DECIMATION, RigConfig
-from datagen.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse
-from datagen.scene import build_scene, close_hands
-from datagen.tracking_policy import TrackerInputs, TrackingPolicy, action_scale, tracker_observation
+from datagen.sim import g1
+from datagen.sim.command_tracking import TrackerGains
+from datagen.sim.locomotion import RobotState
+from datagen.sim.policy_config import builtin_policy
+from datagen.sim.rig import CONTROL_DT, DECIMATION, RigConfig
+from datagen.sim.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse
+from datagen.sim.scene import build_scene, close_hands
+from datagen.sim.tracking_policy import (
+    TrackerInputs,
+    TrackingPolicy,
+    action_scale,
+    tracker_observation,
+)
 from learning import terms
 from learning.grasp import GraspMonitor, GripStrength
 from learning.loco_prior import LOOKAHEAD, LocoPrior
@@ -174,7 +179,7 @@ class CarryEnvConfig:
     com_offset: float = 0.02  # m, object CoM shift range per axis
     randomize: bool = True
     # Hand compliance: welds with a 50 ms time constant (MuJoCo's default is
-    # 20 ms); see datagen.scene.build_scene.
+    # 20 ms); see datagen.sim.scene.build_scene.
     weld_solref: tuple[float, float] = (0.05, 1.0)
     threads: int = 2
     seed: int = 0

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datagen.rig import CONTROL_DT
-from datagen.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
+from datagen.sim.rig import CONTROL_DT
+from datagen.sim.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
 from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig, recorded_overrides
 from learning.ppo import run_record
 from learning.rollouts import RolloutRecorder

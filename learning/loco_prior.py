@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from datagen import g1
-from datagen.command_tracking import CommandTracker, TrackerGains
-from datagen.locomotion import LocomotionPolicy, RobotState
-from datagen.policy_config import builtin_policy
-from datagen.rig import CONTROL_DT
-from datagen.rotations import yaw_of
+from datagen.sim import g1
+from datagen.sim.command_tracking import CommandTracker, TrackerGains
+from datagen.sim.locomotion import LocomotionPolicy, RobotState
+from datagen.sim.policy_config import builtin_policy
+from datagen.sim.rig import CONTROL_DT
+from datagen.sim.rotations import yaw_of
 
 LOOKAHEAD = 25  # control steps of velocity feed-forward, as in Stage 1
 ARMS = list(g1.ARM_JOINTS)

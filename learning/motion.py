@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from learning.errors import LearningError
+
 FPS = 50
 COLUMNS = {
     "root_pose": "observation.root_pose",
@@ -36,7 +38,8 @@ OPTIONAL_COLUMNS = {"policy_command": ("observation.policy_command", 3),
 POSE_COLUMNS = ("root_pose", "anchor_pose", "object_pose")  # position + wxyz quaternion
 
 
-class MotionError(ValueError):
+
+class MotionError(LearningError):
     """A dataset cannot be used as reference motions."""
 
 
@@ -63,7 +66,7 @@ class Motion:
         """Poses of ``bodies`` from the rig's forward kinematics of the recorded
         root pose and joints, and their world velocities by central differences:
         ``body_pos`` (T, B, 3), ``body_quat`` (T, B, 4), ``body_lin_vel``, ``body_ang_vel``."""
-        from datagen.kinematics import body_poses
+        from datagen.sim.kinematics import body_poses
 
         pos, quat = body_poses(self.arrays["root_pose"], self.arrays["joint_pos"],
                                bodies=list(bodies))
@@ -76,7 +79,7 @@ class Motion:
 def angular_velocity(quat: np.ndarray, fps: float) -> np.ndarray:
     """World angular velocity (T, ..., 3) of a quaternion track (T, ..., 4), by
     central differences (one-sided at the ends)."""
-    from datagen.rotations import quat_conj, quat_mul
+    from datagen.sim.rotations import quat_conj, quat_mul
 
     if len(quat) < 2:
         return np.zeros(quat.shape[:-1] + (3,))
@@ -97,7 +100,7 @@ def resample(arrays: dict[str, np.ndarray], fps_in: float, fps_out: float = FPS
              ) -> dict[str, np.ndarray]:
     """Arrays recorded at ``fps_in`` at ``fps_out``: linear for vectors, slerp for
     the quaternion halves of poses, nearest for the hand state."""
-    from datagen.rotations import quat_slerp
+    from datagen.sim.rotations import quat_slerp
 
     n = len(arrays["root_pose"])
     t_in = np.arange(n) / fps_in
@@ -122,7 +125,7 @@ def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list
     data = sorted((root / "data").rglob("*.parquet"))
     if not data:
         raise MotionError(f"{root} holds no LeRobot data files (data/**/*.parquet)")
-    from datagen.dataset_io import read_jsonl
+    from datagen.dataset.reader import read_jsonl
 
     jl = root / "meta" / "haul_episodes.jsonl"
     metas = {int(e["episode_index"]): e for e in read_jsonl(jl)} if jl.is_file() else {}
@@ -173,8 +176,8 @@ def vec_env_counters(env, num_envs: int, episode_s: float, seed: int, device: st
     """The attributes rsl-rl's runner reads off a VecEnv, plus the env's RNG."""
     import torch
 
-    from datagen import g1
-    from datagen.rig import CONTROL_DT
+    from datagen.sim import g1
+    from datagen.sim.rig import CONTROL_DT
 
     env.device = torch.device(device)
     env.num_envs = num_envs
@@ -234,3 +237,21 @@ class AdaptiveSampler:
         for c, f in zip(cells, failed, strict=True):
             self.failure[c] = (1 - 0.1) * self.failure[c] + 0.1 * float(f)
         self.failure *= 1 - self.alpha
+
+
+def standing_motion(seconds: float = 20.0) -> Motion:
+    """A standing reference at the default pose, for benches and exports that
+    need a motion but no dataset."""
+    from datagen.sim import g1
+
+    T = int(round(seconds * 50))
+    root = np.tile([0.0, 0.0, 0.76, 1.0, 0.0, 0.0, 0.0], (T, 1))
+    arrays = {
+        "root_pose": root, "root_vel": np.zeros((T, 6)),
+        "joint_pos": np.tile(g1.DEFAULT_JOINT_POS, (T, 1)), "joint_vel": np.zeros((T, 29)),
+        "anchor_pose": root.copy(), "object_pose": root.copy(), "object_vel": np.zeros((T, 6)),
+        "hands_closed": np.zeros(T), "command": np.zeros((T, 3)),
+        "policy_command": np.zeros((T, 3)),
+        "action": np.tile(g1.DEFAULT_JOINT_POS, (T, 1)),
+    }
+    return Motion(0, None, "none", arrays)

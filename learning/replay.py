@@ -1,7 +1,7 @@
 """Replay a reference with an exported tracker on haul's own rig (``haul rig track``).
 
 One MuJoCo world, the rig exactly as the demonstrations and training use it,
-the tracker run from its ONNX through ``datagen.tracking_policy``. The robot
+the tracker run from its ONNX through ``datagen.sim.tracking_policy``. The robot
 starts in the reference's state at ``start`` and follows it until the end
 (or ``seconds``); a fall ends it early. Reported: torso (anchor) position
 error in metres (global, so drift counts), joint position error (L2 over the
@@ -17,9 +17,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from datagen import g1
-from datagen.rig import DECIMATION, RigBuilder
-from datagen.tracking_policy import TrackerInputs, TrackingPolicy
+from datagen.sim import g1
+from datagen.sim.rig import DECIMATION, RigBuilder
+from datagen.sim.tracking_policy import TrackerInputs, TrackingPolicy
 from learning import terms
 from learning.motion import Motion
 from learning.track_env import TRACKED_BODIES, TrackTerminationConfig, tracker_rig_config

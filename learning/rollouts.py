@@ -1,7 +1,7 @@
 """Policy rollouts saved as haul datasets, so ``haul view ROLLOUTS --compare REFERENCE``
 shows what a policy did next to the demonstration it tracked.
 
-Each evaluated trial is recorded with Stage 1's own recorder (``datagen.episode``)
+Each evaluated trial is recorded with Stage 1's own recorder (``datagen.demos.episode``)
 from the carry scene's state, so a rollout has every column a generated
 demonstration has (robot, object, hands, feet, contacts, CoM, capture point,
 support margin) and loads with ``LeRobotDataset`` like one. Its
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.episode import _Contacts, _Recorder
+from datagen.demos.episode import _Contacts, _Recorder
 
 
 class RolloutRecorder:
@@ -58,10 +58,10 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
                           policy: str) -> Path:
     """A haul dataset at ``out`` of ``(frames, info)`` rollouts, written like a
     generated one (one shard per episode, aggregated, swapped in atomically)."""
-    from datagen.card import write_card
-    from datagen.dataset_io import read_jsonl, write_jsonl
-    from datagen.generate import REPO_PREFIX, _versions
-    from datagen.lerobot_writer import aggregate, swap_in, write_json, write_shard
+    from datagen.dataset.card import write_card
+    from datagen.dataset.reader import read_jsonl, write_jsonl
+    from datagen.dataset.writer import aggregate, swap_in, write_json, write_shard
+    from datagen.demos.generate import REPO_PREFIX, _versions
 
     out = Path(out)
     work = out.with_name(out.name + ".work")

@@ -22,6 +22,8 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from learning.errors import LearningError
+
 log = logging.getLogger(__name__)
 
 BACKENDS = ("cpu", "cuda", "warp-cpu")
@@ -29,7 +31,7 @@ BACKENDS = ("cpu", "cuda", "warp-cpu")
 RANDOMIZABLE_FIELDS = ("geom_friction", "geom_solref", "body_ipos", "body_mass")
 
 
-class BackendError(ValueError):
+class BackendError(LearningError):
     """A simulation backend cannot be built as asked."""
 
 
@@ -234,17 +236,3 @@ def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
     import copy
 
     return copy.copy(model)
-
-
-def make_backend(name: str, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
-                 contact_bodies: np.ndarray, threads: int = 2, root_body: int = 1):
-    """The backend called ``name`` (one of BACKENDS)."""
-    if name == "cpu":
-        return NativeBackend(model, num_envs, bodies=bodies, contact_bodies=contact_bodies,
-                             threads=threads, root_body=root_body)
-    if name in ("cuda", "warp-cpu"):
-        from learning.warp_backend import WarpBackend
-
-        return WarpBackend(model, num_envs, bodies=bodies, contact_bodies=contact_bodies,
-                           device="cuda" if name == "cuda" else "cpu", root_body=root_body)
-    raise BackendError(f"unknown simulation backend {name!r}; choose one of {', '.join(BACKENDS)}")

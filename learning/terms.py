@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datagen.rotations import (
+from datagen.sim.rotations import (
     quat_conj,
     quat_geodesic,
     quat_mul,

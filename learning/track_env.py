@@ -1,9 +1,9 @@
 """Batched Stage-2 environment: the G1 tracking reference motions (BeyondMimic MDP).
 
-N copies of the rig's scene (``datagen.rig``, the same model, gains and
+N copies of the rig's scene (``datagen.sim.rig``, the same model, gains and
 collision settings that made the demonstrations) step on a ``SimBackend``
 (native MuJoCo on CPU threads, or MuJoCo Warp). Observation
-(``datagen.tracking_policy``, the one the exported ONNX carries), rewards and
+(``datagen.sim.tracking_policy``, the one the exported ONNX carries), rewards and
 terminations are computed batched from the gathered state with the pure
 functions of ``learning.terms``. Weights, σ, thresholds, noise and
 randomization ranges are BeyondMimic's as mjlab 1.6 ships them
@@ -20,11 +20,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from datagen import g1
-from datagen.policy_config import builtin_policy
-from datagen.rig import CONTROL_DT, DECIMATION, RigBuilder, RigConfig
-from datagen.rotations import quat_geodesic, quat_mul, quat_rotate_inverse, yaw_quat
-from datagen.tracking_policy import (
+from datagen.sim import g1
+from datagen.sim.policy_config import builtin_policy
+from datagen.sim.rig import CONTROL_DT, DECIMATION, RigBuilder, RigConfig
+from datagen.sim.rotations import quat_geodesic, quat_mul, quat_rotate_inverse, yaw_quat
+from datagen.sim.tracking_policy import (
     TRACKER_OBS_LAYOUT,
     TrackerInputs,
     action_scale,
@@ -32,8 +32,9 @@ from datagen.tracking_policy import (
     observation_terms,
 )
 from learning import terms
+from learning.backends import make_backend
+from learning.errors import LearningError
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
-from learning.sim_backend import make_backend
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ ALLOWED_CONTACT_BODIES = ("left_ankle_roll_link", "right_ankle_roll_link",
                           "left_wrist_yaw_link", "right_wrist_yaw_link")
 
 
-class TrackEnvError(ValueError):
+class TrackEnvError(LearningError):
     """The tracking environment cannot be built as asked."""
 
 

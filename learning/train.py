@@ -37,6 +37,7 @@ from learning.carry_env import (
     recorded_overrides,
     residual_scale,
 )
+from learning.errors import LearningError
 from learning.motion import load_motions
 from learning.ppo import (
     PPOConfig,
@@ -61,7 +62,7 @@ FINETUNE_CRITIC_WARMUP = 40
 FINETUNE_LR = 1e-4
 
 
-class TrainError(ValueError):
+class TrainError(LearningError):
     """Training cannot start as asked."""
 
 
@@ -77,7 +78,7 @@ def dataset_build(dataset: Path):
 
 def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list[int]]:
     """Training and held-out episode indices (the last ``held_out`` episodes)."""
-    from datagen.dataset_io import DatasetError, read_jsonl
+    from datagen.dataset.reader import DatasetError, read_jsonl
 
     try:
         docs = read_jsonl(Path(dataset) / "meta" / "haul_episodes.jsonl")
@@ -110,7 +111,7 @@ def resolve_base(base: str) -> str:
     ``haul train base`` names its policy.onnx), checked by loading it."""
     if base == "loco":
         return base
-    from datagen.tracking_policy import TrackingPolicy, TrackingPolicyError
+    from datagen.sim.tracking_policy import TrackingPolicy, TrackingPolicyError
 
     path = Path(base)
     if path.is_dir():
@@ -138,7 +139,7 @@ def kind_config(kind: str, cfg: CarryEnvConfig) -> CarryEnvConfig:
 def tracker_checkpoint(onnx_path: str | Path) -> Path:
     """The rsl-rl checkpoint a tracker ONNX was exported from (its metadata
     names it; it lies beside the ONNX)."""
-    from datagen.tracking_policy import TrackingPolicy
+    from datagen.sim.tracking_policy import TrackingPolicy
 
     pol = TrackingPolicy(onnx_path)
     name = pol.meta.get("checkpoint")

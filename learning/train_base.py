@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datagen.locomotion import RobotState
-from datagen.tracking_policy import policy_metadata
+from datagen.sim.locomotion import RobotState
+from datagen.sim.tracking_policy import policy_metadata
+from learning.errors import LearningError
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import Motion
 from learning.ppo import (
@@ -48,7 +49,7 @@ log = logging.getLogger(__name__)
 DEVICES = ("cpu", "cuda")
 
 
-class TrainBaseError(ValueError):
+class TrainBaseError(LearningError):
     """Base training cannot start as asked."""
 
 
@@ -325,13 +326,13 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
 def export_checkpoint(checkpoint: Path, onnx_path: Path) -> Path:
     """Export any ``model_K.pt`` of a base run as a tracker ONNX (the run keeps
     only its latest as ``policy.onnx``)."""
-    from learning.bench_train import _standing_motion
+    from learning.motion import standing_motion
 
     checkpoint = Path(checkpoint)
     meta = json.loads((checkpoint.parent / "haul_run.json").read_text())
     ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
                        for k, v in meta["ppo"].items()})
-    env = TrackEnv([_standing_motion()], track_config(num_envs=1, threads=1), evaluate=True)
+    env = TrackEnv([standing_motion()], track_config(num_envs=1, threads=1), evaluate=True)
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):

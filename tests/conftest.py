@@ -50,8 +50,8 @@ def short_recipe_text() -> str:
 @pytest.fixture(scope="session")
 def short_dataset(tmp_path_factory) -> Path:
     """Two short start-grasped episodes, generated serially through the CLI code."""
-    from datagen.generate import generate
-    from datagen.recipe import parse_recipe
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
 
     out = tmp_path_factory.mktemp("gen") / "short"
     recipe = parse_recipe(SHORT_CARRY, name="short")

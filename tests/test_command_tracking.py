@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datagen.command_tracking import CommandTracker, TrackerGains
+from datagen.sim.command_tracking import CommandTracker, TrackerGains
 
 IDENTITY = np.array([[1.0, 0.0, 0.0, 0.0]])
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from datagen.cli import main
-from datagen.dataset_check import validate
-from datagen.dataset_io import open_dataset
-from datagen.kinematics import body_poses, robot_body_names
-from datagen.motion_io import resample
-from datagen.rotations import quat_geodesic, quat_normalize, quat_slerp
+from datagen.dataset.motion import resample
+from datagen.dataset.reader import open_dataset
+from datagen.dataset.validate import validate
+from datagen.sim.kinematics import body_poses, robot_body_names
+from datagen.sim.rotations import quat_geodesic, quat_normalize, quat_slerp
 
 
 def _episode(root, i, names):

@@ -12,13 +12,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen.cli import main
-from datagen.dataset_check import validate
-from datagen.dataset_io import DatasetError, open_dataset
-from datagen.dataset_ops import parse_where
+from datagen.dataset.ops import parse_where
+from datagen.dataset.reader import DatasetError, open_dataset
+from datagen.dataset.validate import validate
 
 
 def _lerobot(path: Path, **kw):
-    from datagen.lerobot_writer import quiet_lerobot
+    from datagen.dataset.writer import quiet_lerobot
 
     quiet_lerobot()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.dataset_check import validate
-from datagen.dataset_io import open_dataset
-from datagen.recipe import RecipeError, VideoSpec, parse_recipe
-from datagen.render import (
+from datagen.dataset.reader import open_dataset
+from datagen.dataset.validate import validate
+from datagen.demos.recipe import RecipeError, VideoSpec, parse_recipe
+from datagen.demos.render import (
     build_render_scene,
     decimate,
     render_episode,
@@ -56,7 +56,7 @@ def test_held_frames():
 @pytest.fixture(scope="module")
 def video_dataset(short_dataset, tmp_path_factory) -> Path:
     """Two short episodes of the fixture, re-rendered with both cameras, aggregated."""
-    from datagen.lerobot_writer import FEATURES, aggregate, swap_in, write_shard
+    from datagen.dataset.writer import FEATURES, aggregate, swap_in, write_shard
     from objects.build import load_build
 
     ds = open_dataset(short_dataset)
@@ -81,7 +81,7 @@ def video_dataset(short_dataset, tmp_path_factory) -> Path:
 
 
 def test_video_dataset_loads_and_decodes(video_dataset):
-    from datagen.lerobot_writer import quiet_lerobot
+    from datagen.dataset.writer import quiet_lerobot
 
     quiet_lerobot()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -135,7 +135,7 @@ def test_render_rate_is_affordable(short_dataset):
 @pytest.mark.slow
 def test_generate_hook_writes_videos(short_recipe_text, tmp_path):
     """run_attempt renders the recorded episode when the recipe has a [video] table."""
-    from datagen.generate import run_attempt
+    from datagen.demos.generate import run_attempt
 
     text = short_recipe_text + "\n[video]\ncameras = ['follow', 'head']\nwidth = 64\n" \
         "height = 64\nfps = 5\n"

@@ -14,9 +14,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from datagen.generate import GenerateError, generate, run_attempt
-from datagen.lerobot_writer import FEATURES, quiet_lerobot
-from datagen.recipe import parse_recipe
+from datagen.dataset.writer import FEATURES, quiet_lerobot
+from datagen.demos.generate import GenerateError, generate, run_attempt
+from datagen.demos.recipe import parse_recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -105,7 +105,7 @@ def test_same_seed_same_frames(short_recipe_text, tmp_path):
 def test_overrides_reach_the_workers(short_recipe_text, tmp_path):
     import dataclasses
 
-    from datagen.episode import episode_seed
+    from datagen.demos.episode import episode_seed
 
     recipe = dataclasses.replace(parse_recipe(short_recipe_text, name="short"), seed=99)
     info = run_attempt(recipe, "short", 0, str(tmp_path))
@@ -184,7 +184,7 @@ def test_ik_gate_rejects_an_impossible_reach(short_recipe_text, tmp_path):
 
 
 def test_pick_and_place_puts_the_object_on_the_second_stand(tmp_path):
-    from datagen.recipe import load_recipe
+    from datagen.demos.recipe import load_recipe
 
     text = load_recipe(ROOT / "datasets" / "scaffold_frame_pick_place.toml").source.replace(
         'mode = "random"', 'mode = "segments"\nsegments = [{type = "walk", distance = 1.0, '

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from datagen.rotations import yaw_quat
+from datagen.sim.rotations import yaw_quat
 from learning import terms
 from learning.carry_env import CurriculumConfig, MassCurriculum
 from learning.evaluate import (
@@ -213,7 +213,7 @@ def test_breaking_mass():
 
 
 def test_residual_scales_per_joint_group_and_from_a_run_record():
-    from datagen import g1
+    from datagen.sim import g1
     from learning.carry_env import CarryEnvConfig, recorded_overrides, residual_scale
 
     scale = residual_scale(CarryEnvConfig(leg_scale=0.1, waist_scale=0.2, arm_scale=0.3))
@@ -432,8 +432,8 @@ def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts,
 
 def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_path):
     # Training holds out the last 2 episodes for evaluation, so give it 3.
-    from datagen.generate import generate
-    from datagen.recipe import parse_recipe
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
 
     ds = tmp_path / "ds3"
     generate(parse_recipe(short_recipe_text.replace("episodes = 2", "episodes = 3"),
@@ -537,8 +537,8 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
 def test_tiny_tracker_finetune_trains_and_evaluates(short_recipe_text, tmp_path):
     """haul train finetune on a tracker base fine-tunes the tracker's own network
     (163 observations, 512-256-128), critic warm-up first, and haul eval runs it."""
-    from datagen.generate import generate
-    from datagen.recipe import parse_recipe
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
     from learning.train import FINETUNE_CRITIC_WARMUP, FINETUNE_LR
 
     ds = tmp_path / "ds3"

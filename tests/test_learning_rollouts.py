@@ -16,8 +16,8 @@ def test_trial_starts_cycle_references_then_later_starts():
 
 @pytest.fixture(scope="module")
 def ds3(short_recipe_text, tmp_path_factory):
-    from datagen.generate import generate
-    from datagen.recipe import parse_recipe
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
 
     ds = tmp_path_factory.mktemp("rollouts") / "ds3"
     text = short_recipe_text.replace("episodes = 2", "episodes = 3")
@@ -28,8 +28,8 @@ def ds3(short_recipe_text, tmp_path_factory):
 def test_eval_saves_rollouts_as_a_haul_dataset_lerobot_loads(ds3, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from datagen.dataset_check import validate
-    from datagen.dataset_io import read_jsonl
+    from datagen.dataset.reader import read_jsonl
+    from datagen.dataset.validate import validate
     from learning.evaluate import evaluate
 
     out = tmp_path / "roll"

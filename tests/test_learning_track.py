@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 import torch
 
-from datagen import g1
-from datagen.rotations import quat_mul, quat_rotate, yaw_quat
+from datagen.sim import g1
+from datagen.sim.rotations import quat_mul, quat_rotate, yaw_quat
 from learning import terms
 
 ID = np.array([1.0, 0.0, 0.0, 0.0])
@@ -71,7 +71,7 @@ def test_tilt_deviation_and_undesired_contacts():
 
 # -- the tracker observation --------------------------------------------------------------
 def _inputs(n=1, **kw):
-    from datagen.tracking_policy import TrackerInputs
+    from datagen.sim.tracking_policy import TrackerInputs
 
     base = dict(root_quat=np.tile(ID, (n, 1)), root_lin_vel=np.zeros((n, 3)),
                 root_ang_vel=np.zeros((n, 3)), joint_pos=np.tile(g1.DEFAULT_JOINT_POS, (n, 1)),
@@ -85,7 +85,7 @@ def _inputs(n=1, **kw):
 
 
 def test_tracker_observation_layout_and_known_values():
-    from datagen.tracking_policy import (
+    from datagen.sim.tracking_policy import (
         TRACKER_OBS_DIM,
         TRACKER_OBS_LAYOUT,
         observation_terms,
@@ -124,7 +124,7 @@ def motions(short_dataset):
 
 
 def test_body_kinematics_velocities_match_finite_differences(motions):
-    from datagen.kinematics import body_poses
+    from datagen.sim.kinematics import body_poses
     from learning.track_env import TRACKED_BODIES
 
     mo = motions[0]
@@ -239,7 +239,8 @@ def test_randomized_fields_reach_each_world(motions):
 
 
 def test_config_errors_name_the_valid_choices():
-    from learning.sim_backend import BackendError, make_backend
+    from learning.backends import make_backend
+    from learning.sim_backend import BackendError
     from learning.track_env import TrackEnvError, track_config
 
     with pytest.raises(TrackEnvError, match="valid terms"):
@@ -250,8 +251,8 @@ def test_config_errors_name_the_valid_choices():
 
 # -- the tiny run, export, and the rig replaying the export ------------------------------
 def _three_episode_dataset(short_recipe_text, tmp_path) -> Path:
-    from datagen.generate import generate
-    from datagen.recipe import parse_recipe
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
 
     ds = tmp_path / "ds3"
     text = short_recipe_text.replace("episodes = 2", "episodes = 3")
@@ -265,7 +266,7 @@ def ds3(short_recipe_text, tmp_path_factory) -> Path:
 
 
 def test_tiny_base_run_trains_resumes_exports_and_replays(ds3, tmp_path):
-    from datagen.tracking_policy import TrackingPolicy
+    from datagen.sim.tracking_policy import TrackingPolicy
     from learning.motion import load_motions
     from learning.replay import replay
     from learning.train_base import TrainBaseError, train_base
@@ -339,8 +340,8 @@ def test_residual_training_refuses_a_base_that_is_not_a_tracker(tmp_path):
 
 
 def test_rig_refuses_an_onnx_that_is_not_a_haul_tracker(tmp_path):
-    from datagen.policy_config import builtin_policy
-    from datagen.tracking_policy import TrackingPolicy, TrackingPolicyError
+    from datagen.sim.policy_config import builtin_policy
+    from datagen.sim.tracking_policy import TrackingPolicy, TrackingPolicyError
 
     with pytest.raises(TrackingPolicyError, match="not a haul tracker"):
         TrackingPolicy(builtin_policy("ppo").onnx_path)

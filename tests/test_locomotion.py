@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datagen import g1
-from datagen.locomotion import LocomotionPolicy, RobotState
-from datagen.policy_config import PolicyConfigError, builtin_policy, resolve_policy
-from datagen.walk import simulate_walk
+from datagen.demos.walk import simulate_walk
+from datagen.sim import g1
+from datagen.sim.locomotion import LocomotionPolicy, RobotState
+from datagen.sim.policy_config import PolicyConfigError, builtin_policy, resolve_policy
 
 
 def _state(n=1, seed=0):

@@ -10,10 +10,15 @@ import pytest
 import trimesh
 from test_objects_helpers import u_shape
 
+from datagen.cli import main as haul_main
 from objects import ObjectError, add_to_spec, build_object, catalog_names, load_build
-from objects.cli import main
 from objects.export import read_usd_summary
 from objects.geometry import matrix_from_quat
+
+
+def main(argv: list[str]) -> int:
+    """``haul objects ...``; the leading ``objects`` may be left out."""
+    return haul_main(argv if argv[0] == "objects" else ["objects", *argv])
 
 
 @pytest.fixture(autouse=True)
@@ -217,7 +222,7 @@ def test_cli_errors_are_one_line_on_stderr(argv, needle, tmp_path, capsys):
     cap = capsys.readouterr()
     assert rc == 2 and cap.out == ""
     lines = cap.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("haul: ") and needle in lines[0]
     assert not (tmp_path / "o").exists()
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from datagen.recipe import RecipeError, load_recipe, parse_recipe
+from datagen.demos.recipe import RecipeError, load_recipe, parse_recipe
 
 
 def test_default_recipes_parse():

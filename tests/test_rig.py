@@ -6,9 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from datagen import g1
-from datagen.policy_config import builtin_policy, read_onnx_metadata
-from datagen.rig import PHYSICS_DT, RigBuilder, RigConfig, RigError
+from datagen.sim import g1
+from datagen.sim.policy_config import builtin_policy, read_onnx_metadata
+from datagen.sim.rig import PHYSICS_DT, RigBuilder, RigConfig, RigError
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datagen import stability as st
+from datagen.sim import stability as st
 
 
 def test_capture_point_formula():

@@ -80,7 +80,7 @@ def test_episode_out_of_range_is_a_clear_error(store):
 
 # -- scene ----------------------------------------------------------------------
 def test_node_poses_equal_forward_kinematics(viewer, store):
-    from datagen.kinematics import body_poses, robot_body_names
+    from datagen.sim.kinematics import body_poses, robot_body_names
 
     ep = store.load(0)
     viewer.load_episode(0)
@@ -99,7 +99,7 @@ def test_node_poses_equal_forward_kinematics(viewer, store):
 
 
 def test_robot_meshes_are_the_models_visual_meshes():
-    from datagen.kinematics import robot_rig
+    from datagen.sim.kinematics import robot_rig
     from web.robot_mesh import robot_meshes
 
     m = robot_rig().model
@@ -165,7 +165,7 @@ def test_overlay_updates_resume_after_toggle(viewer):
 
 
 def test_saturation_highlights_joints_near_their_limit(viewer):
-    from datagen import g1
+    from datagen.sim import g1
     from web.episode_store import Episode
 
     ep = viewer.store.load(0)
@@ -210,7 +210,7 @@ def test_plots_cursor_follows_the_timeline(viewer):
 
 
 def test_object_rpy_is_relative_to_the_base():
-    from datagen.rotations import quat_mul
+    from datagen.sim.rotations import quat_mul
     from web.episode_store import Episode
     from web.plots import object_rpy_in_base
 
@@ -317,7 +317,7 @@ def test_cli_bad_inputs_are_one_line_errors(tmp_path, short_dataset, capsys):
 
 
 def test_cli_busy_port_moves_on_and_says_so(short_dataset, capsys):
-    from web.cli import run
+    from datagen.cli.view import run
 
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datagen import g1
+from datagen.sim import g1
 from web.episode_store import Episode, EpisodeStore
 from web.errors import ViewerError
 from web.overlays import OVERLAYS, GraspOverlay, Overlay

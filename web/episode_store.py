@@ -22,7 +22,7 @@ from web.errors import ViewerError
 
 log = logging.getLogger(__name__)
 
-# Features the viewer draws or plots (the names of datagen.lerobot_writer.FEATURES).
+# Features the viewer draws or plots (the names of datagen.dataset.writer.FEATURES).
 REQUIRED = ("observation.root_pose", "observation.state")
 OPTIONAL = (
     "observation.effort",
@@ -161,7 +161,7 @@ class EpisodeStore:
         if not path.is_file():
             log.warning("%s has no meta/haul_episodes.jsonl: no object or gate figures", self.root)
             return {}
-        from datagen.dataset_io import DatasetError, read_jsonl
+        from datagen.dataset.reader import DatasetError, read_jsonl
 
         try:
             docs = read_jsonl(path)

@@ -9,8 +9,8 @@ import logging
 import numpy as np
 import trimesh
 
-from datagen import g1, stability
-from datagen.rotations import quat_mul, quat_rotate
+from datagen.sim import g1, stability
+from datagen.sim.rotations import quat_mul, quat_rotate
 from web.episode_store import Episode
 from web.robot_mesh import RobotTrajectory
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datagen import g1
+from datagen.sim import g1
 from web.episode_store import Episode
 
 log = logging.getLogger(__name__)

@@ -14,10 +14,10 @@ from functools import cache
 import mujoco
 import numpy as np
 
-from datagen import g1
-from datagen.kinematics import body_poses, robot_rig
-from datagen.rig import Rig
-from datagen.rotations import quat_rotate
+from datagen.sim import g1
+from datagen.sim.kinematics import body_poses, robot_rig
+from datagen.sim.rig import Rig
+from datagen.sim.rotations import quat_rotate
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +92,7 @@ class RobotTrajectory:
 
 def robot_trajectory(root_pose: np.ndarray, joint_pos: np.ndarray, *,
                      rig: Rig | None = None) -> RobotTrajectory:
-    """Forward kinematics of every frame (datagen.kinematics.body_poses)."""
+    """Forward kinematics of every frame (datagen.sim.kinematics.body_poses)."""
     rig = rig or robot_rig()
     m = rig.model
     names = [m.body(int(i)).name for i in rig.robot_body_ids]

@@ -125,7 +125,7 @@ class BoxGeom:
 
 def stand_boxes(stands: list[dict]) -> list[BoxGeom]:
     """World boxes of the stands recorded in ``meta/haul_episodes.jsonl``."""
-    from datagen.scene import StandSpec, add_stand
+    from datagen.sim.scene import StandSpec, add_stand
 
     if not stands:
         return []

@@ -1,0 +1,295 @@
+"""``haul train``, ``haul eval``, ``haul bench`` and ``haul rig track``.
+
+Registered by the entry module; ``learning`` is imported only inside the
+commands, so building the parser stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from datagen.cli.output import CliError, emit_json
+
+TRAIN_KINDS = ("base", "residual", "scratch", "finetune")
+
+
+def register(sub, rig_sub) -> None:
+    t = sub.add_parser("train", help="train base|residual|scratch|finetune policies")
+    t.add_argument("kind", choices=TRAIN_KINDS)
+    t.add_argument("--dataset", required=True, action="append",
+                   help="haul dataset of reference motions (base: may be repeated)")
+    t.add_argument("--base",
+                   help="frozen base: loco (the locomotion prior, the default) or a Stage-2 "
+                   "tracker (policy.onnx or its run folder); a resumed run keeps its own")
+    t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
+    t.add_argument("--mass-replay", type=float,
+                   help="share of episodes drawing any mass up to the curriculum's top "
+                   "(default 0.25; a resumed run keeps its own)")
+    for part, default in (("leg", 0.05), ("waist", 0.25), ("arm", 0.3)):
+        t.add_argument(f"--{part}-scale", type=float,
+                       help=f"residual: rad of joint target per unit action on the {part} "
+                       f"joints (default {default}; a resumed run keeps its own)")
+    t.add_argument("--curriculum-failure", type=float,
+                   help="raise the mass when fewer than this share of recent episodes "
+                   "failed (default 0.2; a resumed run keeps its own)")
+    t.add_argument("--episode-s", type=float,
+                   help="residual/scratch/finetune: training episode length in seconds "
+                   "(default 10; evaluation always runs whole references)")
+    t.add_argument("--grip-penalty", type=float, metavar="W",
+                   help="residual/scratch/finetune: reward weight on each hand's grip load "
+                   "above half its strength (default 0; a resumed run keeps its own)")
+    t.add_argument("--anchor-pos-weight", type=float, metavar="W",
+                   help="residual/scratch/finetune: reward weight on the torso's distance "
+                   "from the reference's (exp(-e²/0.5²)); default 0; a resumed run keeps "
+                   "its own")
+    t.add_argument("--max-path-error", type=float, metavar="M",
+                   help="residual/scratch/finetune: end a training episode (a failure) when "
+                   "the torso is farther than this from the reference's (default: no bound; "
+                   "evaluation never applies it; a resumed run keeps its own)")
+    t.add_argument("--path-boost", type=float, metavar="M_S",
+                   help="locomotion prior: largest correction of its velocity command "
+                   "toward the reference path (default 0.3 m/s, Stage 1's; a run keeps "
+                   "its own)")
+    t.add_argument("--init-from", metavar="CHECKPOINT",
+                   help="residual: start a new run at another residual run's model_*.pt "
+                   "(its iterations count in this run's budget), e.g. with new scales")
+    t.add_argument("--envs", type=int, help="parallel envs (base 64, others 32)")
+    t.add_argument("--iterations", type=int, default=100)
+    t.add_argument("--warm-start", type=int, default=150,
+                   help="base only: DAgger iterations from the locomotion prior before PPO "
+                   "(0: BeyondMimic from scratch)")
+    t.add_argument("--threads", type=int, default=2, help="CPU simulation threads")
+    t.add_argument("--out", help="run folder (default runs/<kind>)")
+    t.add_argument("--resume", nargs="?", const="", metavar="RUN",
+                   help="continue a run: the folder RUN, or --out when RUN is left out")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="base: cuda trains on the GPU with MuJoCo Warp worlds")
+    t.set_defaults(func=_cmd_train)
+    e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
+    e.add_argument("checkpoint", help="a model_*.pt of a haul run, 'base' for the base alone, "
+                   "or a tracker's policy.onnx (Stage 2: tracking on held-out episodes)")
+    e.add_argument("--dataset", required=True, action="append",
+                   help="haul dataset whose held-out episodes are the references; repeat it "
+                   "to pool several of the same object (residual checkpoints and the base)")
+    e.add_argument("--masses", default="1,3,5",
+                   help="comma list, or a range lo:hi:step for the breaking mass")
+    e.add_argument("--episodes", type=int, default=4, help="trials per mass")
+    e.add_argument("--base", default="loco",
+                   help="with 'base': which base runs alone (loco or a tracker policy.onnx)")
+    e.add_argument("--seconds", type=float, default=120.0, help="longest trial")
+    e.add_argument("--batch", type=int, default=8,
+                   help="trials simulated at once (each scene takes about 0.25 GB)")
+    e.add_argument("--out", help="folder for results.json, table.md and figure.png (default "
+                   "runs/eval/<run folder>-<checkpoint>, never a delivered run's eval/)")
+    e.add_argument("--rollouts", metavar="DIR",
+                   help="also save every trial as a haul dataset (haul view DIR --compare REF)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_cmd_eval)
+    rp = sub.add_parser("report", help="one table and one Figure-2 over several haul evals")
+    rp.add_argument("evals", nargs="+", help="folders written by haul eval --out")
+    rp.add_argument("--out", required=True, help="folder for table.md and figure.png")
+    rp.add_argument("--mass", type=float, help="mass (kg) of the figure's traces "
+                    "(default: each evaluation's first)")
+    rp.set_defaults(func=_cmd_report)
+    b = sub.add_parser("bench", help="measure datagen or training throughput")
+    b.add_argument("what", choices=("datagen", "train"))
+    b.add_argument("--workers", type=int, default=2, help="datagen: worker processes")
+    b.add_argument("--envs", type=int, default=64, help="train: parallel envs")
+    b.add_argument("--threads", type=int, default=2, help="train: simulation threads")
+    b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=_cmd_bench)
+    tr = rig_sub.add_parser("track", help="replay a reference with an exported tracker ONNX")
+    tr.add_argument("policy", help="policy.onnx written by haul train base")
+    tr.add_argument("--dataset", required=True, help="haul dataset holding the reference")
+    tr.add_argument("--episode", type=int, default=0, help="episode index")
+    tr.add_argument("--start", type=float, default=0.0, help="start time in the reference (s)")
+    tr.add_argument("--seconds", type=float, help="how long (default: to the reference's end)")
+    tr.add_argument("--json", action="store_true")
+    tr.set_defaults(func=_cmd_rig_track)
+
+
+def _print_doc(doc: dict, as_json: bool) -> None:
+    if as_json:
+        emit_json(doc)
+    else:
+        for k, v in doc.items():
+            print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "train":
+        from learning.bench_train import bench_train
+
+        doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
+                          envs=args.envs, threads=args.threads)
+    else:
+        from datagen.demos.bench import bench_datagen
+
+        doc = bench_datagen(workers=args.workers)
+    _print_doc(doc, args.json)
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path("runs") / args.kind
+    if args.resume:
+        if args.out and Path(args.out) != Path(args.resume):
+            raise CliError(f"--resume {args.resume} and --out {args.out} name different runs")
+        out = Path(args.resume)
+    args.resume = args.resume is not None
+    if args.kind == "base":
+        return _train_base(args, out)
+    if args.device != "cpu":
+        raise CliError("Stage-3 training runs on the CPU backend only for now; use --device cpu")
+    if len(args.dataset) != 1:
+        raise CliError(f"haul train {args.kind} takes one --dataset, got {len(args.dataset)}")
+    from learning.train import TrainError, train
+
+    try:
+        meta = train(args.kind, dataset=Path(args.dataset[0]), out=out,
+                     iterations=args.iterations, envs=args.envs or 32,
+                     mass_target=args.mass_target, mass_replay=args.mass_replay,
+                     base=args.base, resume=args.resume,
+                     seed=args.seed, threads=args.threads,
+                     scales={"leg_scale": args.leg_scale, "waist_scale": args.waist_scale,
+                             "arm_scale": args.arm_scale, "path_boost": args.path_boost},
+                     start_from=args.init_from, curriculum_failure=args.curriculum_failure,
+                     episode_s=args.episode_s, grip_penalty=args.grip_penalty,
+                     anchor_pos=args.anchor_pos_weight, max_path_error=args.max_path_error)
+    except TrainError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "
+          f"env-steps, {meta['wall_s']:.0f} s; curriculum at {meta['curriculum_range']} kg; "
+          f"run in {out}")
+    return 0
+
+
+def _train_base(args: argparse.Namespace, out: Path) -> int:
+    from learning.motion import MotionError
+    from learning.train_base import TrainBaseError, train_base
+
+    try:
+        meta = train_base(datasets=[Path(d) for d in args.dataset], out=out,
+                          iterations=args.iterations, envs=args.envs or 64,
+                          device=args.device, threads=args.threads, resume=args.resume,
+                          seed=args.seed, warm_start_iterations=args.warm_start,
+                          progress=lambda s: print(s, file=sys.stderr, flush=True))
+    except (TrainBaseError, MotionError) as exc:
+        raise CliError(str(exc)) from exc
+    print(f"haul train base: {meta['iterations']} PPO iterations, {meta['env_steps']} env-steps "
+          f"({meta['warm_start'].get('env_steps', 0)} of them warm start), "
+          f"{meta['wall_s']:.0f} s; run in {out}, tracker {out / 'policy.onnx'}")
+    return 0
+
+
+def _parse_masses(text: str) -> list[float]:
+    try:
+        if ":" in text:
+            lo, hi, step = (float(x) for x in text.split(":"))
+            import numpy as np
+
+            return [round(float(m), 3) for m in np.arange(lo, hi + step / 2, step)]
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise CliError(f"--masses {text!r} must be a comma list (1,3,5) or lo:hi:step") from exc
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.checkpoint.endswith(".onnx"):
+        return _eval_tracker(args)
+    from learning.evaluate import ends_table, evaluate, save, strip, table
+    from learning.train import TrainError
+
+    masses = _parse_masses(args.masses)
+    cp = None if args.checkpoint == "base" else Path(args.checkpoint)
+    if cp is not None and not cp.is_file():
+        raise CliError(f"checkpoint {cp} does not exist")
+    try:
+        from learning.train import resolve_base
+
+        res = evaluate(cp, dataset=[Path(d) for d in args.dataset], masses=masses,
+                       episodes=args.episodes, batch=args.batch,
+                       max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
+                       rollouts=Path(args.rollouts) if args.rollouts else None)
+    except TrainError as exc:
+        raise CliError(str(exc)) from exc
+    # The default stays under runs/ so a quick check never overwrites the
+    # evaluation committed beside a delivered checkpoint.
+    out = Path(args.out) if args.out else (
+        Path("runs/eval") / f"{cp.parent.name}-{cp.stem}" if cp else Path("runs/base_eval"))
+    save(res, out)
+    if args.json:
+        emit_json(strip(res))
+    else:
+        print(table([res]))
+        print()
+        print(ends_table([res]))
+        print(f"results in {out}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from learning.evaluate import report
+
+    try:
+        md = report([Path(f) for f in args.evals], Path(args.out), mass=args.mass)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    print(md)
+    print(f"table.md and figure.png in {args.out}")
+    return 0
+
+
+def _cmd_rig_track(args: argparse.Namespace) -> int:
+    from datagen.sim.tracking_policy import TrackingPolicyError
+    from learning.motion import MotionError, load_motions
+    from learning.replay import replay
+
+    try:
+        motion = load_motions(Path(args.dataset), episodes=[args.episode])[0]
+        res, _ = replay(Path(args.policy), motion, start=int(round(args.start * 50)),
+                        seconds=args.seconds)
+    except (TrackingPolicyError, MotionError) as exc:
+        raise CliError(str(exc)) from exc
+    doc = res.to_dict()
+    if args.json:
+        sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+    else:
+        state = f"fell after {res.seconds:.1f} s" if res.fell else f"tracked {res.seconds:.1f} s"
+        print(f"episode {res.episode_index} from {res.start_s:.1f} s: {state}; torso error "
+              f"{res.anchor_pos_error:.3f} m (max {res.anchor_pos_error_max:.3f}), joint error "
+              f"{res.joint_pos_error:.3f} rad; {res.steps_per_s:.0f} control steps/s")
+    return 0
+
+
+def _eval_tracker(args: argparse.Namespace) -> int:
+    from datagen.sim.tracking_policy import TrackingPolicyError
+    from learning.motion import MotionError, load_motions
+    from learning.replay import evaluate_tracker, tracker_table
+    from learning.train import TrainError, split_episodes
+
+    policy = Path(args.checkpoint)
+    if len(args.dataset) != 1:
+        raise CliError(f"haul eval of a tracker takes one --dataset, got {len(args.dataset)}")
+    dataset = Path(args.dataset[0])
+    try:
+        _, held = split_episodes(dataset)
+        motions = load_motions(dataset, episodes=held)
+        doc = evaluate_tracker(policy, motions)
+    except (TrackingPolicyError, MotionError, TrainError) as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out) if args.out else Path("runs/eval") / f"{policy.parent.name}-tracking"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tracking.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (out / "tracking.md").write_text(tracker_table(doc) + "\n")
+    if args.json:
+        emit_json(doc)
+    else:
+        print(tracker_table(doc))
+        print(f"held-out episodes {held} of {dataset}; results in {out}")
+    return 0

@@ -1,0 +1,610 @@
+"""One Stage-1 episode: plan it from a recipe and a seed, simulate it, record it.
+
+Legs and waist run the pretrained locomotion policy (arm observation masked),
+driven along the planned path by the command tracker; the arms run bimanual
+IK towards grasp targets given by the task script; hands close and open as
+weld constraints. Every control step (50 Hz) is recorded.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from datagen.demos.path import Reference, Segment, describe, plan, random_segments
+from datagen.demos.recipe import Recipe
+from datagen.sim import g1
+from datagen.sim.command_tracking import CommandTracker
+from datagen.sim.ik import BimanualIK, IKConfig, pose_matrix
+from datagen.sim.locomotion import LocomotionPolicy, RobotState
+from datagen.sim.policy_config import LocoPolicyConfig, builtin_policy
+from datagen.sim.rig import CONTROL_DT, DECIMATION, RigConfig
+from datagen.sim.rotations import (
+    mat_to_quat,
+    quat_mul,
+    quat_rotate,
+    quat_slerp,
+    yaw_of,
+    yaw_quat,
+)
+from datagen.sim.scene import (
+    MASSLESS_KG,
+    Scene,
+    StandSpec,
+    build_scene,
+    close_hands,
+    open_hands,
+    stand_for,
+    weld_errors,
+)
+
+log = logging.getLogger(__name__)
+
+PHASES = ("settle", "approach", "reach", "close", "lift", "carry", "place", "release",
+          "retreat", "end")
+PHASE_ID = {p: i for i, p in enumerate(PHASES)}
+# Palm poses of the default arm pose, in the heading frame (z from the floor):
+# the "free hands" target before a grasp and after a release.
+_FREE_PALM = {"left": np.array([0.153, 0.227, 0.68]), "right": np.array([0.153, -0.227, 0.68])}
+_FREE_QUAT = {"left": np.array([0.92, 0.06, 0.38, -0.03]),
+              "right": np.array([0.92, -0.06, 0.38, 0.03])}
+SIDES = ("left", "right")
+_LOOKAHEAD = 25  # control steps
+
+
+@dataclass
+class EpisodePlan:
+    index: int
+    seed: int
+    mode: str
+    object_params: dict
+    nominal_mass: float
+    carry_pos: np.ndarray  # object origin in the heading frame
+    carry_quat: np.ndarray
+    floor_friction: float
+    start: tuple[float, float, float]
+    segments: list[Segment]
+    reference: Reference
+    phase: np.ndarray  # (T,) phase id per control step
+    stands: list[StandSpec] = field(default_factory=list)
+    rest_poses: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    task: str = ""
+
+    @property
+    def steps(self) -> int:
+        return len(self.reference.t)
+
+
+def episode_seed(recipe_seed: int, attempt: int) -> int:
+    return int(np.random.SeedSequence([recipe_seed, attempt]).generate_state(1)[0])
+
+
+def _smooth(s: np.ndarray | float) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * (3 - 2 * s)
+
+
+def _heading_pose(x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    return np.array([x, y, 0.0]), yaw_quat(yaw)
+
+
+def _compose(p1, q1, p2, q2) -> tuple[np.ndarray, np.ndarray]:
+    return p1 + quat_rotate(q1, p2), quat_mul(q1, q2)
+
+
+def carry_object_pose(build, hands: np.ndarray, rpy_deg) -> tuple[np.ndarray, np.ndarray]:
+    """Object origin pose in the heading frame that puts the grasp midpoint at ``hands``."""
+    r, p, y = np.radians(rpy_deg)
+    q = quat_mul(quat_mul(yaw_quat(y), np.array([np.cos(p / 2), 0, np.sin(p / 2), 0])),
+                 np.array([np.cos(r / 2), np.sin(r / 2), 0, 0]))
+    mid = (build.grasp_frames["left"][0] + build.grasp_frames["right"][0]) / 2
+    return hands - quat_rotate(q, mid), q
+
+
+def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, object]:
+    """Sample an episode; ``build_for(params)`` returns the object build to use."""
+    seed = episode_seed(recipe.seed, attempt)
+    rng = np.random.default_rng(seed)
+    ospec = recipe.object
+    params = dict(ospec.params)
+    for k, (lo, hi) in sorted(ospec.vary.items()):
+        params[k] = round(float(rng.uniform(lo, hi)), 4)
+    build = build_for(params)
+    mass = float(rng.uniform(*ospec.mass_range)) if ospec.mass_range else ospec.mass
+    c = recipe.carry
+    hands = np.array(c.hands, dtype=float)
+    hands[2] += rng.uniform(*c.height_range)
+    hands[0] += rng.uniform(*c.forward_range)
+    carry_pos, carry_quat = carry_object_pose(build, hands, c.rpy_deg)
+    friction = float(rng.uniform(*recipe.randomize.floor_friction))
+    yaw0 = float(np.radians(rng.uniform(*recipe.randomize.start_yaw_deg)))
+    scale = float(rng.uniform(*recipe.randomize.speed_scale))
+    if recipe.path.mode == "segments":
+        path = list(recipe.path.segments)
+    else:
+        path = random_segments(recipe.path.random, rng)
+    path = [Segment(s.type, s.distance, min(1.0, s.speed * scale), s.angle,
+                    min(1.0, s.rate * scale), s.seconds) for s in path]
+    t = recipe.task
+    segs: list[Segment] = []
+    phase_of: list[str] = []
+    if t.mode == "pick-and-place":
+        pre = [(Segment("stand", seconds=t.settle), "settle"),
+               (Segment("walk", distance=t.approach_distance, speed=t.approach_speed), "approach"),
+               (Segment("stand", seconds=0.5), "approach"),
+               (Segment("stand", seconds=t.reach), "reach"),
+               (Segment("stand", seconds=t.close), "close"),
+               (Segment("stand", seconds=t.lift), "lift"),
+               # Back away from the first stand and turn round, so the path
+               # does not lead through the stand just emptied.
+               (Segment("walk", distance=-0.3, speed=0.2), "carry"),
+               (Segment("turn", angle=float(rng.choice([-1.0, 1.0])) * np.pi, rate=0.5), "carry")]
+        post = [(Segment("stand", seconds=0.5), "carry"),
+                (Segment("stand", seconds=t.place), "place"),
+                (Segment("stand", seconds=t.release), "release"),
+                (Segment("stand", seconds=0.6), "retreat"),
+                (Segment("walk", distance=-t.retreat_distance, speed=0.2), "retreat"),
+                (Segment("stand", seconds=t.end_stand), "end")]
+    else:
+        pre = [(Segment("stand", seconds=t.settle), "settle")]
+        post = [(Segment("stand", seconds=t.end_stand), "end")]
+    for s, ph in pre:
+        segs.append(s)
+        phase_of.append(ph)
+    for s in path:
+        segs.append(s)
+        phase_of.append("carry")
+    for s, ph in post:
+        segs.append(s)
+        phase_of.append(ph)
+    # Start with a little run-up room: the reference starts at the origin.
+    ref = plan(segs, start=(0.0, 0.0, yaw0), dt=CONTROL_DT)
+    max_steps = int(round(recipe.max_seconds / CONTROL_DT))
+    # Too long: drop carry segments from the end, keeping the closing phases.
+    while len(ref.t) > max_steps and len(path) > 1:
+        path = path[:-1]
+        segs = [s for s, _ in pre] + path + [s for s, _ in post]
+        phase_of = [p for _, p in pre] + ["carry"] * len(path) + [p for _, p in post]
+        ref = plan(segs, start=(0.0, 0.0, yaw0), dt=CONTROL_DT)
+    phase = np.array([PHASE_ID[phase_of[k]] for k in ref.segment], dtype=np.int16)
+    stands: list[StandSpec] = []
+    rests: list[tuple[np.ndarray, np.ndarray]] = []
+    if t.mode == "pick-and-place":
+        lift = np.array([0.0, 0.0, -t.lift_height])
+        for name, ph in (("stand_pick", "reach"), ("stand_place", "place")):
+            k = int(np.nonzero(phase == PHASE_ID[ph])[0][0])
+            hp, hq = _heading_pose(*ref.pose[k])
+            rp, rq = _compose(hp, hq, carry_pos + lift, carry_quat)
+            stands.append(stand_for(name, build, rp, rq))
+            rests.append((rp, rq))
+        task = (f"pick up the {build.name.replace('_', ' ')} from a stand, turn round, "
+                f"{describe(path)}, set it down on a second stand")
+    else:
+        task = f"carry the {build.name.replace('_', ' ')}: {describe(path)}"
+    ep = EpisodePlan(
+        index=attempt, seed=seed, mode=t.mode, object_params=params, nominal_mass=mass,
+        carry_pos=carry_pos, carry_quat=carry_quat, floor_friction=friction,
+        start=(0.0, 0.0, yaw0), segments=path, reference=ref, phase=phase, stands=stands,
+        rest_poses=rests, task=task,
+    )
+    return ep, build
+
+
+@dataclass
+class EpisodeResult:
+    plan: EpisodePlan
+    frames: dict[str, np.ndarray]
+    figures: dict[str, float]
+    wall_s: float
+    sim_s: float
+    physics_steps: int
+
+
+class _Contacts:
+    """Classifies the active contacts of a scene by what touches what."""
+
+    def __init__(self, scene: Scene) -> None:
+        m = scene.rig.model
+        self.m = m
+        body = m.geom_bodyid
+        robot = set(int(b) for b in scene.rig.robot_body_ids)
+        hands = set(m.body(b).id for b in g1.ANKLE_AND_HAND_BODIES if "wrist" in b)
+        self.is_floor = np.zeros(m.ngeom, dtype=bool)
+        self.is_floor[scene.rig.floor_geom] = True
+        self.is_stand = np.zeros(m.ngeom, dtype=bool)
+        self.is_stand[scene.stand_geoms] = True
+        self.is_object = np.zeros(m.ngeom, dtype=bool)
+        self.is_object[scene.object_geoms] = True
+        self.is_robot_body = np.array([int(body[g]) in robot and int(body[g]) not in hands
+                                       for g in range(m.ngeom)])
+        self.foot_of = np.full(m.ngeom, -1)
+        for i, fb in enumerate(scene.rig.foot_ids):
+            self.foot_of[body == fb] = i
+
+    def read(self, data: mujoco.MjData) -> tuple[np.ndarray, float, bool]:
+        """(foot contact flags (2,), deepest object-robot penetration m, object on floor)."""
+        feet = np.zeros(2, dtype=bool)
+        pen = 0.0
+        obj_floor = False
+        for i in range(data.ncon):
+            c = data.contact[i]
+            g1_, g2_ = c.geom1, c.geom2
+            for a, b in ((g1_, g2_), (g2_, g1_)):
+                if self.foot_of[a] >= 0 and (self.is_floor[b] or self.is_stand[b]):
+                    feet[self.foot_of[a]] = True
+                if self.is_object[a]:
+                    if self.is_robot_body[b]:
+                        pen = max(pen, -float(c.dist))
+                    elif self.is_floor[b]:
+                        obj_floor = True
+        return feet, pen, obj_floor
+
+
+def _site_pose(data: mujoco.MjData, sid: int) -> tuple[np.ndarray, np.ndarray]:
+    return data.site_xpos[sid].copy(), mat_to_quat(data.site_xmat[sid].reshape(3, 3))
+
+
+def _T(p, q) -> np.ndarray:
+    return pose_matrix(p, q)
+
+
+class EpisodeRunner:
+    """Runs planned episodes; reusable across episodes of one recipe in one process."""
+
+    def __init__(self, recipe: Recipe, *, policy: LocoPolicyConfig | None = None) -> None:
+        self.recipe = recipe
+        self.policy_cfg = policy or builtin_policy("ppo")
+        self.rig_config = RigConfig(kp=self.policy_cfg.kp, kd=self.policy_cfg.kd)
+        self.ik_config = IKConfig()
+        # One ONNX session per process: creating it costs most of a second.
+        self.loco = LocomotionPolicy(self.policy_cfg, num_envs=1, arm_mask=True)
+        from datagen.sim import g1 as _g1
+
+        self.effort_limit = _g1.actuator_constants().effort_limit.copy()
+
+    def run(self, ep: EpisodePlan, build) -> EpisodeResult:
+        t_wall = time.perf_counter()
+        recipe = self.recipe
+        if ep.mode == "pick-and-place":
+            obj_pos, obj_quat = ep.rest_poses[0]
+        else:
+            hp, hq = _heading_pose(*ep.reference.pose[0])
+            obj_pos, obj_quat = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
+        scene = build_scene(build, config=self.rig_config, object_pos=obj_pos,
+                            object_quat=obj_quat, stands=ep.stands,
+                            floor_friction=ep.floor_friction, mass=MASSLESS_KG)
+        rig = scene.rig
+        m = rig.model
+        d = mujoco.MjData(m)
+        x0, y0, yaw0 = ep.start
+        rig.reset(d, pos=(x0, y0, g1.DEFAULT_ROOT_HEIGHT), yaw=yaw0)
+        oq = scene.object_qpos_adr
+        d.qpos[oq:oq + 3] = obj_pos
+        d.qpos[oq + 3:oq + 7] = obj_quat
+        mujoco.mj_forward(m, d)
+
+        loco = self.loco
+        loco.reset()
+        tracker = CommandTracker(1, dt=CONTROL_DT)
+        ik = BimanualIK(rig, self.ik_config, dt=CONTROL_DT)
+        arm_idx = list(g1.ARM_JOINTS)
+        arm_dofs = rig.qvel_adr[arm_idx]
+        contacts = _Contacts(scene)
+
+        grasp_rel: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        if ep.mode == "start-grasped":
+            # Put the arms on the carry pose before the first step, then close.
+            targets = self._object_palm_targets(build, obj_pos, obj_quat, None)
+            for _ in range(60):
+                ik.solve(d.qpos, targets)
+            q = d.qpos.copy()
+            q[rig.qpos_adr[arm_idx]] = ik.arm_q
+            d.qpos[:] = q
+            d.ctrl[rig.ctrl_idx[arm_idx]] = ik.arm_q
+            mujoco.mj_forward(m, d)
+            # The object goes where the hands really are (each palm on its
+            # grasp frame, averaged), and the carry targets stay the nominal
+            # grasp frames: a carry pose the arms cannot reach stays an IK error.
+            ests = []
+            for i, s in enumerate(SIDES):
+                pp, pq = _site_pose(d, rig.palm_site_ids[i])
+                gp, gq = build.grasp_frames[s]
+                gq_inv = gq * np.array([1, -1, -1, -1])
+                oq_est = quat_mul(pq, gq_inv)
+                ests.append((pp - quat_rotate(oq_est, gp), oq_est))
+            d.qpos[oq:oq + 3] = (ests[0][0] + ests[1][0]) / 2
+            d.qpos[oq + 3:oq + 7] = quat_slerp(ests[0][1], ests[1][1], 0.5)
+            mujoco.mj_forward(m, d)
+            close_hands(scene, d)
+            grasp_rel = {}
+        ik.set_posture(d.qpos.copy())
+
+        T = ep.steps
+        rec = _Recorder(T)
+        ref = ep.reference
+        phase = ep.phase
+        stand_place = ep.rest_poses[1] if len(ep.rest_poses) > 1 else None
+        phase_start = {int(p): int(np.nonzero(phase == p)[0][0]) for p in np.unique(phase)}
+        phase_len = {p: int(np.sum(phase == p)) for p in phase_start}
+        hands_closed = ep.mode == "start-grasped"
+        physics_steps = 0
+        seg_targets: dict = {}
+        ik_err_max = 0.0
+        last_targets = None
+        free_from: dict | None = None
+        for k in range(T):
+            ph = int(phase[k])
+            name = PHASES[ph]
+            tau = (k - phase_start[ph] + 1) / max(phase_len[ph], 1)
+            root = rig.root_pose(d)
+            hp, hq = _heading_pose(root[0], root[1], float(yaw_of(root[3:7])))
+            # -- hand script ------------------------------------------------
+            if name == "close" and not hands_closed:
+                close_hands(scene, d)
+                grasp_rel = self._palm_in_object(scene, d)
+                hands_closed = True
+            if name == "release" and hands_closed:
+                open_hands(scene, d)
+                hands_closed = False
+            if name in ("settle", "approach") and ep.mode == "pick-and-place":
+                targets = self._free_targets(hp, hq)
+            elif name == "reach":
+                if "reach_from" not in seg_targets:
+                    seg_targets["reach_from"] = last_targets or self._free_targets(hp, hq)
+                if "grasp" not in seg_targets:
+                    # Frozen at the start of the reach: the hands go where the
+                    # object was, and a knocked object shows up as IK error.
+                    seg_targets["grasp"] = {s: _T(*_site_pose(d, scene.grasp_site_ids[i]))
+                                            for i, s in enumerate(SIDES)}
+                grasp = seg_targets["grasp"]
+                back = quat_rotate(hq, np.array([-recipe.task.pregrasp_offset, 0, 0]))
+                pre = {s: grasp[s].copy() for s in SIDES}
+                for s in SIDES:
+                    pre[s][:3, 3] += back
+                if tau < 0.6:
+                    targets = _blend(seg_targets["reach_from"], pre, _smooth(tau / 0.6))
+                else:
+                    targets = _blend(pre, grasp, _smooth((tau - 0.6) / 0.4))
+            elif name == "close":
+                # Hold the chain as it closed: the targets become the palms'
+                # poses on the object, so the two arms do not fight the weld.
+                if "close_at" not in seg_targets:
+                    seg_targets["close_at"] = (d.xpos[scene.object_body].copy(),
+                                               d.xquat[scene.object_body].copy())
+                targets = self._object_palm_targets(build, *seg_targets["close_at"], grasp_rel)
+            elif name in ("lift", "carry", "place") or (name in ("settle", "end")
+                                                        and ep.mode == "start-grasped"):
+                cp, cq = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
+                if name == "lift":
+                    if "lift_from" not in seg_targets:
+                        seg_targets["lift_from"] = (d.xpos[scene.object_body].copy(),
+                                                    d.xquat[scene.object_body].copy())
+                    p0, q0 = seg_targets["lift_from"]
+                    s_ = _smooth(tau)
+                    op, oqq = p0 + s_ * (cp - p0), quat_slerp(q0, cq, s_)
+                elif name == "place":
+                    if "place_from" not in seg_targets:
+                        seg_targets["place_from"] = (cp, cq)
+                    p0, q0 = seg_targets["place_from"]
+                    p1, q1 = stand_place
+                    s_ = _smooth(tau / 0.7)
+                    op, oqq = p0 + s_ * (p1 - p0), quat_slerp(q0, q1, s_)
+                else:
+                    op, oqq = cp, cq
+                targets = self._object_palm_targets(build, op, oqq, grasp_rel)
+            elif name == "release":
+                targets = last_targets
+            else:  # retreat / end after a release
+                if free_from is None:
+                    free_from = last_targets
+                back = quat_rotate(hq, np.array([-recipe.task.pregrasp_offset, 0, 0]))
+                pulled = {s: free_from[s].copy() for s in SIDES}
+                for s in SIDES:
+                    pulled[s][:3, 3] += back
+                if name == "retreat" and tau < 0.3:
+                    targets = _blend(free_from, pulled, _smooth(tau / 0.3))
+                else:
+                    w = _smooth((tau - 0.3) / 0.7) if name == "retreat" else 1.0
+                    targets = _blend(pulled, self._free_targets(hp, hq), w)
+            last_targets = targets
+            # -- controllers --------------------------------------------------
+            state = RobotState(
+                joint_pos=rig.joint_pos(d)[None], joint_vel=rig.joint_vel(d)[None],
+                root_quat=root[None, 3:7], root_ang_vel=rig.root_ang_vel_body(d)[None],
+                root_lin_vel=rig.root_lin_vel_world(d)[None],
+            )
+            # The policy answers a command change about a quarter second late;
+            # feeding the reference velocity that far ahead stops it on the mark.
+            ahead = ref.velocity[min(k + _LOOKAHEAD, T - 1)]
+            cmd = tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
+                                  root_pos=root[None, :3], ref_pose=ref.pose[k][None])
+            loco.set_command(cmd)
+            joint_targets = loco.act(state)[0]
+            if k % recipe.ik_every == 0:
+                arm_q = ik.solve(d.qpos, targets)
+                pe, _ = ik.errors(targets)
+                if name in ("carry", "lift", "place") or ep.mode == "start-grasped":
+                    ik_err_max = max(ik_err_max, pe)
+                rec.ik_error[k] = pe
+            else:
+                arm_q = ik.arm_q
+                rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
+            joint_targets[arm_idx] = arm_q
+            # -- record the observation at time t, with the action taken --------
+            # mj_step leaves body poses from before its last integration; bring
+            # them (and the CoM quantities) up to the recorded qpos/qvel.
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_comVel(m, d)
+            rec.observe(k, scene, d, contacts)
+            rec.action[k] = joint_targets
+            rec.command[k] = ref.velocity[k]
+            rec.policy_command[k] = loco.command[0]
+            rec.hands_closed[k] = hands_closed
+            rec.phase[k] = ph
+            rec.ref_pose[k] = ref.pose[k]
+            for i, s in enumerate(SIDES):
+                rec.targets[k, 7 * i:7 * i + 3] = targets[s][:3, 3]
+                rec.targets[k, 7 * i + 3:7 * i + 7] = mat_to_quat(targets[s][:3, :3])
+            rec.weld[k] = weld_errors(scene, d) if hands_closed else (0.0, 0.0)
+            # -- step -------------------------------------------------------------
+            rig.set_targets(d, joint_targets)
+            for _ in range(DECIMATION):
+                d.qfrc_applied[:] = 0.0
+                d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
+                mujoco.mj_step(m, d)
+            physics_steps += DECIMATION
+            rec.torque[k] = rig.joint_torques(d)
+            if not np.isfinite(d.qpos).all():
+                rec.truncate(k + 1)
+                break
+        frames = rec.finish(scene, build, ep)
+        figures = {"ik_error_max_carry": float(ik_err_max)}
+        wall = time.perf_counter() - t_wall
+        return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
+                             physics_steps)
+
+    # -- targets ----------------------------------------------------------------
+    @staticmethod
+    def _free_targets(hp, hq) -> dict[str, np.ndarray]:
+        return {s: _T(*_compose(hp, hq, _FREE_PALM[s], _FREE_QUAT[s] / np.linalg.norm(
+            _FREE_QUAT[s]))) for s in SIDES}
+
+    @staticmethod
+    def _object_palm_targets(build, op, oq, grasp_rel) -> dict[str, np.ndarray]:
+        out = {}
+        for s in SIDES:
+            gp, gq = grasp_rel[s] if grasp_rel else build.grasp_frames[s]
+            out[s] = _T(*_compose(op, oq, gp, gq))
+        return out
+
+    @staticmethod
+    def _palm_in_object(scene: Scene, d: mujoco.MjData) -> dict[str, tuple]:
+        po, qo = d.xpos[scene.object_body].copy(), d.xquat[scene.object_body].copy()
+        qinv = qo * np.array([1, -1, -1, -1])
+        out = {}
+        for i, s in enumerate(SIDES):
+            pp, pq = _site_pose(d, scene.rig.palm_site_ids[i])
+            out[s] = (quat_rotate(qinv, pp - po), quat_mul(qinv, pq))
+        return out
+
+
+def _blend(a: dict, b: dict, w: float) -> dict[str, np.ndarray]:
+    out = {}
+    for s in SIDES:
+        T = np.eye(4)
+        T[:3, 3] = a[s][:3, 3] + w * (b[s][:3, 3] - a[s][:3, 3])
+        qa, qb = mat_to_quat(a[s][:3, :3]), mat_to_quat(b[s][:3, :3])
+        T[:3, :3] = pose_matrix(np.zeros(3), quat_slerp(qa, qb, w))[:3, :3]
+        out[s] = T
+    return out
+
+
+class _Recorder:
+    def __init__(self, T: int) -> None:
+        z = np.zeros
+        self.n = T
+        self.joint_pos = z((T, 29))
+        self.joint_vel = z((T, 29))
+        self.action = z((T, 29))
+        self.torque = z((T, 29))
+        self.root_pose = z((T, 7))
+        self.root_vel = z((T, 6))
+        self.anchor_pose = z((T, 7))
+        self.anchor_vel = z((T, 6))
+        self.object_pose = z((T, 7))
+        self.object_vel = z((T, 6))
+        self.hand_poses = z((T, 14))
+        self.targets = z((T, 14))
+        self.foot_poses = z((T, 14))
+        self.contacts = z((T, 2))
+        self.command = z((T, 3))
+        self.policy_command = z((T, 3))
+        self.hands_closed = z(T, dtype=bool)
+        self.phase = z(T, dtype=np.int16)
+        self.robot_com = z((T, 3))
+        self.robot_com_vel = z((T, 3))
+        self.penetration = z(T)
+        self.object_floor = z(T, dtype=bool)
+        self.weld = z((T, 2))
+        self.ik_error = z(T)
+        self.ref_pose = z((T, 3))
+
+    def observe(self, k: int, scene: Scene, d: mujoco.MjData, contacts: _Contacts) -> None:
+        rig = scene.rig
+        m = rig.model
+        self.joint_pos[k] = rig.joint_pos(d)
+        self.joint_vel[k] = rig.joint_vel(d)
+        self.root_pose[k] = rig.root_pose(d)
+        self.root_vel[k, :3] = rig.root_lin_vel_world(d)
+        self.root_vel[k, 3:] = rig.root_ang_vel_body(d)
+        tid = rig.torso_id
+        self.anchor_pose[k, :3] = d.xpos[tid]
+        self.anchor_pose[k, 3:] = d.xquat[tid]
+        v6 = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, tid, v6, 0)
+        self.anchor_vel[k, :3] = v6[3:]
+        self.anchor_vel[k, 3:] = v6[:3]
+        ob = scene.object_body
+        self.object_pose[k, :3] = d.xpos[ob]
+        self.object_pose[k, 3:] = d.xquat[ob]
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, ob, v6, 0)
+        self.object_vel[k, :3] = v6[3:]
+        self.object_vel[k, 3:] = v6[:3]
+        for i, sid in enumerate(rig.palm_site_ids):
+            p, q = _site_pose(d, sid)
+            self.hand_poses[k, 7 * i:7 * i + 3] = p
+            self.hand_poses[k, 7 * i + 3:7 * i + 7] = q
+        for i, fid in enumerate(rig.foot_ids):
+            self.foot_poses[k, 7 * i:7 * i + 3] = d.xpos[fid]
+            self.foot_poses[k, 7 * i + 3:7 * i + 7] = d.xquat[fid]
+        feet, pen, obj_floor = contacts.read(d)
+        self.contacts[k] = feet
+        self.penetration[k] = pen
+        self.object_floor[k] = obj_floor
+        mujoco.mj_subtreeVel(m, d)
+        self.robot_com[k] = d.subtree_com[rig.pelvis_id]
+        self.robot_com_vel[k] = d.subtree_linvel[rig.pelvis_id]
+
+    def truncate(self, n: int) -> None:
+        for k, v in list(vars(self).items()):
+            if isinstance(v, np.ndarray) and len(v) == self.n:
+                setattr(self, k, v[:n])
+        self.n = n
+
+    def finish(self, scene: Scene, build, ep: EpisodePlan) -> dict[str, np.ndarray]:
+        from datagen.sim import stability
+
+        n = self.n
+        out = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        out["timestamp"] = np.arange(n) * CONTROL_DT
+        # Stability with the object's nominal (not simulated) mass.
+        com_local = np.broadcast_to(build.com, (n, 3))
+        oq = self.object_pose[:, 3:]
+        r = quat_rotate(oq, com_local)
+        obj_com = self.object_pose[:, :3] + r
+        obj_com_vel = self.object_vel[:, :3] + np.cross(self.object_vel[:, 3:], r)
+        mass = ep.nominal_mass
+        c = stability.combined_com(scene.robot_mass, self.robot_com, mass, obj_com)
+        cv = stability.combined_com(scene.robot_mass, self.robot_com_vel, mass, obj_com_vel)
+        xi = stability.capture_point(c, cv)
+        fp = self.foot_poses.reshape(n, 2, 7)
+        corners = stability.foot_corners(fp[..., :3], fp[..., 3:])
+        polys = [stability.support_polygon(corners[i], self.contacts[i] > 0) for i in range(n)]
+        out["combined_com"] = c
+        out["capture_point"] = xi
+        out["support_margin"] = stability.margins(xi, polys)
+        out["object_com"] = obj_com
+        out["object_com_vel"] = obj_com_vel
+        out["_polygons"] = polys  # type: ignore[assignment]
+        # The static support polygon (both soles, as the reference method's
+        # definition of unwieldy uses) for the critical mass.
+        both = np.ones(2, dtype=bool)
+        out["_static_polygons"] = [stability.support_polygon(corners[i], both)  # type: ignore
+                                   for i in range(n)]
+        out["robot_mass"] = np.array(scene.robot_mass)
+        return out

@@ -1,0 +1,468 @@
+"""``haul generate``: many Stage-1 episodes, in parallel, into one LeRobot dataset.
+
+Each attempt (an episode seed) is planned, simulated and gated in a worker;
+accepted episodes are written by that worker as complete one-episode shards,
+so writing scales with the workers. The main process keeps the published
+dataset current by aggregating complete shards (lerobot's own aggregation)
+into a staging folder and swapping it in: a run killed at any moment leaves
+a dataset of complete episodes, and ``--resume`` picks up from the shards.
+The dataset is the first N accepted attempts in seed order, whatever the
+number of workers, so serial, ``--workers`` and Ray runs agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datagen.demos.errors import DemoError
+from datagen.demos.recipe import Recipe, parse_recipe, recipe_summary
+
+log = logging.getLogger(__name__)
+
+REPO_PREFIX = "haul"
+
+
+class GenerateError(DemoError):
+    """Generation cannot start or continue as asked."""
+
+
+def work_dir(out: Path) -> Path:
+    return out.parent / f".{out.name}.haul-work"
+
+
+def _shard_name(attempt: int) -> str:
+    return f"ep_{attempt:06d}"
+
+
+# -- worker side ------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def _worker_state(recipe: Recipe | str, recipe_name: str):
+    # Workers get the resolved Recipe (with --seed/--episodes and any other
+    # overrides applied), not its TOML text; text is still accepted.
+    if isinstance(recipe, str):
+        recipe = parse_recipe(recipe, name=recipe_name)
+    key = repr(recipe)
+    if _WORKER.get("key") != key:
+        from datagen.demos.episode import EpisodeRunner
+
+        _WORKER.clear()
+        _WORKER.update(key=key, recipe=recipe, runner=EpisodeRunner(recipe), builds={})
+    return _WORKER
+
+
+def _build_for(state: dict, params: dict):
+    from objects import build_object
+
+    recipe: Recipe = state["recipe"]
+    o = recipe.object
+    key = json.dumps(params, sort_keys=True)
+    if key not in state["builds"]:
+        if o.mesh:
+            state["builds"][key] = build_object(Path(o.mesh), mass=o.mass, units=o.units,
+                                                grasps=o.grasps, progress=False)
+        else:
+            state["builds"][key] = build_object(o.kind, params=params, progress=False)
+    return state["builds"][key]
+
+
+def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
+                shard_root: str) -> dict:
+    """Plan, simulate, gate and (if accepted) write one attempt. Runs in a worker.
+
+    ``recipe_text`` is a resolved ``Recipe`` or a recipe's TOML text."""
+    from datagen.dataset.writer import write_shard
+    from datagen.demos import gates as gates_mod
+    from datagen.demos.episode import plan_episode
+    from datagen.sim import stability
+
+    state = _worker_state(recipe_text, recipe_name)
+    recipe: Recipe = state["recipe"]
+    t0 = time.perf_counter()
+    ep, build = plan_episode(recipe, attempt, lambda p: _build_for(state, p))
+    res = state["runner"].run(ep, build)
+    place = ep.rest_poses[1][0] if len(ep.rest_poses) > 1 else None
+    gate_list = gates_mod.evaluate(res, recipe.gates,
+                                   effort_limit=state["runner"].effort_limit, place_pose=place)
+    fails = gates_mod.failures(gate_list)
+    f = res.frames
+    crit, used = stability.critical_mass(
+        robot_mass=float(f["robot_mass"]), robot_com=f["robot_com"],
+        robot_com_vel=f["robot_com_vel"], object_com=f["object_com"],
+        object_com_vel=f["object_com_vel"], polygons=f["_static_polygons"],
+    )
+    info = {
+        "attempt": attempt,
+        "seed": ep.seed,
+        "accepted": not fails,
+        "reasons": fails,
+        "task": ep.task,
+        "mode": ep.mode,
+        "object": build.name,
+        "build_hash": build.build_hash,
+        "object_params": ep.object_params,
+        "nominal_mass": ep.nominal_mass,
+        "simulated_mass": 1e-5,
+        "dimensions": [float(x) for x in build.extents],
+        "grasp_frames": {k: {"pos": v[0].tolist(), "quat": v[1].tolist()}
+                         for k, v in build.grasp_frames.items()},
+        "floor_friction": ep.floor_friction,
+        "stands": [st.to_dict() for st in ep.stands],
+        "build_dir": str(build.dir),
+        "start_yaw": ep.start[2],
+        "frames": int(len(f["timestamp"])),
+        "duration_s": float(res.sim_s),
+        "gates": gates_mod.figures(gate_list),
+        "min_support_margin": float(np.nanmin(f["support_margin"])),
+        "path_end_error": float(np.linalg.norm(f["root_pose"][-1, :2]
+                                               - ep.reference.pose[-1, :2])),
+        "critical_mass": crit,
+        "critical_mass_frames_used": used,
+        "sim_wall_s": res.wall_s,
+        "physics_steps": res.physics_steps,
+    }
+    if not fails:
+        shard = Path(shard_root) / _shard_name(attempt)
+        videos = extra = None
+        if recipe.video is not None:
+            from datagen.demos.render import render_for_recipe
+
+            videos, extra, info["render"] = render_for_recipe(recipe.video, f, build,
+                                                              stands=info["stands"])
+        write_shard(shard, repo_id=f"{REPO_PREFIX}/{recipe.name}", frames=f, task=ep.task,
+                    videos=videos, extra_features=extra)
+        (shard / "haul_episode.json").write_text(json.dumps(info, default=float))
+    info["wall_s"] = time.perf_counter() - t0
+    return info
+
+
+def _pool_init() -> None:
+    # Each worker runs single-threaded; parallelism is across processes.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    logging.getLogger().setLevel(logging.WARNING)
+
+
+# -- main side --------------------------------------------------------------------
+@dataclass
+class Summary:
+    out: str
+    accepted: int
+    rejected: int
+    reasons: dict[str, int]
+    frames: int
+    sim_s: float
+    wall_s: float
+    workers: int
+    episodes: list[dict] = field(default_factory=list)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("episodes")
+        d["real_time_factor"] = self.real_time_factor
+        d["view_command"] = f"haul view {self.out}"
+        return d
+
+    def text(self) -> str:
+        lines = [
+            f"haul generate: {self.accepted} episodes accepted, {self.rejected} rejected, "
+            f"{self.frames} frames ({self.sim_s:.0f} s simulated) in {self.wall_s:.1f} s "
+            f"({self.real_time_factor:.1f}x real time, {self.workers} worker(s))",
+        ]
+        for reason, n in sorted(self.reasons.items(), key=lambda x: -x[1]):
+            lines.append(f"  rejected {n}x: {reason}")
+        lines.append(f"  dataset: {self.out}")
+        lines.append(f"  view it: haul view {self.out}")
+        return "\n".join(lines)
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("haul", "lerobot", "mujoco", "mink", "holosoma-inference", "onnxruntime",
+                "numpy", "coacd", "trimesh"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+class _Executor:
+    """Serial, process-pool or Ray execution of attempts, in submission order."""
+
+    def __init__(self, workers: int, ray_address: str | None) -> None:
+        self.kind = "ray" if ray_address else ("pool" if workers > 1 else "serial")
+        self.workers = workers
+        self._pool = None
+        if self.kind == "pool":
+            import multiprocessing as mp
+
+            self._pool = mp.get_context("spawn").Pool(workers, initializer=_pool_init)
+        elif self.kind == "ray":
+            # Ray would otherwise re-create `uv run`'s environment in every
+            # worker (and fail offline); the cluster's Python already has haul.
+            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+            import ray
+
+            if not ray.is_initialized():
+                ray.init(address=ray_address, log_to_driver=False, include_dashboard=False)
+            self._remote = ray.remote(run_attempt)
+
+    def submit(self, *args):
+        if self.kind == "serial":
+            return ("done", run_attempt(*args))
+        if self.kind == "pool":
+            return ("async", self._pool.apply_async(run_attempt, args))
+        return ("ray", self._remote.remote(*args))
+
+    @staticmethod
+    def ready(handle) -> bool:
+        kind, h = handle
+        if kind == "done":
+            return True
+        if kind == "async":
+            return h.ready()
+        import ray
+
+        done, _ = ray.wait([h], timeout=0)
+        return bool(done)
+
+    @staticmethod
+    def result(handle) -> dict:
+        kind, h = handle
+        if kind == "done":
+            return h
+        if kind == "async":
+            return h.get()
+        import ray
+
+        return ray.get(h)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+
+
+def _completed(work: Path) -> dict[int, dict]:
+    """Attempts already finished in an earlier run: accepted shards and rejections."""
+    done: dict[int, dict] = {}
+    shards = work / "shards"
+    if shards.is_dir():
+        for d in shards.iterdir():
+            meta = d / "haul_episode.json"
+            if d.is_dir() and d.name.startswith("ep_") and not d.name.endswith(".tmp") \
+                    and meta.is_file():
+                try:
+                    info = json.loads(meta.read_text())
+                except ValueError:
+                    continue
+                done[int(info["attempt"])] = info
+            elif d.name.endswith(".tmp"):
+                shutil.rmtree(d, ignore_errors=True)
+    rej = work / "rejected.jsonl"
+    if rej.is_file():
+        for line in rej.read_text().splitlines():
+            try:
+                info = json.loads(line)
+            except ValueError:
+                continue  # a line cut by a kill
+            done.setdefault(int(info["attempt"]), info)
+    return done
+
+
+def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target: int,
+            stats: dict) -> None:
+    """Aggregate the accepted shards into ``out`` with haul's metadata, atomically."""
+    from datagen.dataset.reader import write_jsonl
+    from datagen.dataset.writer import aggregate, swap_in, write_json
+
+    shards = [work / "shards" / _shard_name(i["attempt"]) for i in infos]
+    if not shards:
+        return
+    staging = aggregate(shards, out, repo_id=f"{REPO_PREFIX}/{recipe.name}")
+    meta = staging / "meta"
+    episodes = []
+    for idx, info in enumerate(infos):
+        e = {k: v for k, v in info.items() if k not in ("accepted", "reasons", "wall_s")}
+        e["episode_index"] = idx
+        episodes.append(e)
+    write_jsonl(meta / "haul_episodes.jsonl", episodes)
+    write_json(meta / "haul.json", {
+        "format": "haul-dataset/1",
+        "recipe": {"name": recipe.name, "digest": recipe.digest, "source": recipe.source},
+        "recipe_resolved": recipe_summary(recipe),
+        "seed": recipe.seed,
+        "episodes_requested": target,
+        "complete": len(infos) >= target,
+        "versions": _versions(),
+        "generation": stats,
+    })
+    (staging / "recipe.toml").write_text(recipe.source)
+    # The object builds travel with the dataset (meshes, hulls, MJCF, USD), so
+    # the viewer and users can redraw or re-simulate the object.
+    for info in infos:
+        dst = meta / "objects" / info["build_hash"]
+        if not dst.exists() and Path(info.get("build_dir", "")).is_dir():
+            shutil.copytree(info["build_dir"], dst)
+    from datagen.dataset.card import write_card
+
+    write_card(staging)
+    swap_in(staging, out)
+
+
+def generate(
+    recipe: Recipe,
+    *,
+    out: Path,
+    episodes: int | None = None,
+    workers: int = 1,
+    ray_address: str | None = None,
+    seed: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    checkpoint_every: int | None = None,
+) -> Summary:
+    from datagen.dataset.writer import recover
+
+    if episodes is not None:
+        recipe = dataclasses.replace(recipe, episodes=int(episodes))
+    if seed is not None:
+        recipe = dataclasses.replace(recipe, seed=int(seed))
+    if workers < 1:
+        raise GenerateError(f"--workers must be >= 1, got {workers}")
+    out = Path(out).resolve()
+    work = work_dir(out)
+    recover(out)
+    run_file = work / "run.json"
+    # What a resumed run must share with the first: everything but the count.
+    resolved = hashlib.sha256(repr(dataclasses.replace(recipe, episodes=1)).encode()).hexdigest()
+    run_doc = {"recipe": recipe.name, "digest": resolved[:16], "seed": recipe.seed}
+    if resume:
+        if run_file.is_file():
+            prev = json.loads(run_file.read_text())
+            if {k: prev.get(k) for k in run_doc} != run_doc:
+                raise GenerateError(
+                    f"--resume: {out} was started with recipe {prev.get('recipe')!r} "
+                    f"(digest {prev.get('digest')}, seed {prev.get('seed')}); this run has "
+                    f"{recipe.name!r} (digest {recipe.digest}, seed {recipe.seed})"
+                )
+    elif out.exists() or work.exists():
+        raise GenerateError(f"{out} already exists; pass --resume to continue it, or choose "
+                            "another --out")
+    (work / "shards").mkdir(parents=True, exist_ok=True)
+    run_file.write_text(json.dumps(run_doc))
+    done = _completed(work) if resume else {}
+    target = recipe.episodes
+    max_attempts = int(np.ceil(target * recipe.max_attempts_factor)) + 2
+    checkpoint_every = checkpoint_every or max(1, target // 10)
+    t0 = time.perf_counter()
+    executor = _Executor(workers, ray_address)
+    reasons: Counter = Counter()
+    results: dict[int, dict] = dict(done)
+    for info in done.values():
+        for r in info.get("reasons", []):
+            reasons[r.split(" ")[0]] += 1
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=target, desc="episodes", unit="ep", file=sys.stderr,
+                   dynamic_ncols=True, disable=False)
+    frames_new = 0
+    published = -1
+
+    def accepted_sorted() -> list[dict]:
+        return [results[a] for a in sorted(results) if results[a]["accepted"]][:target]
+
+    def n_accepted_prefix() -> int:
+        return len(accepted_sorted())
+
+    if bar:
+        bar.update(min(n_accepted_prefix(), target))
+    inflight: dict[int, tuple] = {}
+    next_attempt = 0
+    text = recipe  # the resolved recipe travels to the workers (picklable)
+    try:
+        while True:
+            acc = sum(1 for r in results.values() if r["accepted"])
+            need_more = acc + sum(1 for _ in inflight) < target + (workers - 1)
+            while (len(inflight) < max(1, workers) and need_more
+                   and next_attempt < max_attempts):
+                if next_attempt not in results:
+                    inflight[next_attempt] = executor.submit(
+                        text, recipe.name, next_attempt, str(work / "shards"))
+                next_attempt += 1
+                acc = sum(1 for r in results.values() if r["accepted"])
+                need_more = acc + len(inflight) < target + (workers - 1)
+            if not inflight:
+                break
+            finished = [a for a, h in inflight.items() if executor.ready(h)]
+            if not finished:
+                time.sleep(0.05)
+                continue
+            for a in finished:
+                info = executor.result(inflight.pop(a))
+                results[a] = info
+                if info["accepted"]:
+                    frames_new += info["frames"]
+                else:
+                    for r in info["reasons"]:
+                        reasons[r.split(" ")[0]] += 1
+                    log.info("attempt %d rejected: %s", a, "; ".join(info["reasons"]))
+                    with open(work / "rejected.jsonl", "a") as fh:
+                        fh.write(json.dumps(info, default=float) + "\n")
+                if bar:
+                    n = n_accepted_prefix()
+                    bar.n = min(n, target)
+                    rej = sum(1 for r in results.values() if not r["accepted"])
+                    el = time.perf_counter() - t0
+                    bar.set_postfix(rejected=rej, fps=f"{frames_new / max(el, 1e-9):.0f}")
+                    bar.refresh()
+            n = n_accepted_prefix()
+            if n >= target and not inflight:
+                break
+            if n - published >= checkpoint_every and n < target:
+                # Keep a loadable dataset of the complete episodes so far.
+                publish(recipe, out, work, accepted_sorted(), target=target,
+                        stats={"partial": True})
+                published = n
+    finally:
+        executor.close()
+        if bar:
+            bar.close()
+    final = accepted_sorted()
+    wall = time.perf_counter() - t0
+    rejected = sum(1 for r in results.values() if not r["accepted"])
+    stats = {"accepted": len(final), "rejected": rejected, "reasons": dict(reasons),
+             "wall_s": wall, "workers": workers, "executor": executor.kind}
+    if len(final) < target:
+        publish(recipe, out, work, final, target=target, stats=stats)
+        raise GenerateError(
+            f"only {len(final)} of {target} episodes passed the gates in {max_attempts} "
+            f"attempts (rejections: {dict(reasons)}); the dataset at {out} holds those, "
+            "and is marked incomplete"
+        )
+    publish(recipe, out, work, final, target=target, stats=stats)
+    sim_s = sum(i["duration_s"] for i in final)
+    return Summary(out=str(out), accepted=len(final), rejected=rejected, reasons=dict(reasons),
+                   frames=sum(i["frames"] for i in final), sim_s=sim_s, wall_s=wall,
+                   workers=workers, episodes=final)

@@ -1,0 +1,118 @@
+"""Closing the loop around the locomotion policy's velocity command.
+
+The pretrained policy under-tracks its forward command (about 0.39 m/s on a
+0.5 m/s command with the default arms, measured in the rig) and drifts in
+heading. ``CommandTracker`` turns a *desired* base velocity into the command
+sent to the policy: an integral term on the filtered velocity error in the
+heading frame, and a proportional term on the heading error against the
+integrated desired yaw rate. Batched over envs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen.sim.rotations import quat_rotate_inverse, wrap_angle, yaw_of, yaw_quat
+
+
+@dataclass(frozen=True)
+class TrackerGains:
+    ki_lin: float = 1.5  # 1/s, on the velocity error (m/s)
+    max_boost: float = 0.5  # m/s, bound on the integral correction
+    filter_s: float = 0.5  # velocity low-pass time constant (s); the gait oscillates
+    kp_yaw: float = 1.0  # 1/s, on the heading error (rad)
+    max_yaw_boost: float = 0.5  # rad/s
+    kp_pos: float = 1.0  # 1/s, on the position error against a reference path (m)
+    ki_pos: float = 0.2  # 1/s², integral of that error (the policy's speed bias)
+    max_pos_boost: float = 0.3  # m/s
+    stand_deadband: float = 0.04  # m: standing, smaller position errors are left alone
+
+    def __post_init__(self) -> None:
+        for k in ("ki_lin", "max_boost", "filter_s", "kp_yaw", "max_yaw_boost", "kp_pos",
+                  "ki_pos", "max_pos_boost", "stand_deadband"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"TrackerGains.{k} must be >= 0, got {getattr(self, k)}")
+
+
+class CommandTracker:
+    def __init__(self, num_envs: int = 1, *, dt: float = 0.02, gains: TrackerGains | None = None):
+        self.num_envs = num_envs
+        self.dt = dt
+        self.gains = gains or TrackerGains()
+        self.reset()
+
+    def reset(self, env_ids: np.ndarray | None = None, *, heading: np.ndarray | None = None):
+        n = self.num_envs
+        if env_ids is None:
+            self.v_filt = np.zeros((n, 2))
+            self.boost = np.zeros((n, 2))
+            self.heading_ref = np.zeros(n) if heading is None else np.asarray(heading, float)
+            self.initialized = np.zeros(n, dtype=bool)
+        else:
+            self.v_filt[env_ids] = 0.0
+            self.boost[env_ids] = 0.0
+            self.initialized[env_ids] = False
+            if heading is not None:
+                self.heading_ref[env_ids] = heading
+
+    def command(
+        self,
+        desired: np.ndarray,
+        root_quat: np.ndarray,
+        root_lin_vel_world: np.ndarray,
+        *,
+        root_pos: np.ndarray | None = None,
+        ref_pose: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """desired (N, 3) = (vx, vy, yaw rate) in the heading frame -> policy command (N, 3).
+
+        With ``ref_pose`` (N, 3: x, y, yaw, world) and ``root_pos`` the tracker
+        also steers back onto a reference path, heading included."""
+        g = self.gains
+        desired = np.broadcast_to(np.asarray(desired, float), (self.num_envs, 3))
+        yaw = yaw_of(root_quat)
+        first = ~self.initialized
+        self.heading_ref[first] = yaw[first]
+        self.initialized[:] = True
+        v_head = quat_rotate_inverse(yaw_quat(yaw), root_lin_vel_world)[:, :2]
+        alpha = self.dt / max(g.filter_s, self.dt)
+        self.v_filt += alpha * (v_head - self.v_filt)
+        moving = np.linalg.norm(desired[:, :2], axis=1) > 1e-3
+        err = desired[:, :2] - self.v_filt
+        self.boost = np.where(
+            moving[:, None],
+            np.clip(self.boost + g.ki_lin * err * self.dt, -g.max_boost, g.max_boost),
+            0.0,
+        )
+        self.heading_ref = wrap_angle(self.heading_ref + desired[:, 2] * self.dt)
+        still = ~moving & (np.abs(desired[:, 2]) < 1e-3)
+        lin = desired[:, :2] + self.boost
+        if ref_pose is not None:
+            # Following a path: PI on the position error replaces the speed
+            # integral (the policy over-walks slow commands and under-walks
+            # fast ones, so the bias is not a constant gain).
+            ref_pose = np.broadcast_to(np.asarray(ref_pose, float), (self.num_envs, 3))
+            self.heading_ref = ref_pose[:, 2].copy()
+            e_world = np.zeros((self.num_envs, 3))
+            if root_pos is not None:
+                e_world[:, :2] = ref_pose[:, :2] - np.asarray(root_pos)[:, :2]
+            e_head = quat_rotate_inverse(yaw_quat(yaw), e_world)[:, :2]
+            self.boost = np.clip(self.boost + g.ki_pos * e_head * self.dt,
+                                 -g.max_pos_boost, g.max_pos_boost)
+            small = np.linalg.norm(e_head, axis=1) < g.stand_deadband
+            self.boost[still & small] *= 0.9
+            corr = np.clip(g.kp_pos * e_head + self.boost, -g.max_pos_boost, g.max_pos_boost)
+            lin = desired[:, :2] + corr
+            # Standing, small errors are left alone: stepping to fix a
+            # centimetre would make the feet shuffle.
+            still &= small
+        yaw_err = wrap_angle(self.heading_ref - yaw)
+        yaw_cmd = desired[:, 2] + np.clip(g.kp_yaw * yaw_err, -g.max_yaw_boost, g.max_yaw_boost)
+        yaw_cmd = np.where(still, 0.0, yaw_cmd)
+        lin = np.where(still[:, None], 0.0, lin)
+        out = np.empty((self.num_envs, 3))
+        out[:, :2] = lin
+        out[:, 2] = yaw_cmd
+        return out

@@ -1,0 +1,162 @@
+"""Bimanual arm IK with mink: palm sites to grasp targets, arms only.
+
+The legs, waist and floating base belong to the locomotion policy, so the IK
+freezes them (mink's ``DofFreezingTask`` as an equality constraint) and moves
+the 14 arm joints only, within joint limits, with a velocity limit, and with
+mink's collision-avoidance limit keeping the forearms and hands out of the
+torso, pelvis and thighs. The IK keeps its own arm configuration between
+calls (the PD controllers track it), so physical arm sag never feeds back
+into the kinematic plan.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import mink
+import mujoco
+import numpy as np
+
+from datagen.sim import g1
+from datagen.sim.rig import Rig
+
+log = logging.getLogger(__name__)
+
+ARM_GEOMS = (
+    "left_elbow_yaw_collision", "left_wrist_collision", "left_hand_collision",
+    "right_elbow_yaw_collision", "right_wrist_collision", "right_hand_collision",
+)
+BODY_GEOMS = (
+    "torso_collision", "pelvis_collision", "left_hip_collision", "right_hip_collision",
+    "left_thigh_collision", "right_thigh_collision",
+)
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    position_cost: float = 1.0
+    orientation_cost: float = 1.0
+    posture_cost: float = 0.02
+    damping: float = 1e-3
+    max_joint_speed: float = 4.0  # rad/s
+    iterations: int = 1  # QP solves per control step (warm-started from the last)
+    min_collision_distance: float = 0.02  # m, arm geoms to torso/legs
+    collision_avoidance: bool = True
+    solver: str = "daqp"
+
+    def __post_init__(self) -> None:
+        for k in ("position_cost", "orientation_cost", "posture_cost", "damping",
+                  "max_joint_speed", "min_collision_distance"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"IKConfig.{k} must be >= 0, got {getattr(self, k)}")
+        if self.iterations < 1:
+            raise ValueError(f"IKConfig.iterations must be >= 1, got {self.iterations}")
+
+
+class BimanualIK:
+    def __init__(self, rig: Rig, config: IKConfig | None = None, *, dt: float = 0.02) -> None:
+        self.rig = rig
+        self.cfg = config or IKConfig()
+        self.dt = dt
+        m = rig.model
+        self.configuration = mink.Configuration(m)
+        arm_dofs = set(int(rig.qvel_adr[i]) for i in g1.ARM_JOINTS)
+        self.arm_qpos = rig.qpos_adr[list(g1.ARM_JOINTS)]
+        frozen = [i for i in range(m.nv) if i not in arm_dofs]
+        self.constraints = [mink.DofFreezingTask(m, dof_indices=frozen)]
+        self.tasks = {
+            side: mink.FrameTask(
+                frame_name=site, frame_type="site",
+                position_cost=self.cfg.position_cost, orientation_cost=self.cfg.orientation_cost,
+            )
+            for side, site in zip(("left", "right"), g1.PALM_SITES, strict=True)
+        }
+        self.posture = mink.PostureTask(m, cost=self.cfg.posture_cost)
+        self.limits: list = [mink.ConfigurationLimit(m)]
+        arm_names = [g1.JOINT_NAMES[i] for i in g1.ARM_JOINTS]
+        self.limits.append(mink.VelocityLimit(m, {n: self.cfg.max_joint_speed for n in arm_names}))
+        if self.cfg.collision_avoidance:
+            pairs = [([g for g in ARM_GEOMS if g.startswith(s)], list(BODY_GEOMS))
+                     for s in ("left", "right")]
+            self.limits.append(mink.CollisionAvoidanceLimit(
+                m, geom_pairs=pairs,
+                minimum_distance_from_collisions=self.cfg.min_collision_distance,
+                collision_detection_distance=self.cfg.min_collision_distance + 0.05,
+            ))
+        self.arm_q = g1.DEFAULT_JOINT_POS[list(g1.ARM_JOINTS)].copy()
+        self._posture_q = None
+        self.infeasible_steps = 0
+        lim = [j for j in range(m.njnt) if m.jnt_limited[j] and m.jnt_type[j] in (2, 3)]
+        self._lim_adr = m.jnt_qposadr[lim]
+        self._lim_lo = m.jnt_range[lim, 0] + 1e-6
+        self._lim_hi = m.jnt_range[lim, 1] - 1e-6
+
+    def reset(self, arm_q: np.ndarray) -> None:
+        self.arm_q = np.asarray(arm_q, dtype=float).copy()
+
+    def set_posture(self, qpos: np.ndarray) -> None:
+        self.posture.set_target(qpos)
+
+    def solve(self, sim_qpos: np.ndarray, targets: dict[str, np.ndarray], *,
+              iterations: int | None = None) -> np.ndarray:
+        """One control step: targets {'left'|'right': 4x4 world pose of the palm site}.
+
+        Returns the 14 arm joint targets."""
+        q = np.array(sim_qpos, dtype=float)
+        # MuJoCo's joint limits are soft, so a simulated joint can sit a hair
+        # outside its range; frozen there, it would make the QP infeasible.
+        q[self._lim_adr] = np.clip(q[self._lim_adr], self._lim_lo, self._lim_hi)
+        q[self.arm_qpos] = self.arm_q
+        self.configuration.update(q)
+        if self._posture_q is None:
+            self.posture.set_target(q)
+            self._posture_q = True
+        for side, T in targets.items():
+            self.tasks[side].set_target(mink.SE3.from_matrix(T))
+        tasks = [*self.tasks.values(), self.posture]
+        for _ in range(iterations or self.cfg.iterations):
+            try:
+                vel = mink.solve_ik(
+                    self.configuration, tasks, self.dt, self.cfg.solver,
+                    damping=self.cfg.damping, limits=self.limits, constraints=self.constraints,
+                )
+            except mink.NoSolutionFound:
+                # Infeasible limits (an arm already inside the avoidance margin):
+                # solve with the joint limits alone for this step.
+                self.infeasible_steps += 1
+                vel = mink.solve_ik(
+                    self.configuration, tasks, self.dt, self.cfg.solver,
+                    damping=self.cfg.damping, limits=self.limits[:2],
+                    constraints=self.constraints,
+                )
+            self.configuration.integrate_inplace(vel, self.dt)
+        self.arm_q = self.configuration.q[self.arm_qpos].copy()
+        return self.arm_q.copy()
+
+    def palm_poses(self) -> dict[str, np.ndarray]:
+        """Palm-site world poses of the IK's own configuration (4x4)."""
+        return {
+            side: self.configuration.get_transform_frame_to_world(site, "site").as_matrix()
+            for side, site in zip(("left", "right"), g1.PALM_SITES, strict=True)
+        }
+
+    def errors(self, targets: dict[str, np.ndarray]) -> tuple[float, float]:
+        """(max position error m, max orientation error rad) of the IK solution."""
+        poses = self.palm_poses()
+        pe, oe = 0.0, 0.0
+        for side, T in targets.items():
+            P = poses[side]
+            pe = max(pe, float(np.linalg.norm(P[:3, 3] - T[:3, 3])))
+            R = P[:3, :3].T @ T[:3, :3]
+            oe = max(oe, float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        return pe, oe
+
+
+def pose_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=float))
+    T[:3, :3] = mat.reshape(3, 3)
+    T[:3, 3] = pos
+    return T

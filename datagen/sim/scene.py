@@ -1,0 +1,190 @@
+"""The Stage-1 scene: the rig, the object, trestle stands and the two hand welds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from datagen.sim import g1
+from datagen.sim.rig import Rig, RigBuilder, RigConfig
+from datagen.sim.rotations import quat_rotate
+
+# The object is simulated with negligible mass so the locomotion policy never
+# meets a disturbance it was not trained for (the reference method's 0.01 g).
+MASSLESS_KG = 1e-5
+OBJECT_BODY = "object"
+WELD_NAMES = ("grasp_left", "grasp_right")
+STAND_TOP_THICKNESS = 0.03
+STAND_MARGIN = 0.03  # m of stand top beyond the object's footprint
+# A rack's rails on either side (along x) of the object's footprint keep a
+# thin upright load (a frame on its edge) from toppling once set down; they
+# are lower than the lift height, so the lifted load clears them.
+RAIL_HEIGHT = 0.12
+RAIL_GAP = 0.03
+
+
+@dataclass
+class StandSpec:
+    name: str
+    top_center: np.ndarray  # world (3,), centre of the top face
+    half_size: np.ndarray  # (2,) half extents of the top in x, y (stand frame)
+    yaw: float
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "top_center": self.top_center.tolist(),
+                "half_size": self.half_size.tolist(), "yaw": self.yaw}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StandSpec:
+        """The inverse of ``to_dict`` (as stored in ``meta/haul_episodes.jsonl``)."""
+        return cls(str(d["name"]), np.asarray(d["top_center"], float),
+                   np.asarray(d["half_size"], float), float(d["yaw"]))
+
+
+def stand_for(name: str, build, rest_pos: np.ndarray, rest_quat: np.ndarray) -> StandSpec:
+    """A trestle whose top supports the object's lowest point at its rest pose."""
+    pts = build.visual_mesh.vertices
+    world = rest_pos + quat_rotate(np.broadcast_to(rest_quat, (len(pts), 4)), pts)
+    bottom = float(world[:, 2].min())
+    yaw = 2 * np.arctan2(rest_quat[3], rest_quat[0])
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    local = (world[:, :2] - rest_pos[:2]) @ np.array([[c, s], [-s, c]])
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    center_local = (lo + hi) / 2
+    half = (hi - lo) / 2 + STAND_MARGIN
+    half[0] = max(half[0], 0.05)
+    cw, sw = np.cos(yaw), np.sin(yaw)
+    center_xy = rest_pos[:2] + np.array([cw * center_local[0] - sw * center_local[1],
+                                         sw * center_local[0] + cw * center_local[1]])
+    return StandSpec(name, np.array([center_xy[0], center_xy[1], bottom]), half, float(yaw))
+
+
+def add_stand(spec: mujoco.MjSpec, stand: StandSpec) -> None:
+    """Add a trestle rack to any spec (the rig's scene, a viewer's or a renderer's)."""
+    body = spec.worldbody.add_body(
+        name=stand.name, pos=[stand.top_center[0], stand.top_center[1], 0.0],
+        quat=[np.cos(stand.yaw / 2), 0, 0, np.sin(stand.yaw / 2)])
+    h = float(stand.top_center[2])
+    top = body.add_geom()
+    top.name = f"{stand.name}/top"
+    top.type = mujoco.mjtGeom.mjGEOM_BOX
+    top.size = [stand.half_size[0], stand.half_size[1], STAND_TOP_THICKNESS / 2]
+    top.pos = [0, 0, h - STAND_TOP_THICKNESS / 2]
+    top.rgba = [0.55, 0.4, 0.25, 1]
+    for i, x in enumerate((-1, 1)):
+        rail = body.add_geom()
+        rail.name = f"{stand.name}/rail{i}"
+        rail.type = mujoco.mjtGeom.mjGEOM_BOX
+        rail.size = [0.01, stand.half_size[1], RAIL_HEIGHT / 2]
+        rail.pos = [x * (stand.half_size[0] - STAND_MARGIN + RAIL_GAP + 0.01), 0,
+                    h + RAIL_HEIGHT / 2]
+        rail.rgba = [0.5, 0.35, 0.2, 1]
+    leg_h = max(h - STAND_TOP_THICKNESS, 0.01)
+    for i, y in enumerate((-1, 1)):
+        leg = body.add_geom()
+        leg.name = f"{stand.name}/leg{i}"
+        leg.type = mujoco.mjtGeom.mjGEOM_BOX
+        leg.size = [min(0.02, stand.half_size[0]), 0.02, leg_h / 2]
+        leg.pos = [0, y * max(stand.half_size[1] - 0.02, 0.0), leg_h / 2]
+        leg.rgba = [0.5, 0.35, 0.2, 1]
+
+
+@dataclass
+class Scene:
+    rig: Rig
+    object_body: int
+    object_qpos_adr: int
+    object_qvel_adr: int
+    weld_ids: np.ndarray  # (2,) equality ids, left then right
+    grasp_site_ids: np.ndarray  # (2,)
+    stand_geoms: np.ndarray
+    object_geoms: np.ndarray
+    robot_mass: float
+
+
+def build_scene(build, *, config: RigConfig, object_pos, object_quat,
+                stands: list[StandSpec] = (), floor_friction: float = 1.0,
+                mass: float = MASSLESS_KG, weld_solref: tuple[float, float] | None = None
+                ) -> Scene:
+    """``weld_solref`` softens the hand welds (time constant s, damping ratio):
+    a real hand is compliant, and two rigid welds on a heavy object turn any
+    disagreement between the arms into large internal wrenches."""
+    b = RigBuilder(config)
+    b.set_floor_friction(floor_friction)
+    b.attach_object(build, name=OBJECT_BODY, pos=tuple(object_pos), quat=tuple(object_quat),
+                    mass=mass)
+    for st in stands:
+        add_stand(b.spec, st)
+    for side, hand in zip(("left", "right"), g1.HAND_BODIES, strict=True):
+        eq = b.spec.add_equality()
+        eq.name = f"grasp_{side}"
+        eq.type = mujoco.mjtEq.mjEQ_WELD
+        eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+        eq.name1 = hand
+        eq.name2 = OBJECT_BODY
+        eq.active = False
+        if weld_solref is not None:
+            eq.solref = list(weld_solref)
+    rig = b.compile()
+    m = rig.model
+    obj = m.body(OBJECT_BODY).id
+    jnt = m.body_jntadr[obj]
+    robot_mass = float(sum(m.body_mass[i] for i in rig.robot_body_ids))
+    stand_geoms = np.array([g for g in range(m.ngeom) if m.geom(g).name.startswith("stand")],
+                           dtype=int)
+    object_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] == obj
+                             and m.geom_contype[g] != 0], dtype=int)
+    return Scene(
+        rig=rig,
+        object_body=obj,
+        object_qpos_adr=int(m.jnt_qposadr[jnt]),
+        object_qvel_adr=int(m.jnt_dofadr[jnt]),
+        weld_ids=np.array([m.equality(n).id for n in WELD_NAMES]),
+        grasp_site_ids=np.array([m.site(f"{OBJECT_BODY}/grasp_{s}").id for s in ("left", "right")]),
+        stand_geoms=stand_geoms,
+        object_geoms=object_geoms,
+        robot_mass=robot_mass,
+    )
+
+
+def close_hands(scene: Scene, data: mujoco.MjData) -> None:
+    """Weld each wrist to the object with the relative pose of this instant."""
+    m = scene.rig.model
+    po, qo = data.xpos[scene.object_body], data.xquat[scene.object_body]
+    for eq, hand in zip(scene.weld_ids, scene.rig.hand_ids, strict=True):
+        ph, qh = data.xpos[hand], data.xquat[hand]
+        qinv = np.zeros(4)
+        mujoco.mju_negQuat(qinv, qh)
+        rel = np.zeros(3)
+        mujoco.mju_rotVecQuat(rel, po - ph, qinv)
+        qrel = np.zeros(4)
+        mujoco.mju_mulQuat(qrel, qinv, qo)
+        m.eq_data[eq, :3] = 0.0
+        m.eq_data[eq, 3:6] = rel
+        m.eq_data[eq, 6:10] = qrel
+        m.eq_data[eq, 10] = 1.0
+        data.eq_active[eq] = 1
+
+
+def open_hands(scene: Scene, data: mujoco.MjData) -> None:
+    data.eq_active[scene.weld_ids] = 0
+
+
+def weld_errors(scene: Scene, data: mujoco.MjData) -> tuple[float, float]:
+    """Worst (position m, angle rad) deviation of the object from its weld poses."""
+    m = scene.rig.model
+    po, qo = data.xpos[scene.object_body], data.xquat[scene.object_body]
+    pe, ae = 0.0, 0.0
+    for eq, hand in zip(scene.weld_ids, scene.rig.hand_ids, strict=True):
+        if not data.eq_active[eq]:
+            continue
+        ph, qh = data.xpos[hand], data.xquat[hand]
+        want_p = ph + quat_rotate(qh, m.eq_data[eq, 3:6])
+        want_q = np.zeros(4)
+        mujoco.mju_mulQuat(want_q, qh, m.eq_data[eq, 6:10])
+        pe = max(pe, float(np.linalg.norm(po - want_p)))
+        dot = abs(float(np.dot(want_q, qo)))
+        ae = max(ae, 2 * float(np.arccos(min(1.0, dot))))
+    return pe, ae

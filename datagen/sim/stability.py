@@ -1,0 +1,135 @@
+"""Static-stability figures: combined CoM, capture point, support polygon, margin.
+
+The reference method calls an object unwieldy when the combined robot+object
+capture point ξ = c + ċ/ω₀ (ω₀ = √(g/c_z)) leaves the support polygon of the
+feet in contact. These functions are pure numpy on recorded states, so the
+same code serves generation (per frame) and ``haul dataset info`` (per object).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datagen.sim.rotations import quat_rotate
+
+GRAVITY = 9.81
+# Sole corners of a G1 foot in its ankle-roll frame (the foot collision
+# capsules of mjlab's MJCF span x -0.054..0.132, y ±0.026, sole at z -0.035).
+SOLE_CORNERS = np.array(
+    [[0.132, 0.026, -0.035], [0.132, -0.026, -0.035], [-0.054, -0.026, -0.035],
+     [-0.054, 0.026, -0.035]]
+)
+
+
+def combined_com(robot_mass: float, robot_com: np.ndarray, object_mass: float | np.ndarray,
+                 object_com: np.ndarray) -> np.ndarray:
+    m = np.asarray(object_mass, dtype=float)[..., None]
+    return (robot_mass * robot_com + m * object_com) / (robot_mass + m)
+
+
+def capture_point(com: np.ndarray, com_vel: np.ndarray) -> np.ndarray:
+    """Instantaneous capture point (x, y) on the ground."""
+    omega = np.sqrt(GRAVITY / np.maximum(com[..., 2], 1e-3))
+    return com[..., :2] + com_vel[..., :2] / omega[..., None]
+
+
+def foot_corners(foot_pos: np.ndarray, foot_quat: np.ndarray) -> np.ndarray:
+    """World xy of the sole corners: (..., 2 feet, 4 corners, 2)."""
+    pts = foot_pos[..., :, None, :] + quat_rotate(foot_quat[..., :, None, :], SOLE_CORNERS)
+    return pts[..., :2]
+
+
+def _hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull (counter-clockwise) of 2-D points, monotone chain."""
+    pts = np.unique(np.round(points, 9), axis=0)
+    if len(pts) <= 2:
+        return pts
+    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    upper: list = []
+    for p in pts[::-1]:
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def support_polygon(corners: np.ndarray, contacts: np.ndarray) -> np.ndarray:
+    """Hull of the sole corners of the feet in contact (both feet when none are)."""
+    feet = [i for i in range(2) if contacts[i]] or [0, 1]
+    return _hull(corners[feet].reshape(-1, 2))
+
+
+def signed_margins(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Distances from points (M, 2) to a convex CCW polygon's boundary: positive
+    inside, negative outside."""
+    points = np.atleast_2d(points)
+    if len(polygon) == 0:
+        return np.full(len(points), np.nan)
+    if len(polygon) == 1:
+        return -np.linalg.norm(points - polygon[0], axis=1)
+    a = polygon
+    b = np.roll(polygon, -1, axis=0)
+    if len(polygon) == 2:
+        a, b = a[:1], b[:1]
+    ab = b - a  # (E, 2)
+    ap = points[:, None, :] - a[None]  # (M, E, 2)
+    t = np.clip(np.sum(ap * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0, 1)
+    closest = a[None] + t[..., None] * ab[None]
+    d = np.linalg.norm(points[:, None, :] - closest, axis=-1).min(axis=1)
+    if len(polygon) < 3:
+        return -d
+    cross = ab[None, :, 0] * ap[..., 1] - ab[None, :, 1] * ap[..., 0]
+    inside = np.all(cross >= 0, axis=1)
+    return np.where(inside, d, -d)
+
+
+def signed_margin(point: np.ndarray, polygon: np.ndarray) -> float:
+    return float(signed_margins(np.asarray(point)[None], polygon)[0])
+
+
+def margins(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
+    return np.array([signed_margin(p, poly) for p, poly in zip(points, polygons, strict=True)])
+
+
+def critical_mass(
+    *,
+    robot_mass: float,
+    robot_com: np.ndarray,
+    robot_com_vel: np.ndarray,
+    object_com: np.ndarray,
+    object_com_vel: np.ndarray,
+    polygons: list[np.ndarray],
+    max_mass: float = 30.0,
+    step: float = 0.1,
+) -> tuple[float, float]:
+    """Smallest object mass (kg, on a ``step`` grid) at which the combined
+    capture point leaves the support polygon; ``inf`` if not up to ``max_mass``.
+
+    Walking, the robot's own capture point leaves a single foot's polygon at
+    every step, so frames where it is already outside without the object are
+    left out: the figure is the mass that the object adds to make an otherwise
+    balanced frame unbalanced. Returns (critical mass, fraction of frames used).
+    """
+    masses = np.arange(0.0, max_mass + step / 2, step)
+    best = float("inf")
+    used = 0
+    for i, poly in enumerate(polygons):
+        c = combined_com(robot_mass, robot_com[i], masses, object_com[i])
+        cv = combined_com(robot_mass, robot_com_vel[i], masses, object_com_vel[i])
+        m = signed_margins(capture_point(c, cv), poly)
+        if not m[0] >= 0:
+            continue
+        used += 1
+        out = np.nonzero(m < 0)[0]
+        if len(out):
+            best = min(best, float(masses[out[0]]))
+    return best, used / max(len(polygons), 1)
