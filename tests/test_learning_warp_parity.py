@@ -23,7 +23,7 @@ import pytest
 
 pytest.importorskip("mujoco_warp")
 
-from datagen import g1  # noqa: E402
+from datagen.sim import g1  # noqa: E402
 from datagen.sim.rig import RigBuilder  # noqa: E402
 from learning.sim_backend import BackendError, NativeBackend, SimState  # noqa: E402
 from learning.warp_backend import WarpBackend  # noqa: E402
