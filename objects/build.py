@@ -28,6 +28,7 @@ from .geometry import matrix_from_quat, quat_from_matrix
 from .meshes import (
     DEFAULT_MAX_FACES,
     MeshReport,
+    check_not_empty,
     check_units,
     file_to_object_transform,
     grasps_from_mapping,
@@ -252,6 +253,33 @@ def _check_grasps(grasps: dict[str, Grasp], notes: list[str]) -> None:
         notes.append(msg)
 
 
+#: Collision hulls whose summed volume is this far (a fraction) off the mesh's are
+#: reported, and past the second figure refused: the simulated object would collide
+#: where the visible one has no material.
+LOOSE_HULLS_WARN = 0.25
+LOOSE_HULLS_REFUSE = 2.0
+
+
+def _check_hull_volume(
+    name: str, error: float, params: dict[str, Any], notes: list[str], *, allow_loose: bool
+) -> None:
+    hint = (
+        "pass --param thickness=T (metres) to treat an open surface as a thin shell, or "
+        "--allow-loose-hulls to accept them"
+        if params.get("thickness", 0) <= 0
+        else "try a lower CoACD --threshold, or --allow-loose-hulls to accept them"
+    )
+    if error > LOOSE_HULLS_REFUSE and not allow_loose:
+        raise ObjectError(
+            f"mesh {name!r}: its collision hulls' volume is {error:+.0%} off the mesh's "
+            f"(refused above {LOOSE_HULLS_REFUSE:+.0%}); {hint}"
+        )
+    if abs(error) > LOOSE_HULLS_WARN:
+        msg = f"collision hulls' volume is {error:+.0%} off the mesh's; {hint}"
+        log.warning("%s: %s", name, msg)
+        notes.append(msg)
+
+
 def _target_dir(name: str, build_hash: str, out_dir: str | Path | None) -> Path:
     if out_dir is None:
         return cache_root() / "builds" / f"{name}-{build_hash[:16]}"
@@ -310,9 +338,10 @@ def _assemble_mesh(
     progress: bool,
 ) -> _Assembled:
     raw = load_mesh(path)
-    factor = check_units(raw, path.name, units)
+    factor = check_units(raw, path.name, units, params["scale"])
     report = MeshReport(source=str(path), faces_in=len(raw.faces))
     mesh = repair(raw, report)
+    check_not_empty(mesh, path.name, report.faces_in)
     if len(mesh.faces) > max_faces:
         if not simplify_mesh:
             raise ObjectError(
@@ -320,6 +349,7 @@ def _assemble_mesh(
                 f"{max_faces}; pass --simplify to reduce it (or raise --max-faces)"
             )
         mesh = repair(simplify(mesh, max_faces, report), report)
+        check_not_empty(mesh, path.name, report.faces_in)
     mesh.apply_scale(factor * params["scale"])
     size = float(np.max(mesh.extents))
     closed = is_closed(mesh) and mesh.volume > 1e-9 * size**3
@@ -377,6 +407,7 @@ def build_object(
     coacd: CoacdParams | Mapping[str, Any] | None = None,
     use_cache: bool = True,
     progress: bool = False,
+    allow_loose_hulls: bool = False,
 ) -> ObjectBuild:
     """Build a catalog kind (by name) or a user mesh (by path) into a build folder.
 
@@ -385,6 +416,8 @@ def build_object(
     (``cache_hit=True``). For meshes, ``grasps`` (mapping, sidecar path, or ``"auto"``) and
     ``units`` are in the mesh file's coordinates; for catalog kinds, grasps are in the object
     frame. Extra masses are in the object frame and part of the total ``mass``.
+    A mesh whose collision hulls' volume is more than ``LOOSE_HULLS_REFUSE`` off the
+    mesh's is refused unless ``allow_loose_hulls``.
     """
     t0 = time.perf_counter()
     mass_v = _check_mass(mass)
@@ -501,10 +534,14 @@ def build_object(
 
     hull_volume = float(sum(h.volume for h in asm.hulls))
     ref = asm.collision["reference_volume"]
+    volume_error = (hull_volume - ref) / ref
+    if mesh_path is not None:
+        _check_hull_volume(mesh_path.name, volume_error, resolved, notes,
+                           allow_loose=allow_loose_hulls)
     collision = asm.collision | {
         "hull_count": len(asm.hulls),
         "hull_volume": hull_volume,
-        "volume_error": (hull_volume - ref) / ref,
+        "volume_error": volume_error,
         "hull_vertices": [len(h.vertices) for h in asm.hulls],
     }
     meta = _meta(

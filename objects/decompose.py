@@ -22,7 +22,7 @@ from .errors import ObjectError
 log = logging.getLogger(__name__)
 
 #: Bumped when the way hulls are produced changes, so old cache entries are not reused.
-DECOMPOSITION_VERSION = 1
+DECOMPOSITION_VERSION = 2
 PREPROCESS_MODES = ("auto", "on", "off")
 
 
@@ -166,6 +166,7 @@ def _run_coacd(mesh: trimesh.Trimesh, params: CoacdParams, progress: bool) -> li
                 mcts_iterations=params.mcts_iterations,
                 mcts_max_depth=params.mcts_max_depth,
                 merge=params.merge,
+                decimate=True,  # max_ch_vertex is only enforced with decimation on
                 max_ch_vertex=params.max_ch_vertex,
                 seed=params.seed,
             )
@@ -193,6 +194,26 @@ def _run_coacd(mesh: trimesh.Trimesh, params: CoacdParams, progress: bool) -> li
     if "error" in result:
         raise ObjectError(f"CoACD failed on the mesh: {result['error']}")
     return result["parts"]
+
+
+def limit_hull_vertices(hull: trimesh.Trimesh, max_vertices: int) -> trimesh.Trimesh:
+    """``hull`` with at most ``max_vertices`` vertices, so MuJoCo collision stays fast.
+
+    Keeps the hull's own vertices chosen by farthest-point sampling from its
+    extreme points, so the result lies inside the original and loses least where
+    the hull is widest.
+    """
+    v = np.asarray(hull.vertices, float)
+    if len(v) <= max_vertices:
+        return hull
+    centre = v.mean(axis=0)
+    chosen = [int(np.argmax(np.linalg.norm(v - centre, axis=1)))]
+    dist = np.linalg.norm(v - v[chosen[0]], axis=1)
+    for _ in range(max_vertices - 1):
+        i = int(np.argmax(dist))
+        chosen.append(i)
+        dist = np.minimum(dist, np.linalg.norm(v - v[i], axis=1))
+    return trimesh.Trimesh(v[chosen], process=True).convex_hull
 
 
 @dataclass
@@ -227,7 +248,7 @@ def decompose(
     for v, f in parts:
         h = trimesh.Trimesh(np.asarray(v, float), np.asarray(f, int), process=True)
         if len(h.faces) >= 4 and h.volume > 0:
-            hulls.append(h.convex_hull)
+            hulls.append(limit_hull_vertices(h.convex_hull, params.max_ch_vertex))
     if not hulls:
         raise ObjectError("CoACD returned no usable convex hulls for the mesh")
     seconds = time.perf_counter() - t0

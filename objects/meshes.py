@@ -20,8 +20,8 @@ log = logging.getLogger(__name__)
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-#: Plausible size (largest bounding-box side, metres, before ``scale``) of a construction
-#: object: a small fitting to a long tube.
+#: Plausible size (largest bounding-box side, metres, after units and ``scale``) of a
+#: construction object: a small fitting to a long tube.
 PLAUSIBLE_SIZE = (0.02, 15.0)
 DEFAULT_MAX_FACES = 50_000
 #: glTF is +Y up by specification; haul's carry frame is +Z up: rotate +90 deg about x.
@@ -51,6 +51,8 @@ def load_mesh(path: Path) -> trimesh.Trimesh:
         raise ObjectError(
             f"unsupported mesh file {path.name!r}; valid formats: " + ", ".join(MESH_SUFFIXES)
         )
+    if suffix == ".stl":
+        _check_binary_stl_length(path)
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types on bad input
@@ -70,6 +72,38 @@ def load_mesh(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
+def _check_binary_stl_length(path: Path) -> None:
+    """Refuse a binary STL cut short: its header's triangle count fixes the file's length
+    (84 + 50 bytes a triangle), which a truncated copy does not reach."""
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        start = fh.read(4096)
+    head = start[:84]
+    if head[:5].lower() == b"solid" and b"facet" in start:
+        return  # ASCII STL
+    if len(head) < 84:
+        raise ObjectError(
+            f"mesh file {path.name!r} is truncated: {size} bytes, shorter than a binary STL's "
+            "84-byte header"
+        )
+    count = int.from_bytes(head[80:84], "little")
+    expected = 84 + 50 * count
+    if size < expected:
+        raise ObjectError(
+            f"mesh file {path.name!r} is truncated: its header declares {count} triangles "
+            f"({expected} bytes) but the file has {size} bytes"
+        )
+
+
+def check_not_empty(mesh: trimesh.Trimesh, name: str, faces_in: int) -> None:
+    """Refuse a mesh that repair reduced to nothing (every face degenerate or duplicate)."""
+    if len(mesh.faces) == 0:
+        raise ObjectError(
+            f"mesh {name!r} is empty after repair: all {faces_in} of its faces were "
+            "degenerate (zero area) or duplicates"
+        )
+
+
 def file_to_object_transform(path: Path, units: str | None, scale: float) -> np.ndarray:
     """4x4 from file coordinates to (uncentred) object coordinates: axes, units, scale."""
     t = GLTF_TO_ZUP.copy() if path.suffix.lower() in (".glb", ".gltf") else np.eye(4)
@@ -77,15 +111,22 @@ def file_to_object_transform(path: Path, units: str | None, scale: float) -> np.
     return np.diag([s, s, s, 1.0]) @ t
 
 
-def check_units(mesh: trimesh.Trimesh, name: str, units: str | None) -> float:
-    """Metres per file unit; refuses implausible sizes instead of rescaling silently."""
+def check_units(mesh: trimesh.Trimesh, name: str, units: str | None, scale: float = 1.0) -> float:
+    """Metres per file unit; refuses implausible sizes (after ``scale``) instead of
+    rescaling silently."""
     if units is not None and units not in UNITS:
         raise ObjectError(f"invalid --units {units!r}: valid choices are mm, cm, m")
     factor = UNITS[units or "m"]
-    size = float(np.max(mesh.extents)) * factor
+    size = float(np.max(mesh.extents)) * factor * scale
     lo, hi = PLAUSIBLE_SIZE
     if lo <= size <= hi:
         return factor
+    if scale != 1.0:
+        raise ObjectError(
+            f"mesh {name!r} is implausibly {'large' if size > hi else 'small'}: its largest side "
+            f"is {size:g} m read as {units or 'm'} at scale={scale:g} (plausible: {lo:g}-{hi:g} "
+            "m); check --units and --param scale"
+        )
     raw = float(np.max(mesh.extents))
     fits = sorted(
         (u for u, f in UNITS.items() if lo <= raw * f <= hi and u != (units or "m")),

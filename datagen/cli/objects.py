@@ -146,6 +146,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         coacd=coacd,
         use_cache=not args.no_cache,
         progress=True,
+        allow_loose_hulls=args.allow_loose_hulls,
     )
     s = summary(b)
     if args.json:
@@ -251,6 +252,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pb.add_argument("--preprocess", choices=("auto", "on", "off"), help="CoACD preprocess mode")
     pb.add_argument("--seed", type=int, help="CoACD random seed")
     pb.add_argument("--no-cache", action="store_true", help="ignore and do not fill caches")
+    pb.add_argument(
+        "--allow-loose-hulls",
+        action="store_true",
+        help="accept collision hulls whose volume is more than 200%% off the mesh's",
+    )
     pb.add_argument("--json", action="store_true", help="print one JSON document")
     pb.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     pb.set_defaults(func=cmd_build)
