@@ -25,6 +25,7 @@ from .decompose import CoacdParams, cache_root, decompose, make_coacd_params
 from .errors import ObjectError
 from .export import write_mjcf, write_usd
 from .geometry import matrix_from_quat, quat_from_matrix
+from .grasps import carry_hands, grasp_candidates, rotation_label
 from .meshes import (
     DEFAULT_MAX_FACES,
     MeshReport,
@@ -35,7 +36,6 @@ from .meshes import (
     is_closed,
     is_mesh_path,
     load_mesh,
-    propose_grasps,
     read_sidecar,
     repair,
     sidecar_for,
@@ -253,6 +253,102 @@ def _check_grasps(grasps: dict[str, Grasp], notes: list[str]) -> None:
         notes.append(msg)
 
 
+#: Version of the grasp planner (objects.grasps): part of a planned build's hash.
+GRASP_PLANNER_VERSION = 1
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _rotation_matrix(rotate: tuple[float, float, float] | None) -> np.ndarray:
+    if rotate is None:
+        return np.eye(3)
+    r = np.asarray(rotate, float)
+    if r.shape != (3,) or not np.all(np.isfinite(r)):
+        raise ObjectError(f"invalid rotate={rotate!r}: must be three angles in degrees "
+                          "(roll, pitch, yaw about x, y, z)")
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", r, degrees=True).as_matrix()
+
+
+def _homogeneous(rot: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = rot
+    return t
+
+
+@dataclass
+class _GraspPlan:
+    mass_properties: MassProperties
+    extras: list[ExtraMass]
+    grasps: dict[str, Grasp]
+    record: dict[str, Any]
+
+
+def _plan_grasps(
+    name: str,
+    asm: _Assembled,
+    mp: MassProperties,
+    extras: list[ExtraMass],
+    total: float,
+    choice: int,
+    checks: list[dict[str, Any]] | None,
+) -> _GraspPlan:
+    """Turn the (centred) mesh into the chosen candidate's carry orientation and put
+    the palms on it; the record lists every candidate and why orientations failed."""
+    cands, rejected = grasp_candidates(asm.visual, mp.com)
+    if not cands:
+        raise ObjectError(
+            f"mesh {name!r} offers no bimanual grasp: " + "; ".join(rejected[:4])
+            + "; pass --grasp left=X,Y,Z --grasp right=X,Y,Z, or --rotate it"
+        )
+    if isinstance(choice, bool) or not isinstance(choice, int) or not 0 <= choice < len(cands):
+        raise ObjectError(
+            f"invalid grasp choice {choice!r}: valid choices are 0..{len(cands) - 1} "
+            f"(the ranked candidates of mesh {name!r})"
+        )
+    chosen = cands[choice]
+    rot = chosen.rotation
+    if not np.allclose(rot, np.eye(3)):
+        t = _homogeneous(rot)
+        asm.visual.apply_transform(t)
+        for h in asm.hulls:
+            h.apply_transform(t)
+        # Axis rotations keep the bounding box centred and boxes axis-aligned.
+        extras = [ExtraMass(e.mass, tuple(rot @ np.asarray(e.pos)),
+                            tuple(np.abs(rot) @ np.asarray(e.size)), e.name) for e in extras]
+        mp = mesh_mass_properties(asm.visual, total, extras)
+    runner_up = next((c for i, c in enumerate(cands) if i != choice), None)
+    record = {
+        "planner_version": GRASP_PLANNER_VERSION,
+        "choice": choice,
+        "chosen": chosen.to_dict() | {"orientation": rotation_label(rot)},
+        "runner_up": None if runner_up is None else runner_up.to_dict(),
+        "candidates": [c.to_dict() | {"orientation": rotation_label(c.rotation)}
+                       for c in cands],
+        "rejected_orientations": rejected,
+        "rig_checks": checks,
+    }
+    grasps = {"left": (chosen.left.copy(), IDENTITY.copy()),
+              "right": (chosen.right.copy(), IDENTITY.copy())}
+    return _GraspPlan(mp, extras, grasps, record)
+
+
+def _carry_pose(visual: trimesh.Trimesh, grasps: dict[str, Grasp],
+                plan: dict[str, Any] | None) -> dict[str, Any]:
+    """Where the grasp midpoint goes in the heading frame, planned from the object's
+    extents (objects.grasps.carry_hands), or the rig-checked plan's choice."""
+    if plan is not None:
+        checks = plan.get("rig_checks") or []
+        checked = next((c for c in checks if c.get("index") == plan["choice"]), None)
+        hands = checked["hands"] if checked and checked.get("hands") else plan["chosen"]["hands"]
+        return {"hands": list(hands), "rpy_deg": [0.0, 0.0, 0.0], "source": "planned"}
+    mid = (grasps["left"][0] + grasps["right"][0]) / 2
+    hands, why = carry_hands(np.asarray(visual.vertices, float), mid)
+    if hands is None:
+        return {"hands": None, "rpy_deg": [0.0, 0.0, 0.0], "source": "none", "why": why}
+    return {"hands": hands.round(4).tolist(), "rpy_deg": [0.0, 0.0, 0.0], "source": "extents"}
+
+
 #: Collision hulls whose summed volume is this far (a fraction) off the mesh's are
 #: reported, and past the second figure refused: the simulated object would collide
 #: where the visible one has no material.
@@ -330,6 +426,7 @@ def _assemble_mesh(
     path: Path,
     params: dict[str, Any],
     *,
+    rotate: np.ndarray,
     units: str | None,
     simplify_mesh: bool,
     max_faces: int,
@@ -351,6 +448,7 @@ def _assemble_mesh(
         mesh = repair(simplify(mesh, max_faces, report), report)
         check_not_empty(mesh, path.name, report.faces_in)
     mesh.apply_scale(factor * params["scale"])
+    mesh.apply_transform(_homogeneous(rotate))
     size = float(np.max(mesh.extents))
     closed = is_closed(mesh) and mesh.volume > 1e-9 * size**3
     if not closed:
@@ -408,6 +506,9 @@ def build_object(
     use_cache: bool = True,
     progress: bool = False,
     allow_loose_hulls: bool = False,
+    rotate: tuple[float, float, float] | None = None,
+    grasp_choice: int = 0,
+    grasp_checks: list[dict[str, Any]] | None = None,
 ) -> ObjectBuild:
     """Build a catalog kind (by name) or a user mesh (by path) into a build folder.
 
@@ -418,6 +519,13 @@ def build_object(
     frame. Extra masses are in the object frame and part of the total ``mass``.
     A mesh whose collision hulls' volume is more than ``LOOSE_HULLS_REFUSE`` off the
     mesh's is refused unless ``allow_loose_hulls``.
+
+    A mesh is first turned by ``rotate`` (roll, pitch, yaw in degrees, about the file's
+    axes, after units and scale). Without grasps it gets planned ones
+    (:mod:`objects.grasps`): the mesh is turned into the carry orientation of candidate
+    ``grasp_choice`` of the ranked list (0, the best by geometry, unless a rig check
+    chose another) and the palms put on it; ``grasp_checks`` (the rig's verdict on each
+    candidate, from ``datagen.demos.carry_plan``) is recorded with the plan.
     """
     t0 = time.perf_counter()
     mass_v = _check_mass(mass)
@@ -468,7 +576,11 @@ def build_object(
             "simplify": simplify,
             "max_faces": max_faces,
             "coacd": coacd_params.to_dict(),
+            "rotate": None if rotate is None else [float(a) for a in rotate],
         }
+        if given_grasps is None:
+            hash_input |= {"grasp_planner": GRASP_PLANNER_VERSION, "grasp_choice": grasp_choice,
+                           "grasp_checks": grasp_checks}
     build_hash = hashlib.sha256(json.dumps(hash_input, sort_keys=True).encode()).hexdigest()
     target = _target_dir(name, build_hash, out_dir)
     if use_cache and (target / "meta.json").is_file():
@@ -485,6 +597,7 @@ def build_object(
         asm = _assemble_mesh(
             mesh_path,
             resolved,
+            rotate=_rotation_matrix(rotate),
             units=units,
             simplify_mesh=simplify,
             max_faces=max_faces,
@@ -511,20 +624,21 @@ def build_object(
     mp = mesh_mass_properties(asm.visual, total, extras)
 
     notes = list(asm.notes)
+    grasp_plan: dict[str, Any] | None = None
     if mesh_path is not None:
         if given_grasps is not None:
-            t = file_to_object_transform(mesh_path, units, resolved["scale"])
+            t = _homogeneous(_rotation_matrix(rotate)) @ file_to_object_transform(
+                mesh_path, units, resolved["scale"])
             rot = t[:3, :3] / np.linalg.norm(t[:3, 0])
             gl = {}
             for side, (p, q) in given_grasps.items():
                 pos = (t @ np.append(p, 1.0))[:3] - center
                 gl[side] = (pos, quat_from_matrix(rot @ matrix_from_quat(q)))
         else:
-            gl, extra_notes = propose_grasps(asm.visual, mp.com, mp.inertia)
-            notes.extend(extra_notes)
-            for n in extra_notes:
-                log.warning("%s: %s", name, n)
-            grasp_source = "proposal"
+            plan = _plan_grasps(name, asm, mp, extras, total, grasp_choice, grasp_checks)
+            mp, extras, gl = plan.mass_properties, plan.extras, plan.grasps
+            grasp_plan = plan.record
+            grasp_source = "planned"
     else:
         if given_grasps is not None:
             gl = given_grasps
@@ -562,6 +676,8 @@ def build_object(
         default_mass=asm.default_mass,
         kind=kind,
     )
+    meta["grasp_plan"] = _jsonable(grasp_plan)
+    meta["carry_pose"] = _carry_pose(asm.visual, gl, grasp_plan)
     out = _write_build(target, meta, asm.visual, asm.hulls, mp, gl, t0)
     return out
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,7 +12,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from .catalog import HAND_SEPARATION, Grasp
+from .catalog import Grasp
 from .errors import ObjectError
 
 log = logging.getLogger(__name__)
@@ -322,45 +321,3 @@ def sidecar_for(path: Path) -> Path | None:
     """``<mesh>.grasps.json`` next to the mesh, if it exists."""
     cand = path.with_name(path.stem + ".grasps.json")
     return cand if cand.is_file() else None
-
-
-def propose_grasps(
-    mesh: trimesh.Trimesh, com: np.ndarray, inertia: np.ndarray
-) -> tuple[dict[str, Grasp], list[str]]:
-    """Automatic grasp *proposal*.
-
-    Take the principal axis of inertia closest to the carry frame's y (left-right) axis (the
-    long axis if none is within 45 degrees of y), put two targets on it through the centre of
-    mass, HAND_SEPARATION apart (less if the object is shorter), and move each to a surface
-    point at the same position along the axis, the one nearest the CoM across it (else the
-    nearest surface point). Orientation is identity; left is the one with the larger y.
-    """
-    _, v = np.linalg.eigh((inertia + inertia.T) / 2)
-    notes = ["grasp frames are an automatic proposal (principal axis through the CoM); check them"]
-    k = int(np.argmax(np.abs(v[1])))
-    axis = v[:, k]
-    if abs(axis[1]) < math.cos(math.pi / 4):
-        axis = v[:, 0]  # smallest moment: the long axis
-        notes.append(
-            "no principal axis is near y (the robot's left-right): the proposal uses the long "
-            "axis; re-orient the mesh into the carry frame"
-        )
-    if axis[1] < 0:
-        axis = -axis
-    pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
-    along = (pts - com) @ axis
-    across = np.linalg.norm((pts - com) - np.outer(along, axis), axis=1)
-    reach = 0.9 * min(-along.min(), along.max())
-    half = min(HAND_SEPARATION / 2.0, max(reach, 0.0))
-    tol = 0.01 * max(float(np.max(mesh.extents)), 0.1)
-    out: dict[str, Grasp] = {}
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        near = np.nonzero(np.abs(along - sign * half) < tol)[0]
-        if len(near):
-            i = near[np.argmin(across[near])]
-        else:
-            i = int(np.argmin(np.linalg.norm(pts - (com + sign * half * axis), axis=1)))
-        out[side] = (np.asarray(pts[i], float), np.array([1.0, 0.0, 0.0, 0.0]))
-    if out["left"][0][1] < out["right"][0][1]:
-        out["left"], out["right"] = out["right"], out["left"]
-    return out, notes

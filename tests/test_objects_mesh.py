@@ -166,7 +166,8 @@ def test_face_limit_and_simplify(tmp_path):
         build_object(path, mass=1.0, max_faces=5000, out_dir=tmp_path / "out")
     assert not (tmp_path / "out").exists()
     b = build_object(
-        path, mass=1.0, max_faces=5000, simplify=True, coacd=FAST_COACD, out_dir=tmp_path / "b"
+        path, mass=1.0, max_faces=5000, simplify=True, coacd=FAST_COACD, out_dir=tmp_path / "b",
+        grasps=GRASPS,  # a ball offers no bar or rim to plan a grasp on
     )
     assert b.meta["visual"]["faces"] <= 5000
     assert b.meta["visual"]["volume"] == pytest.approx(sphere.volume, rel=0.03)
@@ -187,12 +188,14 @@ def test_grasps_from_sidecar_and_units(tmp_path):
     np.testing.assert_allclose(b.grasp_frames["right"][1], [1, 0, 0, 0], atol=1e-9)
 
 
-def test_automatic_grasp_proposal_is_marked(tmp_path):
+def test_automatic_grasps_are_planned_and_recorded(tmp_path):
     path = tmp_path / "bar.obj"
     trimesh.creation.box((0.04, 0.8, 0.05)).export(path)
     b = build_object(path, mass=1.0, coacd=FAST_COACD, out_dir=tmp_path / "b")
-    assert b.meta["grasp_source"] == "proposal"
-    assert any("proposal" in n for n in b.meta["notes"])
+    assert b.meta["grasp_source"] == "planned"
+    plan = b.meta["grasp_plan"]
+    assert plan["chosen"]["kind"] == "bar" and plan["runner_up"] is not None
+    assert b.meta["carry_pose"]["source"] == "planned"
     (pl, _), (pr, _) = b.grasp_frames["left"], b.grasp_frames["right"]
     assert pl[1] > 0 > pr[1] and np.linalg.norm(pl - pr) == pytest.approx(0.42, abs=0.02)
 
