@@ -357,14 +357,17 @@ LOOSE_HULLS_REFUSE = 2.0
 
 
 def _check_hull_volume(
-    name: str, error: float, params: dict[str, Any], notes: list[str], *, allow_loose: bool
+    name: str, error: float, params: dict[str, Any], notes: list[str], *, allow_loose: bool,
+    closed: bool = False,
 ) -> None:
-    hint = (
-        "pass --param thickness=T (metres) to treat an open surface as a thin shell, or "
-        "--allow-loose-hulls to accept them"
-        if params.get("thickness", 0) <= 0
-        else "try a lower CoACD --threshold, or --allow-loose-hulls to accept them"
-    )
+    if closed:
+        hint = ("convex hulls fill hollow sections (a pipe's bore); a lower CoACD --threshold "
+                "fits tighter, or --allow-loose-hulls accepts them")
+    elif params.get("thickness", 0) <= 0:
+        hint = ("pass --param thickness=T (metres) to treat an open surface as a thin shell, "
+                "or --allow-loose-hulls to accept them")
+    else:
+        hint = "try a lower CoACD --threshold, or --allow-loose-hulls to accept them"
     if error > LOOSE_HULLS_REFUSE and not allow_loose:
         raise ObjectError(
             f"mesh {name!r}: its collision hulls' volume is {error:+.0%} off the mesh's "
@@ -483,6 +486,7 @@ def _assemble_mesh(
             "reference": "mesh volume",
         },
         report={
+            "closed_as_loaded": closed,
             "faces_in": report.faces_in,
             "repairs": report.repairs,
             "units": units or "m",
@@ -651,7 +655,8 @@ def build_object(
     volume_error = (hull_volume - ref) / ref
     if mesh_path is not None:
         _check_hull_volume(mesh_path.name, volume_error, resolved, notes,
-                           allow_loose=allow_loose_hulls)
+                           allow_loose=allow_loose_hulls,
+                           closed=bool(asm.report.get("closed_as_loaded")))
     collision = asm.collision | {
         "hull_count": len(asm.hulls),
         "hull_volume": hull_volume,

@@ -133,8 +133,10 @@ def cmd_build(args: argparse.Namespace) -> int:
     if args.seed is not None:
         coacd["seed"] = args.seed
     source: str | Path = Path(args.object) if is_mesh_path(args.object) else args.object
-    b = build_object(
+    b = _build(
         source,
+        rig_check=not args.no_rig_check,
+        rotate=_parse_rotate(args.rotate),
         params=_parse_params(args.param),
         mass=args.mass,
         out_dir=args.out,
@@ -153,6 +155,73 @@ def cmd_build(args: argparse.Namespace) -> int:
         emit_json(s)
     else:
         _print_summary(s)
+    return 0
+
+
+def _parse_rotate(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        r = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        r = ()
+    if len(r) != 3:
+        raise ObjectError(f"invalid --rotate {text!r}: give ROLL,PITCH,YAW in degrees, e.g. 90,0,0")
+    return r  # type: ignore[return-value]
+
+
+def _build(source: str | Path, *, rig_check: bool, **kwargs: Any) -> ObjectBuild:
+    """A build whose planned grasps (meshes without --grasp) passed the rig's checks,
+    unless ``rig_check`` is off (geometry alone)."""
+    if rig_check and isinstance(source, Path) and kwargs.get("grasps") is None:
+        from datagen.demos.carry_plan import plan_build
+
+        return plan_build(source, **kwargs)
+    return build_object(source, **kwargs)
+
+
+def cmd_grasps(args: argparse.Namespace) -> int:
+    """Ranked grasp pairs of a catalog kind or a mesh, with why the others failed."""
+    import numpy as np
+
+    from objects.grasps import grasp_candidates, rotation_label
+
+    source: str | Path = Path(args.object) if is_mesh_path(args.object) else args.object
+    b = _build(source, rig_check=not args.no_rig_check, rotate=_parse_rotate(args.rotate),
+               params=_parse_params(args.param), mass=args.mass, units=args.units,
+               progress=not args.json)
+    plan = b.meta.get("grasp_plan")
+    if plan is None:  # catalog kinds keep their designed grasps; show the alternatives
+        cands, rejected = grasp_candidates(b.visual_mesh, np.asarray(b.com))
+        plan = {"choice": None, "candidates": [c.to_dict() | {"orientation": rotation_label(
+            c.rotation)} for c in cands], "rejected_orientations": rejected, "rig_checks": None}
+    checks = {c["index"]: c for c in plan.get("rig_checks") or []}
+    doc = {
+        "object": b.name,
+        "build_dir": str(b.dir),
+        "grasp_source": b.meta["grasp_source"],
+        "grasps": b.meta["grasps"],
+        "carry_pose": b.meta.get("carry_pose"),
+        "choice": plan["choice"],
+        "candidates": [c | {"rank": i, "rig_check": checks.get(i)}
+                       for i, c in enumerate(plan["candidates"])],
+        "rejected_orientations": plan["rejected_orientations"],
+    }
+    if args.json:
+        emit_json(doc)
+        return 0
+    out = [f"{b.name}: grasps {doc['grasp_source']}, carry pose {doc['carry_pose']}"]
+    for c in doc["candidates"]:
+        rc = c["rig_check"]
+        verdict = ("rig: not checked" if rc is None else
+                   "rig: passed" if rc["passed"] else f"rig: {rc['reason']}")
+        mark = "*" if c["rank"] == doc["choice"] else " "
+        out.append(f"{mark}{c['rank']:2d} {c['kind']:9s} {c['orientation']:22s} "
+                   f"sep {c['separation']:.2f} m  hands {c['hands']}  cost {c['cost']:.3f}  "
+                   f"{verdict}")
+    for r in doc["rejected_orientations"]:
+        out.append(f"  rejected {r}")
+    sys.stdout.write("\n".join(out) + "\n")
     return 0
 
 
@@ -194,6 +263,13 @@ def _verbose() -> None:
     lg.setLevel(logging.INFO)
 
 
+def _add_planning_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rotate", metavar="ROLL,PITCH,YAW",
+                   help="turn a mesh (degrees about its file's x, y, z) before planning")
+    p.add_argument("--no-rig-check", action="store_true",
+                   help="rank a mesh's planned grasps by geometry alone (no IK or gait check)")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``objects`` command group (list, build, show) to ``subparsers``."""
     p = subparsers.add_parser(
@@ -201,7 +277,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="build construction objects into MJCF/USD",
         description="Catalog objects and user meshes for carrying.",
     )
-    sub = p.add_subparsers(dest="objects_command", metavar="{list,build,show}")
+    sub = p.add_subparsers(dest="objects_command", metavar="{list,build,grasps,show}")
     sub.required = True
 
     pl = sub.add_parser("list", help="list the catalog kinds")
@@ -257,9 +333,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="accept collision hulls whose volume is more than 200%% off the mesh's",
     )
+    _add_planning_args(pb)
     pb.add_argument("--json", action="store_true", help="print one JSON document")
     pb.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     pb.set_defaults(func=cmd_build)
+
+    pg = sub.add_parser("grasps", help="ranked bimanual grasp pairs of a catalog kind or mesh")
+    pg.add_argument("object", metavar="NAME|MESH")
+    pg.add_argument("--mass", type=float, help="total mass in kg (default: the catalog's)")
+    pg.add_argument("--units", choices=("mm", "cm", "m"), help="units of a mesh file")
+    pg.add_argument("--param", action="extend", nargs="+", metavar="KEY=VALUE",
+                    help="kind parameter; meshes: scale, thickness")
+    _add_planning_args(pg)
+    pg.add_argument("--json", action="store_true", help="print one JSON document")
+    pg.set_defaults(func=cmd_grasps)
 
     ps = sub.add_parser("show", help="describe a catalog kind or a build folder")
     ps.add_argument("target", metavar="NAME|BUILD_DIR")

@@ -72,8 +72,13 @@ def _build_for(state: dict, params: dict):
     key = json.dumps(params, sort_keys=True)
     if key not in state["builds"]:
         if o.mesh:
-            state["builds"][key] = build_object(Path(o.mesh), mass=o.mass, units=o.units,
-                                                grasps=o.grasps, progress=False)
+            from datagen.demos.carry_plan import plan_build
+
+            # Without given grasps the mesh gets the best planned grasp that
+            # passes the rig's reach and gait-collision checks.
+            make = build_object if o.grasps else plan_build
+            state["builds"][key] = make(Path(o.mesh), params=params, mass=o.mass,
+                                        units=o.units, grasps=o.grasps, progress=False)
         else:
             state["builds"][key] = build_object(o.kind, params=params, progress=False)
     return state["builds"][key]

@@ -63,14 +63,16 @@ class ObjectSpec:
 class CarrySpec:
     # Where the midpoint of the two grasp frames goes, in the robot's heading
     # frame (x forward, y left, z up from the floor), and the object's
-    # orientation there (roll, pitch, yaw in degrees).
-    hands: tuple[float, float, float] = (0.34, 0.0, 0.84)
+    # orientation there (roll, pitch, yaw in degrees). Without ``hands`` the
+    # object build's planned carry pose is used (objects.grasps.carry_hands).
+    hands: tuple[float, float, float] | None = None
     rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     height_range: tuple[float, float] = (0.0, 0.0)  # added to hands z per episode
     forward_range: tuple[float, float] = (0.0, 0.0)  # added to hands x per episode
 
     def __post_init__(self) -> None:
-        if not (0.15 <= self.hands[0] <= 0.6 and 0.5 <= self.hands[2] <= 1.3):
+        if self.hands is not None and not (0.15 <= self.hands[0] <= 0.6
+                                           and 0.5 <= self.hands[2] <= 1.3):
             raise RecipeError(
                 f"carry.hands must put the hands 0.15-0.6 m ahead and 0.5-1.3 m high, "
                 f"got {list(self.hands)}"
