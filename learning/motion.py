@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from learning.errors import LearningError
 
@@ -121,33 +120,38 @@ def resample(arrays: dict[str, np.ndarray], fps_in: float, fps_out: float = FPS
 
 
 def load_motions(root: str | Path, *, episodes: list[int] | None = None) -> list[Motion]:
-    root = Path(root)
-    data = sorted((root / "data").rglob("*.parquet"))
-    if not data:
-        raise MotionError(f"{root} holds no LeRobot data files (data/**/*.parquet)")
-    from datagen.dataset.reader import read_jsonl
+    """The episodes of a haul dataset (all, or those listed) as reference motions
+    at the control rate, read through haul's dataset reader."""
+    from datagen.dataset.errors import DatasetError
+    from datagen.dataset.reader import open_dataset
 
-    jl = root / "meta" / "haul_episodes.jsonl"
-    metas = {int(e["episode_index"]): e for e in read_jsonl(jl)} if jl.is_file() else {}
-    fps = _dataset_fps(root)
-    frames = pd.concat([pd.read_parquet(f) for f in data]).sort_values("index")
-    missing = [c for c in COLUMNS.values() if c not in frames.columns]
+    root = Path(root)
+    try:
+        ds = open_dataset(root)
+    except DatasetError as exc:
+        raise MotionError(str(exc)) from None
+    missing = [c for c in COLUMNS.values() if c not in ds.features]
     if missing:
         raise MotionError(f"{root} lacks the columns {missing}; is it a haul dataset?")
+    optional = [col for col, _ in OPTIONAL_COLUMNS.values() if col in ds.features]
     out = []
-    for ep, group in frames.groupby("episode_index"):
-        ep = int(ep)
+    for e in ds.episodes:
+        ep = int(e["episode_index"])
         if episodes is not None and ep not in episodes:
             continue
-        arrays = {name: np.stack(group[col].to_numpy()).astype(np.float64)
-                  for name, col in COLUMNS.items()}
+        try:
+            frames = ds.episode_frames(ep, [*COLUMNS.values(), *optional])
+        except DatasetError as exc:
+            raise MotionError(str(exc)) from None
+        n = int(e["length"])
+        arrays = {name: frames[col].astype(np.float64) for name, col in COLUMNS.items()}
         for name, (col, width) in OPTIONAL_COLUMNS.items():
-            arrays[name] = (np.stack(group[col].to_numpy()).astype(np.float64)
-                            if col in group.columns else np.zeros((len(group), width)))
+            arrays[name] = (frames[col].astype(np.float64) if col in frames
+                            else np.zeros((n, width)))
         arrays["hands_closed"] = arrays["hands_closed"].reshape(-1)
-        if abs(fps - FPS) > 1e-9:
-            arrays = resample(arrays, fps)
-        meta = metas.get(ep, {})
+        if abs(ds.fps - FPS) > 1e-9:
+            arrays = resample(arrays, ds.fps)
+        meta = ds.haul_episode(ep)
         out.append(Motion(ep, meta.get("seed"), meta.get("object", "unknown"), arrays))
     if not out:
         raise MotionError(f"no episodes {episodes} in {root}")
@@ -185,16 +189,6 @@ def vec_env_counters(env, num_envs: int, episode_s: float, seed: int, device: st
     env.max_episode_length = int(round(episode_s / CONTROL_DT))
     env.episode_length_buf = torch.zeros(num_envs, dtype=torch.long)
     env.rng = np.random.default_rng(seed)
-
-
-def _dataset_fps(root: Path) -> float:
-    import json
-
-    info = root / "meta" / "info.json"
-    try:
-        return float(json.loads(info.read_text())["fps"])
-    except (OSError, ValueError, KeyError) as exc:
-        raise MotionError(f"{info} is missing or has no fps: {exc}") from None
 
 
 class AdaptiveSampler:

@@ -59,7 +59,7 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
     """A haul dataset at ``out`` of ``(frames, info)`` rollouts, written like a
     generated one (one shard per episode, aggregated, swapped in atomically)."""
     from datagen.dataset.card import write_card
-    from datagen.dataset.reader import read_jsonl, write_jsonl
+    from datagen.dataset.reader import open_dataset, write_jsonl
     from datagen.dataset.writer import aggregate, swap_in, write_json, write_shard
     from datagen.demos.generate import REPO_PREFIX, _versions
 
@@ -69,7 +69,7 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
         shutil.rmtree(work)
     work.mkdir(parents=True)
     ref_meta = {int(e["episode_index"]): e
-                for e in read_jsonl(Path(reference) / "meta" / "haul_episodes.jsonl")}
+                for e in open_dataset(reference, need_haul=True).haul_episodes}
     repo = f"{REPO_PREFIX}/rollouts"
     shards, rows = [], []
     for i, (frames, info) in enumerate(episodes):

@@ -78,10 +78,10 @@ def dataset_build(dataset: Path):
 
 def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list[int]]:
     """Training and held-out episode indices (the last ``held_out`` episodes)."""
-    from datagen.dataset.reader import DatasetError, read_jsonl
+    from datagen.dataset.reader import DatasetError, open_dataset
 
     try:
-        docs = read_jsonl(Path(dataset) / "meta" / "haul_episodes.jsonl")
+        docs = open_dataset(dataset, need_haul=True).haul_episodes
     except DatasetError as exc:
         raise TrainError(f"{dataset} is not a haul dataset: {exc}") from None
     idx = [d["episode_index"] for d in docs]

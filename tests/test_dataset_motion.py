@@ -16,7 +16,7 @@ from datagen.sim.rotations import quat_geodesic, quat_normalize, quat_slerp
 
 
 def _episode(root, i, names):
-    return open_dataset(root).episode_arrays(i, names)
+    return open_dataset(root).episode_frames(i, names)
 
 
 def test_resample_slerps_quaternions():

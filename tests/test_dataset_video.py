@@ -66,7 +66,7 @@ def video_dataset(short_dataset, tmp_path_factory) -> Path:
     shards = []
     names = list(FEATURES)
     for i in range(2):
-        a = ds.episode_arrays(i, names + ["timestamp"])
+        a = ds.episode_frames(i, names + ["timestamp"])
         frames = {key: a[name][:N] for name, (key, _, _) in FEATURES.items()}
         frames["timestamp"] = a["timestamp"][:N]
         videos, extra, stats = render_for_recipe(spec, frames, build)
@@ -119,7 +119,7 @@ def test_render_rate_is_affordable(short_dataset):
     from objects.build import load_build
 
     ds = open_dataset(short_dataset)
-    a = ds.episode_arrays(0, ["observation.root_pose", "observation.state",
+    a = ds.episode_frames(0, ["observation.root_pose", "observation.state",
                               "observation.object_pose"])
     scene = build_render_scene(load_build(next((short_dataset / "meta" / "objects")
                                                .iterdir())))

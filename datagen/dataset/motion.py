@@ -182,7 +182,7 @@ def export_dataset(path: str | Path, out: str | Path, *, fmt: str,
     files = []
     for e in ds.episodes:
         i = int(e["episode_index"])
-        a = ds.episode_arrays(i, need)
+        a = ds.episode_frames(i, need)
         rp, jp = a["observation.root_pose"].astype(float), a["observation.state"].astype(float)
         if fmt == "mjlab-npz":
             p = out / f"episode_{i:06d}.npz"

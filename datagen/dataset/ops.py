@@ -25,7 +25,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from datagen.dataset.reader import Dataset, DatasetError, open_dataset, write_jsonl
+from datagen.dataset.reader import DatasetError, HaulDataset, open_dataset, write_jsonl
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ def quiet_tools():
         root.setLevel(level)
 
 
-def _load(ds: Dataset):
+def _load(ds: HaulDataset):
     from datagen.dataset.writer import quiet_lerobot
 
     quiet_lerobot()
@@ -104,7 +104,7 @@ def _load(ds: Dataset):
     return LeRobotDataset(ds.repo_id, root=ds.root, video_backend="pyav")
 
 
-def _finish(src: list[Dataset], dst: Path, episodes: list[dict], *, source: str) -> None:
+def _finish(src: list[HaulDataset], dst: Path, episodes: list[dict], *, source: str) -> None:
     """Write haul's metadata (re-indexed episodes, provenance, builds, card) into ``dst``."""
     from datagen.dataset.card import write_card
     from datagen.dataset.writer import write_json

@@ -16,7 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.dataset.reader import Dataset, DatasetError, finite_or_none, open_dataset
+from datagen.dataset.reader import (
+    DatasetError,
+    HaulDataset,
+    finite_or_none,
+    open_dataset,
+    read_parquet,
+)
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +202,7 @@ CHECKS: dict[str, str] = {
 }
 
 
-def _rel(ds: Dataset, p: Path) -> str:
+def _rel(ds: HaulDataset, p: Path) -> str:
     try:
         return str(p.relative_to(ds.root))
     except ValueError:
@@ -216,8 +222,6 @@ def validate(path: str | Path) -> dict:
     data_ok = True
     for p in ds.data_files():
         try:
-            from datagen.dataset.reader import read_parquet
-
             read_parquet(p, columns=["index"])
         except DatasetError as exc:
             checks["files"].fail(str(exc), file=_rel(ds, p))
@@ -273,11 +277,11 @@ def validate_text(rep: dict) -> str:
     return "\n".join(lines)
 
 
-def _episode_frame(ds: Dataset, row: int) -> tuple[int, int]:
+def _episode_frame(ds: HaulDataset, row: int) -> tuple[int, int]:
     return int(ds.column("episode_index")[row]), int(ds.column("frame_index")[row])
 
 
-def _check_schema(ds: Dataset, check: Check, data_ok: bool) -> None:
+def _check_schema(ds: HaulDataset, check: Check, data_ok: bool) -> None:
     from datagen.dataset.writer import FEATURES
 
     feats = ds.features
@@ -327,7 +331,7 @@ def _check_schema(ds: Dataset, check: Check, data_ok: bool) -> None:
                            episode=ep, frame=fr)
 
 
-def _check_timestamps(ds: Dataset, check: Check) -> None:
+def _check_timestamps(ds: HaulDataset, check: Check) -> None:
     ts = ds.column("timestamp").astype(float)
     fi = ds.column("frame_index")
     dt = 1.0 / ds.fps
@@ -352,11 +356,11 @@ def _check_timestamps(ds: Dataset, check: Check) -> None:
                        frame=int(f[bad[0]]))
 
 
-def _float_features(ds: Dataset) -> list[str]:
+def _float_features(ds: HaulDataset) -> list[str]:
     return [k for k, f in ds.features.items() if f.get("dtype") in ("float32", "float64")]
 
 
-def _check_finite(ds: Dataset, check: Check) -> None:
+def _check_finite(ds: HaulDataset, check: Check) -> None:
     for name in _float_features(ds):
         a = ds.column(name)
         a2 = a.reshape(len(a), -1)
@@ -370,7 +374,7 @@ def _check_finite(ds: Dataset, check: Check) -> None:
         check.count += max(0, len(bad_rows) - MAX_REPORTED)
 
 
-def _check_quaternions(ds: Dataset, check: Check) -> None:
+def _check_quaternions(ds: HaulDataset, check: Check) -> None:
     for name, offs in QUAT_FEATURES.items():
         if name not in ds.features:
             continue
@@ -396,7 +400,7 @@ def _rig_ranges() -> tuple[np.ndarray, np.ndarray]:
     return lim, ctrl
 
 
-def _check_range(ds: Dataset, check: Check, name: str, rng: np.ndarray, tol: float,
+def _check_range(ds: HaulDataset, check: Check, name: str, rng: np.ndarray, tol: float,
                  what: str) -> None:
     if name not in ds.features:
         check.skip(f"no {name} feature")
@@ -414,17 +418,17 @@ def _check_range(ds: Dataset, check: Check, name: str, rng: np.ndarray, tol: flo
     check.count += max(0, len(bad_rows) - MAX_REPORTED)
 
 
-def _check_joint_limits(ds: Dataset, check: Check) -> None:
+def _check_joint_limits(ds: HaulDataset, check: Check) -> None:
     lim, _ = _rig_ranges()
     _check_range(ds, check, "observation.state", lim, JOINT_LIMIT_TOL, "position")
 
 
-def _check_actions(ds: Dataset, check: Check) -> None:
+def _check_actions(ds: HaulDataset, check: Check) -> None:
     _, ctrl = _rig_ranges()
     _check_range(ds, check, "action", ctrl, ACTION_TOL, "target")
 
 
-def _check_grasps(ds: Dataset, check: Check) -> None:
+def _check_grasps(ds: HaulDataset, check: Check) -> None:
     from datagen.sim.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_rotate
 
     need = ("observation.hand_state", "observation.object_pose", "observation.hand_poses")
@@ -460,7 +464,7 @@ def _check_grasps(ds: Dataset, check: Check) -> None:
                                episode=ep, frame=int(s + k))
 
 
-def _check_episode_index(ds: Dataset, data_ok: bool, check: Check) -> None:
+def _check_episode_index(ds: HaulDataset, data_ok: bool, check: Check) -> None:
     meta_idx = [int(e["episode_index"]) for e in ds.episodes]
     n = len(meta_idx)
     if meta_idx != list(range(n)):
@@ -523,7 +527,7 @@ def _count_video_frames(path: Path, t0: float, t1: float, fps: float) -> int:
     return n
 
 
-def _check_videos(ds: Dataset, files_check: Check, check: Check) -> None:
+def _check_videos(ds: HaulDataset, files_check: Check, check: Check) -> None:
     keys = ds.video_keys
     if not keys:
         check.note = "the dataset has no videos"
@@ -533,7 +537,7 @@ def _check_videos(ds: Dataset, files_check: Check, check: Check) -> None:
         for e in ds.episodes:
             i = int(e["episode_index"])
             try:
-                p = ds.video_file(key, e)
+                p = ds.video_file(key, i)
             except KeyError as exc:
                 check.fail(f"meta/episodes has no {exc} entry for {key}", episode=i)
                 continue
