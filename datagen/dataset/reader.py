@@ -234,6 +234,8 @@ class HaulDataset:
         if unknown:
             raise DatasetError(f"{self.root}: no feature {', '.join(map(repr, unknown))}; "
                                f"features: {', '.join(self.features)}")
+        if not f.data_file.is_file():
+            raise DatasetError(f"episode {f.index}'s data file {f.data_file} is missing")
         read = list(dict.fromkeys([*names, "index"]))
         table = read_parquet(f.data_file, columns=read,
                              filters=[("index", ">=", f.start), ("index", "<", f.stop)])
