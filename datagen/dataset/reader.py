@@ -22,10 +22,14 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from datagen.dataset.errors import DatasetError
+
+if TYPE_CHECKING:  # lerobot (and torch with it) is imported only when a dataset is opened
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
 log = logging.getLogger(__name__)
 
@@ -134,9 +138,10 @@ class HaulDataset:
     episode's frames come from :meth:`episode_frames`.
     """
 
-    def __init__(self, root: Path, meta, *, haul: dict, haul_episodes: list[dict]) -> None:
+    def __init__(self, root: Path, meta: LeRobotDatasetMetadata, *, haul: dict,
+                 haul_episodes: list[dict]) -> None:
         self.root = root
-        self.meta = meta  # lerobot.datasets.dataset_metadata.LeRobotDatasetMetadata
+        self.meta = meta
         self.info: dict = meta.info.to_dict()
         rows = meta.episodes.to_list() if meta.episodes is not None else []
         self._positions = [int(r["episode_index"]) for r in rows]
@@ -347,7 +352,7 @@ def open_dataset(path: str | Path, *, need_haul: bool = False) -> HaulDataset:
     return HaulDataset(root, meta, haul=haul, haul_episodes=haul_eps)
 
 
-def _lerobot_metadata(repo_id: str, root: Path):
+def _lerobot_metadata(repo_id: str, root: Path) -> LeRobotDatasetMetadata:
     import pyarrow as pa
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
