@@ -390,6 +390,20 @@ def test_finetuned_tracker_starts_at_the_tracker_base(carry_env_parts, tmp_path)
         dataclasses.replace(base_cfg, actor_obs="tracker")  # still a residual: refused
 
 
+def unversioned_copy(checkpoint: Path, dst: Path) -> Path:
+    """A copy of a delivered residual checkpoint whose run record (the one it
+    carries and its folder's) is written as records were before the waist had
+    its own scale: no version and no waist_scale, so the waist ran at leg_scale."""
+    state = torch.load(checkpoint, weights_only=False)
+    record = state["infos"]["haul_run"]
+    record.pop("version", None)
+    record["env_config"].pop("waist_scale")
+    dst.parent.mkdir(parents=True)
+    torch.save(state, dst)
+    (dst.parent / "haul_run.json").write_text(json.dumps(record))
+    return dst
+
+
 def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts, tmp_path):
     """--init-from with a larger waist scale: the started policy's joint targets
     (mean action × scale) and its noise in radians are those of its parent."""
@@ -397,7 +411,8 @@ def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts,
     from learning.ppo import PPOConfig, make_runner
     from learning.train import init_from
 
-    parent = ROOT / "learning" / "checkpoints" / "residual_tracker_1000" / "model_1000.pt"
+    parent = unversioned_copy(ROOT / "learning" / "checkpoints" / "residual_tracker_3100"
+                              / "model_3100.pt", tmp_path / "parent" / "model_3100.pt")
     meta = json.loads((parent.parent / "haul_run.json").read_text())
     assert "waist_scale" not in meta["env_config"]  # recorded before the waist had its own
     motions, build = carry_env_parts
