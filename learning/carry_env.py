@@ -57,7 +57,7 @@ class CurriculumConfig:
     max_failure: float = 0.2  # raise when fewer than this fraction failed
     min_mass: float = 0.05
     # Share of episodes drawing from everything up to the current top mass, so
-    # lighter loads are not forgotten (session 3: at 2-3 kg a residual without
+    # lighter loads are not forgotten (measured: at 2-3 kg a residual without
     # it failed a quarter of 0.5-1 kg trials that its base alone completed).
     replay: float = 0.25
 
@@ -128,16 +128,16 @@ class RewardConfig:
     lin_vel_sigma: float = 0.5  # m/s
     action_rate: float = 0.05
     joint_limit: float = 1.0
-    # Off by default (runs before session 5 had no such term): a penalty on
-    # each hand's grip load above ``grip_onset`` of its strength. Session 5
-    # measured drops as the cause of most 5-kg failures.
+    # Off by default (records without it ran without it): a penalty on each
+    # hand's grip load above ``grip_onset`` of its strength. Drops ended most
+    # 5-kg training episodes of the locomotion-prior residual.
     grip_load: float = 0.0
     grip_onset: float = 0.5
-    # Off by default (runs before session 6 had no such term): BeyondMimic's
+    # Off by default (records without it ran without it): BeyondMimic's
     # global anchor (torso) position term, weight 0.5 there. The object errors
     # are taken in the robot's heading frame, so nothing else rewards staying
-    # on the path: session 5's locomotion-prior residual's torso was 3.7-4.9 m
-    # from it on average at 4-5 kg. σ is wider than BeyondMimic's 0.3 m so that a torso a
+    # on the path: a locomotion-prior residual trained without it (2,850
+    # iterations) kept its torso 3.7-4.9 m from it on average at 4-5 kg. σ is wider than BeyondMimic's 0.3 m so that a torso a
     # metre off still feels a pull back (exp(-1/0.25) = 0.02, against 1e-5).
     anchor_pos_weight: float = 0.0
     anchor_pos_sigma: float = 0.5  # m
@@ -161,9 +161,10 @@ class CarryEnvConfig:
     arm_scale: float = 0.3  # rad per unit residual on arms
     # The waist carries the payload's moment: 5 kg held 0.35 m ahead is about
     # 17 N·m at waist pitch (kp 28.5), a 0.6 rad target offset. At the legs'
-    # 0.05 rad per unit that is 12 units, past the ±10 action clip (session 4:
-    # the 400- and 1,000-iteration residuals lost 5 kg frames within 1.7 s,
-    # the waist bent and the frame sank). Runs before session 4 used leg_scale.
+    # 0.05 rad per unit that is 12 units, past the ±10 action clip (measured:
+    # residuals with the waist at the legs' scale lost 5 kg frames within
+    # 1.7 s, the waist bent and the frame sank). Records without waist_scale
+    # ran with the waist at leg_scale.
     waist_scale: float = 0.25
     max_object_error: float = 0.25  # m, heading frame
     max_object_rot_error: float = 1.0  # rad
@@ -194,14 +195,14 @@ class CarryEnvConfig:
     actor_obs: str = "carry"
     # How the locomotion prior starts an episode mid-reference: "continue" puts
     # it in the demonstration's gait phase and last action at the start frame
-    # (as Stage 2's teacher is); "restart" starts its gait afresh, which every
-    # run before session 6 did, so each episode began with the legs switching
-    # from the demonstration's step to a new one under the full payload.
+    # (as Stage 2's teacher is); "restart" starts its gait afresh, so each
+    # episode begins with the legs switching from the demonstration's step to
+    # a new one under the full payload. Records without base_gait ran "restart".
     base_gait: str = "continue"
     # The locomotion prior's largest correction of its velocity command toward
     # the reference path (m/s), Stage 1's 0.3 by default. Carrying 3 kg the
     # policy walks 0.4-0.5 m/s on a zero command, so 0.3 left the robot metres
-    # ahead of its reference (session 7); 0.8 lets the command go below zero.
+    # ahead of its reference; 0.8 lets the command go below zero.
     path_boost: float = TrackerGains.max_pos_boost
 
     def __post_init__(self) -> None:
@@ -251,11 +252,11 @@ def recorded_overrides(env_config: dict) -> dict:
     out = {k: (tuple(v) if isinstance(v, list) else v)
            for k, v in env_config.items() if k in RECORDED_FIELDS}
     if "leg_scale" in out and "waist_scale" not in out:
-        out["waist_scale"] = out["leg_scale"]  # runs before session 4
+        out["waist_scale"] = out["leg_scale"]  # recorded when the waist shared it
     if env_config and "base_gait" not in out:
-        out["base_gait"] = "restart"  # runs before session 6
+        out["base_gait"] = "restart"  # recorded before the gait was a setting
     if env_config and "path_boost" not in out:
-        out["path_boost"] = TrackerGains.max_pos_boost  # runs before session 7
+        out["path_boost"] = TrackerGains.max_pos_boost  # recorded before the bound was one
     return out
 
 

@@ -26,15 +26,16 @@ import torch
 from datagen.sim.rig import CONTROL_DT
 from datagen.sim.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
 from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig, recorded_overrides
-from learning.ppo import run_record
 from learning.rollouts import RolloutRecorder
+from learning.run_record import RunRecord
 
 log = logging.getLogger(__name__)
 SUCCESS_S = 30.0
-EVAL_BATCH = 8  # trials per simulated batch (memory), the default --episodes of sessions 3-5
+EVAL_BATCH = 8  # trials simulated at once: each scene holds about a quarter of a GB
 START_STRIDE_S = 10.0
 # A success on the path: the torso never farther than this from the reference's
-# (session 6's policies carried 5 kg with the torso 5-7 m away on average).
+# (residual_loco_3100 carries 5 kg with the torso 5-7 m away on average, which
+# the paper's success criterion does not see).
 PATH_BOUND_M = 1.0
 
 
@@ -85,11 +86,11 @@ def breaking_mass(per_mass: dict[float, float], *, threshold: float = 0.5) -> fl
     return max(ok) if ok else None
 
 
-def checkpoint_budget(checkpoint: Path, meta: dict) -> tuple[int, int]:
+def checkpoint_budget(checkpoint: Path, meta: RunRecord) -> tuple[int, int]:
     """(iterations, env-steps) behind ``checkpoint``. haul names checkpoints
     model_<iterations>.pt; the run's haul_run.json holds its latest count,
     which is later than an earlier checkpoint's while the run goes on."""
-    its, steps = int(meta.get("iterations", 0)), int(meta.get("env_steps", 0))
+    its, steps = int(meta.iterations), int(meta.env_steps)
     stem = Path(checkpoint).stem
     if stem.startswith("model_") and stem[6:].isdigit() and its > 0:
         n = int(stem[6:])
@@ -98,14 +99,14 @@ def checkpoint_budget(checkpoint: Path, meta: dict) -> tuple[int, int]:
 
 
 class _Policy:
-    def __init__(self, checkpoint: Path | None, env: CarryEnv, meta: dict) -> None:
-        """``meta``: the checkpoint's run record (``run_record``)."""
+    def __init__(self, checkpoint: Path | None, env: CarryEnv, meta: RunRecord) -> None:
+        """``meta``: the checkpoint's run record."""
         self.actor = None
         if checkpoint is not None:
             from learning.ppo import PPOConfig, make_runner
 
             ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
-                               for k, v in meta["ppo"].items()})
+                               for k, v in meta.ppo.items()})
             # rsl-rl prints its model summaries; keep stdout for --json.
             with contextlib.redirect_stdout(sys.stderr):
                 runner = make_runner(env, ppo, checkpoint.parent / "eval_tmp",
@@ -160,7 +161,7 @@ class _Shared:
 
 
 def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: CarryEnvConfig,
-                mass: float, checkpoint: Path | None, meta: dict, max_s: float,
+                mass: float, checkpoint: Path | None, meta: RunRecord, max_s: float,
                 record: bool, shared: _Shared) -> _Trials:
     """Run ``trials`` (motion, start frame) side by side in one env of as many
     scenes, until each ends or ``max_s``."""
@@ -224,7 +225,7 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
 
 
 def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: list[float],
-             episodes: int = 4, run_meta: dict | None = None, max_s: float = 120.0,
+             episodes: int = 4, run_meta: RunRecord | None = None, max_s: float = 120.0,
              base: str | None = None, rollouts: Path | None = None,
              batch: int | None = EVAL_BATCH) -> dict:
     """``dataset``: one or several datasets of the same object; trials cycle
@@ -239,13 +240,14 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     if rollouts is not None and len(datasets) > 1:
         raise TrainError("--rollouts saves trials against one reference dataset; "
                          f"got {len(datasets)}")
-    meta = run_meta or (run_record(checkpoint) if checkpoint else {"kind": "base"})
-    base = (meta.get("env_config", {}).get("base", "loco") if checkpoint else base) or "loco"
+    meta = run_meta or (RunRecord.of_checkpoint(checkpoint) if checkpoint
+                        else RunRecord(kind="base"))
+    base = (meta.env_config.get("base", "loco") if checkpoint else base) or "loco"
     motions, source, held, build = held_out_references(datasets)
     trials = trial_starts([mo.length for mo in motions], episodes)
-    recorded = recorded_overrides(meta.get("env_config", {})) if checkpoint else {}
+    recorded = recorded_overrides(meta.env_config) if checkpoint else {}
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
-                     "kind": meta.get("kind", "base"), "masses": {},
+                     "kind": meta.kind, "masses": {},
                      "held_out_episodes": held,
                      "base": base}
 
@@ -266,7 +268,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     shared = _Shared()
     for mass in masses:
         # The base alone runs as a residual env fed zero residuals.
-        cfg = kind_config(meta.get("kind", "residual") if checkpoint else "residual",
+        cfg = kind_config(meta.kind if checkpoint else "residual",
                           CarryEnvConfig(num_envs=1, randomize=False,
                                          episode_s=max_s, base=base,
                                          curriculum=CurriculumConfig(target_mass=max(mass, 0.1)),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import json
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -94,31 +93,14 @@ def reset_learning_rate(runner, lr: float) -> None:
 def learn(runner, iterations: int) -> None:
     """``runner.learn`` without rsl-rl's own checkpoint saves: haul saves
     model_<iterations>.pt itself. rsl-rl numbers its files by its own counter,
-    which lags haul's after a resume or ``--init-from``, so its saves landed on
-    the names of earlier haul checkpoints and overwrote them with later weights
-    (until session 5, when only new names were cleaned up)."""
+    which lags haul's after a resume or ``--init-from``, so its saves would
+    land on the names of earlier haul checkpoints and overwrite them with later
+    weights."""
     runner.save = lambda *args, **kwargs: None
     try:
         runner.learn(iterations)
     finally:
         del runner.save  # the class's own save again
-
-
-def save_run_meta(run_dir: Path, meta: dict) -> None:
-    (run_dir / "haul_run.json").write_text(json.dumps(meta, indent=2, default=str))
-
-
-def run_record(checkpoint: Path) -> dict:
-    """The haul_run.json record as of ``checkpoint``: the copy saved inside it
-    (runs since session 5), else the run folder's, which is the latest."""
-    checkpoint = Path(checkpoint)
-    infos = torch.load(checkpoint, weights_only=False, map_location="cpu").get("infos") or {}
-    if "haul_run" in infos:
-        return infos["haul_run"]
-    path = checkpoint.parent / "haul_run.json"
-    if not path.is_file():
-        raise ValueError(f"{checkpoint} holds no run record and {path} does not exist")
-    return json.loads(path.read_text())
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:

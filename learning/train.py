@@ -20,9 +20,9 @@ under ``runs/`` holding rsl-rl checkpoints, TensorBoard logs and
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -45,11 +45,10 @@ from learning.ppo import (
     learn,
     make_runner,
     reset_learning_rate,
-    run_record,
-    save_run_meta,
     set_actor_trainable,
     update_with_threads,
 )
+from learning.run_record import RECORD_FILE, CurriculumState, RunRecord
 
 log = logging.getLogger(__name__)
 KINDS = ("residual", "scratch", "finetune")
@@ -196,22 +195,22 @@ def rescaled_residual_state(state: dict, ratio: torch.Tensor, *, eps: float,
     return out
 
 
-def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> dict:
+def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> RunRecord:
     """Start a residual run at another run's checkpoint, its action scales
     carried over to ``cfg``'s; returns the parent's record."""
     if not Path(checkpoint).is_file():
         raise TrainError(f"--init-from {checkpoint}: no such checkpoint")
     try:
-        parent = run_record(Path(checkpoint))
+        parent = RunRecord.of_checkpoint(Path(checkpoint))
     except ValueError as exc:
         raise TrainError(f"--init-from: {exc}") from None
-    if kind != "residual" or parent.get("kind") != "residual":
+    if kind != "residual" or parent.kind != "residual":
         raise TrainError(f"--init-from continues a residual run with new action scales; got "
-                         f"{kind} from a {parent.get('kind')} run")
-    if resolve_base(parent["env_config"].get("base", "loco")) != resolve_base(cfg.base):
-        raise TrainError(f"--init-from {checkpoint}: its base is {parent['env_config'].get('base')},"
+                         f"{kind} from a {parent.kind} run")
+    if resolve_base(parent.env_config.get("base", "loco")) != resolve_base(cfg.base):
+        raise TrainError(f"--init-from {checkpoint}: its base is {parent.env_config.get('base')},"
                          f" this run's is {cfg.base}")
-    old = dataclasses.replace(cfg, **recorded_overrides(parent["env_config"]))
+    old = dataclasses.replace(cfg, **recorded_overrides(parent.env_config))
     ratio = torch.as_tensor(residual_scale(old) / residual_scale(cfg), dtype=torch.float32)
     state = torch.load(checkpoint, weights_only=False)
     for net, key, critic in ((runner.alg.actor, "actor_state_dict", False),
@@ -221,175 +220,210 @@ def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> dict:
     return parent
 
 
-def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 32,
-          mass_target: float = 5.0, mass_replay: float | None = None, base: str | None = None,
-          resume: bool = False, scales: dict[str, float] | None = None,
-          start_from: Path | None = None, curriculum_failure: float | None = None,
-          episode_s: float | None = None, grip_penalty: float | None = None,
-          anchor_pos: float | None = None, max_path_error: float | None = None,
-          seed: int = 0, ppo: PPOConfig | None = None,
-          threads: int = 2) -> dict:
-    """``base``: "loco" or a tracker's ONNX; None is "loco" for a new run and
-    the recorded base for a resumed one."""
-    dataset = Path(dataset)
-    out = Path(out)
-    if out.exists() and not resume and any(out.iterdir()):
+@dataclass(frozen=True)
+class FixedSettings:
+    """Settings fixed for a run's life (the policy's action means radians
+    through them): None where not asked, so a new run takes the default and a
+    resume the recorded value; a resume asked for another value is refused."""
+
+    leg_scale: float | None = None
+    waist_scale: float | None = None
+    arm_scale: float | None = None
+    path_boost: float | None = None  # the locomotion prior's path-correction bound (m/s)
+
+    def asked(self) -> dict[str, float]:
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class KeptSettings:
+    """Settings a resume keeps unless asked for another (None: not asked; a
+    new run then takes the default)."""
+
+    mass_replay: float | None = None
+    curriculum_failure: float | None = None
+    episode_s: float | None = None  # training episode length (s)
+    grip_penalty: float | None = None
+    anchor_pos_weight: float | None = None
+    max_path_error: float | None = None  # m; None also means no bound on a new run
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One ``haul train residual|scratch|finetune`` call."""
+
+    kind: str
+    dataset: Path
+    out: Path
+    iterations: int = 100
+    envs: int = 32
+    mass_target: float = 5.0
+    # "loco", a tracker's policy.onnx or its run folder; None: "loco" for a
+    # new run, the recorded base on a resume.
+    base: str | None = None
+    resume: bool = False
+    init_from: Path | None = None  # a residual checkpoint to start a new run at
+    seed: int = 0
+    threads: int = 2
+    fixed: FixedSettings = field(default_factory=FixedSettings)
+    kept: KeptSettings = field(default_factory=KeptSettings)
+
+
+def previous_record(cfg: TrainConfig) -> RunRecord:
+    """The record a run continues (an empty one for a new run), checked
+    against what ``cfg`` asks of it."""
+    out = Path(cfg.out)
+    if out.exists() and not cfg.resume and any(out.iterdir()):
         raise TrainError(f"{out} already holds a run; pass --resume to continue it")
-    out.mkdir(parents=True, exist_ok=True)
-    train_eps, held = split_episodes(dataset)
-    motions = load_motions(dataset, episodes=train_eps)
-    build = dataset_build(dataset)
-    meta_path = out / "haul_run.json"
-    prev = json.loads(meta_path.read_text()) if resume and meta_path.is_file() else {}
-    if start_from is not None and resume:
+    if cfg.init_from is not None and cfg.resume:
         raise TrainError("--init-from starts a new run; --resume continues one: pick one")
-    prev_cfg = prev.get("env_config", {})
-    if prev and prev.get("kind") != kind:
-        raise TrainError(f"--resume: {out} holds a {prev.get('kind')} run, not {kind}")
-    recorded_base = resolve_base(prev_cfg["base"]) if prev_cfg.get("base") else None
-    base = resolve_base(base) if base else recorded_base or "loco"
-    if recorded_base is not None and recorded_base != base:
-        raise TrainError(f"--resume: {out} was trained on the base {prev_cfg['base']}, asked "
-                         f"for {base}; a run's base cannot change mid-run")
-    prev_cur = prev_cfg.get("curriculum", {})
+    if not (cfg.resume and (out / RECORD_FILE).is_file()):
+        return RunRecord(kind=cfg.kind)
+    prev = RunRecord.load(out)
+    if prev.kind != cfg.kind:
+        raise TrainError(f"--resume: {out} holds a {prev.kind} run, not {cfg.kind}")
+    return prev
 
-    def kept(asked_value, recorded_value, default):
-        """A resume keeps the run's setting unless asked for another."""
-        if asked_value is not None:
-            return float(asked_value)
-        return float(recorded_value if recorded_value is not None else default)
 
-    defaults = CurriculumConfig()
-    replay = kept(mass_replay, prev_cur.get("replay"), defaults.replay)
-    max_failure = kept(curriculum_failure, prev_cur.get("max_failure"), defaults.max_failure)
-    episode_s = kept(episode_s, prev_cfg.get("episode_s"), CarryEnvConfig.episode_s)
-    prev_grip = prev_cfg.get("reward", {}).get("grip_load")
-    grip = kept(grip_penalty, prev_grip, RewardConfig.grip_load)
-    anchor_w = kept(anchor_pos, prev_cfg.get("reward", {}).get("anchor_pos_weight"),
-                    RewardConfig.anchor_pos_weight)
-    # None (no bound) unless asked; a resume keeps the run's own.
-    path_bound = max_path_error if max_path_error is not None else prev_cfg.get("max_path_error")
-    # A resumed policy keeps the action scales and limits it was trained with.
-    recorded = recorded_overrides(prev_cfg)
-    # Settings asked for that a run records (action scales, path_boost).
-    asked = {k: v for k, v in (scales or {}).items() if v is not None}
+def run_base(cfg: TrainConfig, prev: RunRecord) -> str:
+    """The run's frozen base: asked, else recorded, else the locomotion prior;
+    a resume cannot change it."""
+    recorded = resolve_base(prev.env_config["base"]) if prev.env_config.get("base") else None
+    base = resolve_base(cfg.base) if cfg.base else recorded or "loco"
+    if recorded is not None and recorded != base:
+        raise TrainError(f"--resume: {cfg.out} was trained on the base "
+                         f"{prev.env_config['base']}, asked for {base}; a run's base cannot "
+                         "change mid-run")
+    return base
+
+
+def carry_config(cfg: TrainConfig, prev: RunRecord, base: str) -> CarryEnvConfig:
+    """The env configuration of a new or resumed run: kept settings as asked
+    or recorded, the recorded action scales and limits unchanged."""
+    recorded = recorded_overrides(prev.env_config)
+    asked = cfg.fixed.asked()
     changed = {k: (recorded[k], v) for k, v in asked.items() if k in recorded and recorded[k] != v}
     if changed:
-        raise TrainError(f"--resume: {out} was trained with {changed} (recorded, asked); "
+        raise TrainError(f"--resume: {cfg.out} was trained with {changed} (recorded, asked); "
                          "a run's action scales and its base's path_boost cannot change "
                          "mid-run")
+    k, defaults = cfg.kept, CurriculumConfig()
+    bound = (k.max_path_error if k.max_path_error is not None
+             else prev.setting(None, "max_path_error"))
     try:
-        cfg = kind_config(kind, env_config(
-            num_envs=envs, seed=seed, base=base, threads=threads, episode_s=episode_s,
-            curriculum={"target_mass": mass_target, "replay": replay,
-                        "max_failure": max_failure},
-            reward={"grip_load": grip, "anchor_pos_weight": anchor_w},
-            max_path_error=path_bound,
+        return kind_config(cfg.kind, env_config(
+            num_envs=cfg.envs, seed=cfg.seed, base=base, threads=cfg.threads,
+            episode_s=prev.kept(None, "episode_s", k.episode_s, CarryEnvConfig.episode_s),
+            curriculum={
+                "target_mass": cfg.mass_target,
+                "replay": prev.kept("curriculum", "replay", k.mass_replay, defaults.replay),
+                "max_failure": prev.kept("curriculum", "max_failure", k.curriculum_failure,
+                                         defaults.max_failure)},
+            reward={"grip_load": prev.kept("reward", "grip_load", k.grip_penalty,
+                                           RewardConfig.grip_load),
+                    "anchor_pos_weight": prev.kept("reward", "anchor_pos_weight",
+                                                   k.anchor_pos_weight,
+                                                   RewardConfig.anchor_pos_weight)},
+            max_path_error=bound,
             **{**asked, **recorded}))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
-    env = CarryEnv(motions, build, cfg)
-    ppo = ppo or PPOConfig(seed=seed)
-    tuned = cfg.actor_obs == "tracker"
+
+
+@dataclass
+class _Start:
+    """Where a run's iterations, env-steps and wall time start counting."""
+
+    iterations: int = 0
+    env_steps: int | None = None
+    wall_s: float = 0.0
+    changes: list[dict] = field(default_factory=list)
+
+
+def start_point(runner, env: CarryEnv, cfg: TrainConfig, env_cfg: CarryEnvConfig,
+                prev: RunRecord) -> _Start:
+    """Load what the run continues (its own latest checkpoint, or another
+    run's with --init-from) and the counts it continues from."""
+    start = _Start(changes=list(prev.schedule_changes) + prev.resume_changes(env_cfg))
+    if cfg.init_from is not None:
+        parent = init_from(runner, Path(cfg.init_from), env_cfg, cfg.kind)
+        # The parent's iterations count in this run's budget and numbering.
+        env.curriculum.restore(parent.to_dict())
+        change = parent.started_from_change(
+            cfg.init_from, env_cfg, recorded_overrides(dataclasses.asdict(env_cfg)),
+            recorded_overrides(parent.env_config))
+        return _Start(iterations=parent.iterations, env_steps=parent.env_steps or None,
+                      wall_s=parent.wall_s, changes=list(parent.schedule_changes) + [change])
+    if cfg.resume:
+        cp = latest_checkpoint(Path(cfg.out))
+        if cp is None:
+            raise TrainError(f"--resume: {cfg.out} has no model_*.pt checkpoint")
+        runner.load(str(cp))
+        if prev.env_config or prev.iterations:
+            # Episode counts in the schedule continue across resumes.
+            env.curriculum.restore(prev.to_dict())
+            start.iterations, start.env_steps = prev.iterations, prev.env_steps or None
+            start.wall_s = prev.wall_s
+    return start
+
+
+def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
+    """Train (or continue) one Stage-3 run; returns its final record."""
+    out = Path(cfg.out)
+    prev = previous_record(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    train_eps, held = split_episodes(cfg.dataset)
+    motions = load_motions(cfg.dataset, episodes=train_eps)
+    build = dataset_build(cfg.dataset)
+    base = run_base(cfg, prev)
+    env_cfg = carry_config(cfg, prev, base)
+    env = CarryEnv(motions, build, env_cfg)
+    ppo = ppo or PPOConfig(seed=cfg.seed)
+    tuned = env_cfg.actor_obs == "tracker"
     warmup = FINETUNE_CRITIC_WARMUP if tuned else 0
     if tuned:
         tracker_state = tracker_actor_state(base)
         ppo = dataclasses.replace(finetune_ppo(ppo, tracker_state), learning_rate=FINETUNE_LR)
     # Simulation threads own the cores during rollouts; torch gets them for the update.
     torch.set_num_threads(1)
-    runner = make_runner(env, ppo, out, zero_last_layer=(kind != "scratch" and not tuned))
-    update_with_threads(runner, threads)
-    if tuned and not resume:
+    runner = make_runner(env, ppo, out, zero_last_layer=(cfg.kind != "scratch" and not tuned))
+    update_with_threads(runner, cfg.threads)
+    if tuned and not cfg.resume:
         load_tracker_actor(runner, tracker_state)
-    start_it = 0
-    changes = list(prev.get("schedule_changes", []))
-    resumed_at = int(prev.get("iterations", 0))
-    prev_ep = prev_cfg.get("episode_s")
-    if prev_ep is not None and prev_ep != cfg.episode_s:
-        changes.append({"iteration": resumed_at,
-                        "change": f"resumed with training episodes of {cfg.episode_s} s "
-                                  f"(were {prev_ep} s)"})
-    if prev_cfg and prev_cfg.get("max_path_error") != cfg.max_path_error:
-        changes.append({"iteration": resumed_at,
-                        "change": f"resumed with max_path_error {prev_cfg.get('max_path_error')} "
-                                  f"-> {cfg.max_path_error} m"})
-    # Records from before a setting existed ran with the value given here.
-    for section, key, absent in (("reward", "grip_load", 0.0),
-                                 ("reward", "anchor_pos_weight", 0.0),
-                                 ("curriculum", "max_failure", None),
-                                 ("curriculum", "replay", None)):
-        was = prev_cfg.get(section, {}).get(key, absent)
-        now = getattr(getattr(cfg, section), key)
-        if prev_cfg.get(section) and was != now:
-            changes.append({"iteration": resumed_at,
-                            "change": f"resumed with {section} {key} {was} -> {now}"})
-    if start_from is not None:
-        parent = init_from(runner, Path(start_from), cfg, kind)
-        # The parent's iterations count in this run's budget and numbering.
-        start_it = int(parent["iterations"])
-        env.curriculum.restore(parent)
-        changes = list(parent.get("schedule_changes", [])) + [{
-            "iteration": start_it,
-            "change": f"started from {start_from} (its {start_it} iterations counted here) with "
-                      f"residual scales {recorded_overrides(parent['env_config'])} -> "
-                      f"{recorded_overrides(dataclasses.asdict(cfg))}, curriculum "
-                      f"max_failure {parent['env_config']['curriculum']['max_failure']} -> "
-                      f"{cfg.curriculum.max_failure}, replay "
-                      f"{parent['env_config']['curriculum'].get('replay')} -> "
-                      f"{cfg.curriculum.replay}, reward grip_load "
-                      f"{parent['env_config'].get('reward', {}).get('grip_load', 0.0)} -> "
-                      f"{cfg.reward.grip_load}, reward anchor_pos_weight "
-                      f"{parent['env_config'].get('reward', {}).get('anchor_pos_weight', 0.0)}"
-                      f" -> {cfg.reward.anchor_pos_weight}, max_path_error "
-                      f"{parent['env_config'].get('max_path_error')} -> {cfg.max_path_error}"}]
-        prev = {"wall_s": parent.get("wall_s", 0.0), "env_steps": parent.get("env_steps")}
-    if resume:
-        cp = latest_checkpoint(out)
-        if cp is None:
-            raise TrainError(f"--resume: {out} has no model_*.pt checkpoint")
-        runner.load(str(cp))
-        if prev:
-            # Episode counts in the schedule continue across resumes.
-            env.curriculum.restore(prev)
-            start_it = int(prev.get("iterations", 0))
-    t0 = time.perf_counter()
-    prev_wall = float(prev.get("wall_s", 0.0))
+    start = start_point(runner, env, cfg, env_cfg, prev)
+    steps_per_it = ppo.num_steps_per_env * cfg.envs
     # Env-steps already spent, at whatever env count they were spent with.
-    prev_steps = int(prev.get("env_steps") or start_it * ppo.num_steps_per_env * envs)
-    chunk = max(1, ppo.save_interval)
+    prev_steps = int(start.env_steps or start.iterations * steps_per_it)
+    record = RunRecord(kind=cfg.kind, base=base, dataset=str(Path(cfg.dataset).resolve()),
+                       train_episodes=train_eps, held_out_episodes=held,
+                       object_build=str(build.dir), env_config=dataclasses.asdict(env_cfg),
+                       ppo=dataclasses.asdict(ppo), critic_warmup_iterations=warmup,
+                       schedule_changes=start.changes)
+    t0 = time.perf_counter()
     done = 0
-    while done < iterations:
-        it_now = start_it + done
-        n = min(chunk, iterations - done)
+    while done < cfg.iterations:
+        it_now = start.iterations + done
+        n = min(max(1, ppo.save_interval), cfg.iterations - done)
         frozen = it_now < warmup
         if frozen:
             n = min(n, warmup - it_now)
         set_actor_trainable(runner, not frozen)
         learn(runner, n)
         done += n
-        if frozen and start_it + done >= warmup:
+        if frozen and start.iterations + done >= warmup:
             reset_learning_rate(runner, ppo.learning_rate)
-        meta = {
-            "kind": kind, "base": base, "dataset": str(dataset.resolve()),
-            "train_episodes": train_eps, "held_out_episodes": held,
-            "iterations": start_it + done,
-            "env_steps": prev_steps + done * ppo.num_steps_per_env * envs,
-            "wall_s": time.perf_counter() - t0 + prev_wall,
-            "curriculum_lo": env.curriculum.lo,
-            "curriculum_episodes": env.curriculum.episodes,
-            "curriculum_range": env.curriculum.range,
-            "curriculum_schedule": env.curriculum.schedule,
-            "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
-            "critic_warmup_iterations": warmup,
-            "schedule_changes": changes,
-            "object_build": str(build.dir),
-        }
+        record.iterations = start.iterations + done
+        record.env_steps = prev_steps + done * steps_per_it
+        record.wall_s = time.perf_counter() - t0 + start.wall_s
+        c = env.curriculum
+        record.curriculum = CurriculumState(lo=c.lo, episodes=c.episodes, range=c.range,
+                                            schedule=list(c.schedule))
         # Each checkpoint carries the record as of itself: the folder's
         # haul_run.json moves on with the run.
-        runner.save(str(out / f"model_{start_it + done}.pt"),
-                    infos={"haul_run": json.loads(json.dumps(meta, default=str))})
-        save_run_meta(out, meta)
-        log.info("%s: %d/%d iterations, mass range %s", kind, done, iterations,
-                 env.curriculum.range)
+        runner.save(str(out / f"model_{record.iterations}.pt"),
+                    infos={"haul_run": record.to_dict()})
+        record.save(out)
+        log.info("%s: %d/%d iterations, mass range %s", cfg.kind, done, cfg.iterations,
+                 c.range)
     env.close()
-    return meta
+    return record

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import time
 from pathlib import Path
@@ -38,11 +37,11 @@ from learning.ppo import (
     learn,
     make_runner,
     reset_learning_rate,
-    save_run_meta,
     set_actor_trainable,
     update_with_threads,
 )
 from learning.replay import learning_curves
+from learning.run_record import RECORD_FILE, RunRecord
 from learning.track_env import TrackEnv, TrackEnvConfig, track_config
 
 log = logging.getLogger(__name__)
@@ -206,7 +205,7 @@ def load_reference_motions(datasets: list[Path], *, held_out: int = 2
 def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 64,
                device: str = "cpu", threads: int = 2, resume: bool = False, seed: int = 0,
                warm_start_iterations: int = 100, critic_warmup: int = 50, env_cfg: TrackEnvConfig | None = None,
-               ppo: PPOConfig | None = None, progress=print) -> dict:
+               ppo: PPOConfig | None = None, progress=print) -> RunRecord:
     if device not in DEVICES:
         raise TrainBaseError(f"unknown device {device!r}; choose one of {', '.join(DEVICES)}")
     if device == "cuda" and not torch.cuda.is_available():
@@ -226,23 +225,23 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     cfg = env_cfg or track_config(num_envs=envs, seed=seed, threads=threads,
                                   backend="cpu" if device == "cpu" else "cuda")
     env = TrackEnv(motions, cfg, device="cpu")
-    meta_path = out / "haul_run.json"
-    prev = json.loads(meta_path.read_text()) if resume and meta_path.is_file() else {}
+    prev = (RunRecord.load(out) if resume and (out / RECORD_FILE).is_file()
+            else RunRecord(kind="base"))
     # A resumed run keeps the schedule it started with.
-    warm = bool(prev.get("warm_start")) if resume else warm_start_iterations > 0
-    if ppo is None and "ppo" in prev:
+    warm = bool(prev.extra.get("warm_start")) if resume else warm_start_iterations > 0
+    if ppo is None and prev.ppo:
         ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in prev["ppo"].items()})
+                           for k, v in prev.ppo.items()})
     ppo = ppo or base_ppo_config(seed=seed, warm=warm)
     rsl_log = (out / "rsl_rl.log").open("a")
     with contextlib.redirect_stdout(rsl_log):
         runner = make_runner(env, ppo, out, zero_last_layer=False, device=device)
     if device == "cpu":
         update_with_threads(runner, threads)
-    start_it = int(prev.get("iterations", 0))
-    curve = list(prev.get("curve", []))
-    wall0 = float(prev.get("wall_s", 0.0))
-    ws = dict(prev.get("warm_start", {}))
+    start_it = prev.iterations
+    curve = list(prev.extra.get("curve", []))
+    wall0 = prev.wall_s
+    ws = dict(prev.extra.get("warm_start", {}))
     t0 = time.perf_counter()
     if resume:
         with contextlib.redirect_stdout(rsl_log):
@@ -253,9 +252,8 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
         ws = dataclasses.asdict(st) | {"wall_s": time.perf_counter() - t0}
         # Checkpoint the cloned policy: a run killed during PPO resumes after it.
         runner.save(str(out / "model_0.pt"))
-        save_run_meta(out, {"kind": "base", "iterations": 0, "warm_start": ws,
-                            "env_steps": ws["env_steps"], "wall_s": ws["wall_s"],
-                            "ppo": dataclasses.asdict(ppo)})
+        RunRecord(kind="base", env_steps=ws["env_steps"], wall_s=ws["wall_s"],
+                  ppo=dataclasses.asdict(ppo), extra={"warm_start": ws}).save(out)
     kp, kd = env.rig.kp, env.rig.kd
     chunk = max(1, ppo.save_interval)
     done = 0
@@ -264,7 +262,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     # to 0.7 s within 25 iterations). The first ``critic_warmup`` iterations
     # train the critic alone.
     warmup_end = critic_warmup if warm else 0
-    meta: dict = {}
+    record = prev
     while True:
         it_now = start_it + done
         n = min(chunk, iterations - done)
@@ -299,18 +297,18 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             curve.append({"iteration": it_total, "env_steps": env_steps, "reward": rew,
                           "episode_length_s": ep_len, "fall_rate": fall,
                           "wall_s": time.perf_counter() - t0 + wall0})
-        meta = {
-            "kind": "base", "datasets": [str(Path(d).resolve()) for d in datasets],
-            "held_out_episodes": held, "iterations": it_total, "env_steps": env_steps,
-            "ppo_env_steps": it_total * ppo.num_steps_per_env * envs,
-            "wall_s": time.perf_counter() - t0 + wall0, "device": device,
-            "backend": cfg.backend, "num_envs": envs, "warm_start": ws, "curve": curve,
-            "env_config": dataclasses.asdict(cfg), "ppo": dataclasses.asdict(ppo),
+        record = RunRecord(
+            kind="base", held_out_episodes=held, iterations=it_total, env_steps=env_steps,
+            wall_s=time.perf_counter() - t0 + wall0, env_config=dataclasses.asdict(cfg),
+            ppo=dataclasses.asdict(ppo),
             # Hand edits of the PPO settings between resumes, with their reasons.
-            "schedule_changes": prev.get("schedule_changes", []),
-        }
-        save_run_meta(out, meta)
-        learning_curves(meta, out / "curves.png")
+            schedule_changes=prev.schedule_changes,
+            extra={"datasets": [str(Path(d).resolve()) for d in datasets],
+                   "ppo_env_steps": it_total * ppo.num_steps_per_env * envs,
+                   "device": device, "backend": cfg.backend, "num_envs": envs,
+                   "warm_start": ws, "curve": curve})
+        record.save(out)
+        learning_curves(record.to_dict(), out / "curves.png")
         export_onnx(runner, out / "policy.onnx", kp=kp, kd=kd,
                     extra={"iterations": it_total, "env_steps": env_steps})
         if n > 0:
@@ -320,7 +318,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             break
     env.close()
     rsl_log.close()
-    return meta
+    return record
 
 
 def export_checkpoint(checkpoint: Path, onnx_path: Path) -> Path:
@@ -329,9 +327,8 @@ def export_checkpoint(checkpoint: Path, onnx_path: Path) -> Path:
     from learning.motion import standing_motion
 
     checkpoint = Path(checkpoint)
-    meta = json.loads((checkpoint.parent / "haul_run.json").read_text())
     ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
-                       for k, v in meta["ppo"].items()})
+                       for k, v in RunRecord.load(checkpoint.parent).ppo.items()})
     env = TrackEnv([standing_motion()], track_config(num_envs=1, threads=1), evaluate=True)
     import tempfile
 

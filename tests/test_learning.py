@@ -25,6 +25,7 @@ from learning.evaluate import (
     table,
 )
 from learning.grasp import GraspMonitor, GripStrength
+from learning.run_record import RunRecord
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -201,7 +202,7 @@ def test_end_cause_names_the_first_of_drop_fall_and_object_errors():
 
 
 def test_an_earlier_checkpoint_reports_its_own_budget_not_the_runs_latest():
-    meta = {"iterations": 2180, "env_steps": 2180 * 48 * 32}
+    meta = RunRecord(kind="residual", iterations=2180, env_steps=2180 * 48 * 32)
     assert checkpoint_budget(Path("runs/r/model_2170.pt"), meta) == (2170, 2170 * 48 * 32)
     assert checkpoint_budget(Path("runs/r/model_2180.pt"), meta) == (2180, 2180 * 48 * 32)
     assert checkpoint_budget(Path("runs/r/best.pt"), meta) == (2180, 2180 * 48 * 32)
@@ -496,11 +497,9 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["env_config"]["max_path_error"] == 1.5
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     # Each checkpoint carries the run's record as of itself.
-    from learning.ppo import run_record
-
-    first = run_record(run / "model_2.pt")
-    assert first["iterations"] == 2 and first["env_config"]["episode_s"] == 10.0
-    assert run_record(run / "model_4.pt") == json.loads(json.dumps(meta))
+    first = RunRecord.of_checkpoint(run / "model_2.pt")
+    assert first.iterations == 2 and first.env_config["episode_s"] == 10.0
+    assert RunRecord.of_checkpoint(run / "model_4.pt").to_dict() == meta
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
                         "--dataset", str(ds), "--masses", "1,2", "--episodes", "2",

@@ -283,16 +283,16 @@ def test_tiny_base_run_trains_resumes_exports_and_replays(ds3, tmp_path):
     for k in w0:
         if "normalizer" not in k:
             assert torch.equal(w0[k], w2[k]), k
-    assert meta["iterations"] == 2 and meta["warm_start"]["iterations"] == 2
+    assert meta.iterations == 2 and meta.extra["warm_start"]["iterations"] == 2
     assert any(x.startswith("iteration 2 ") and "env-steps/s" in x for x in lines)
-    assert meta["held_out_episodes"] == {str(ds.resolve()): [1, 2]}
+    assert meta.held_out_episodes == {str(ds.resolve()): [1, 2]}
     with pytest.raises(TrainBaseError, match="--resume"):
         train_base(datasets=[ds], out=out, iterations=1, envs=4, threads=1)
     meta2 = train_base(datasets=[ds], out=out, iterations=1, envs=4, threads=1, resume=True,
                        progress=lines.append)
-    assert meta2["iterations"] == 3 and (out / "model_3.pt").is_file()
-    assert meta2["env_steps"] == meta["env_steps"] + 24 * 4
-    assert len(meta2["curve"]) == 2
+    assert meta2.iterations == 3 and (out / "model_3.pt").is_file()
+    assert meta2.env_steps == meta.env_steps + 24 * 4
+    assert len(meta2.extra["curve"]) == 2
     pol = TrackingPolicy(out / "policy.onnx")
     assert pol.meta["iterations"] == "3"
     mo = load_motions(ds, episodes=[2])[0]

@@ -151,22 +151,31 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from learning.train import TrainError, train
 
     try:
-        meta = train(args.kind, dataset=Path(args.dataset[0]), out=out,
-                     iterations=args.iterations, envs=args.envs or 32,
-                     mass_target=args.mass_target, mass_replay=args.mass_replay,
-                     base=args.base, resume=args.resume,
-                     seed=args.seed, threads=args.threads,
-                     scales={"leg_scale": args.leg_scale, "waist_scale": args.waist_scale,
-                             "arm_scale": args.arm_scale, "path_boost": args.path_boost},
-                     start_from=args.init_from, curriculum_failure=args.curriculum_failure,
-                     episode_s=args.episode_s, grip_penalty=args.grip_penalty,
-                     anchor_pos=args.anchor_pos_weight, max_path_error=args.max_path_error)
+        record = train(train_config(args, out))
     except TrainError as exc:
         raise CliError(str(exc)) from exc
-    print(f"haul train {args.kind}: {meta['iterations']} iterations, {meta['env_steps']} "
-          f"env-steps, {meta['wall_s']:.0f} s; curriculum at {meta['curriculum_range']} kg; "
-          f"run in {out}")
+    cur = record.curriculum.range if record.curriculum else None
+    print(f"haul train {args.kind}: {record.iterations} iterations, {record.env_steps} "
+          f"env-steps, {record.wall_s:.0f} s; curriculum at {cur} kg; run in {out}")
     return 0
+
+
+def train_config(args: argparse.Namespace, out: Path):
+    """The TrainConfig of a ``haul train residual|scratch|finetune`` command line."""
+    from learning.train import FixedSettings, KeptSettings, TrainConfig
+
+    return TrainConfig(
+        kind=args.kind, dataset=Path(args.dataset[0]), out=out, iterations=args.iterations,
+        envs=args.envs or 32, mass_target=args.mass_target, base=args.base,
+        resume=args.resume, init_from=Path(args.init_from) if args.init_from else None,
+        seed=args.seed, threads=args.threads,
+        fixed=FixedSettings(leg_scale=args.leg_scale, waist_scale=args.waist_scale,
+                            arm_scale=args.arm_scale, path_boost=args.path_boost),
+        kept=KeptSettings(mass_replay=args.mass_replay,
+                          curriculum_failure=args.curriculum_failure,
+                          episode_s=args.episode_s, grip_penalty=args.grip_penalty,
+                          anchor_pos_weight=args.anchor_pos_weight,
+                          max_path_error=args.max_path_error))
 
 
 def _train_base(args: argparse.Namespace, out: Path) -> int:
@@ -181,9 +190,10 @@ def _train_base(args: argparse.Namespace, out: Path) -> int:
                           progress=lambda s: print(s, file=sys.stderr, flush=True))
     except (TrainBaseError, MotionError) as exc:
         raise CliError(str(exc)) from exc
-    print(f"haul train base: {meta['iterations']} PPO iterations, {meta['env_steps']} env-steps "
-          f"({meta['warm_start'].get('env_steps', 0)} of them warm start), "
-          f"{meta['wall_s']:.0f} s; run in {out}, tracker {out / 'policy.onnx'}")
+    warm = meta.extra.get("warm_start", {}).get("env_steps", 0)
+    print(f"haul train base: {meta.iterations} PPO iterations, {meta.env_steps} env-steps "
+          f"({warm} of them warm start), {meta.wall_s:.0f} s; run in {out}, tracker "
+          f"{out / 'policy.onnx'}")
     return 0
 
 

@@ -1,0 +1,117 @@
+"""The run record: delivered (unversioned) records load with their meaning, new ones round-trip."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from learning.carry_env import env_config, recorded_overrides
+from learning.run_record import RECORD_VERSION, RunRecord, RunRecordError
+
+ROOT = Path(__file__).resolve().parent.parent
+CHECKPOINTS = ROOT / "learning" / "checkpoints"
+# Delivered checkpoints: folder, checkpoint file, kind, iterations, env-steps,
+# and the mass range (kg) the curriculum ended at.
+DELIVERED = [
+    ("residual_loco_5000", "model_5000.pt", "residual", 5000, 7_680_000, (4.0, 5.0)),
+    ("residual_loco_3100", "model_3100.pt", "residual", 3100, 4_761_600, (4.0, 5.0)),
+    ("residual_tracker_3100", "model_3100.pt", "residual", 3100, 4_761_600, (4.0, 5.0)),
+    ("finetune_tracker_3100", "model_3100.pt", "finetune", 3100, 4_761_600, (4.0, 5.0)),
+    ("scratch_3100", "model_3100.pt", "scratch", 3100, 4_761_600, (0.05, 1.0)),
+]
+
+
+@pytest.mark.parametrize("folder,name,kind,iterations,env_steps,mass_range", DELIVERED)
+def test_every_delivered_record_loads_with_its_meaning(folder, name, kind, iterations,
+                                                       env_steps, mass_range):
+    raw = json.loads((CHECKPOINTS / folder / "haul_run.json").read_text())
+    assert "version" not in raw  # written before records had a version
+    for record in (RunRecord.load(CHECKPOINTS / folder),
+                   RunRecord.of_checkpoint(CHECKPOINTS / folder / name)):
+        assert record.version == RECORD_VERSION
+        assert (record.kind, record.iterations, record.env_steps) == (kind, iterations,
+                                                                      env_steps)
+        assert record.held_out_episodes == [22, 23]
+        assert record.curriculum is not None and record.curriculum.range == mass_range
+        # The settings evaluation and --resume rebuild mean what they meant.
+        assert recorded_overrides(record.env_config) == recorded_overrides(raw["env_config"])
+        assert record.env_config["reward"]["grip_load"] == 1.0
+    assert RunRecord.load(CHECKPOINTS / folder).to_dict()["version"] == RECORD_VERSION
+
+
+def test_the_path_bound_and_its_absence_survive_loading():
+    bound = RunRecord.load(CHECKPOINTS / "residual_loco_5000")
+    assert bound.env_config["path_boost"] == 0.8 and bound.env_config["max_path_error"] == 1.0
+    # Recorded before the bound was a setting: the locomotion prior ran at 0.3 m/s.
+    old = RunRecord.load(CHECKPOINTS / "residual_loco_3100")
+    assert old.env_config["path_boost"] == 0.3 and old.env_config["max_path_error"] is None
+    assert old.env_config["base_gait"] == "continue"  # recorded, so kept
+
+
+def test_the_base_trackers_record_keeps_its_own_fields():
+    record = RunRecord.of_checkpoint(CHECKPOINTS / "base" / "model_200.pt")
+    assert record.kind == "base" and record.iterations == 200 and record.env_steps == 768_000
+    assert record.extra["warm_start"]["iterations"] == 300
+    assert record.extra["delivered_checkpoint"] == "model_200.pt"
+    assert record.schedule_changes[0]["iteration"] == 325
+    assert record.curriculum is None
+
+
+def test_a_version_0_record_gets_the_settings_it_ran_with():
+    old = RunRecord.from_dict({
+        "kind": "residual", "iterations": 400, "env_steps": 614_400,
+        "env_config": {"leg_scale": 0.05, "arm_scale": 0.3, "base": "loco",
+                       "curriculum": {"max_failure": 0.2}, "reward": {"object_weight": 2.0}},
+        "curriculum_lo": 1.5, "curriculum_range": [1.5, 2.5],
+        "curriculum_schedule": [[0, 0.0], [120, 1.5]], "record_note": "rebuilt"})
+    cfg = old.env_config
+    assert cfg["waist_scale"] == 0.05 and cfg["base_gait"] == "restart"
+    assert cfg["path_boost"] == 0.3 and cfg["max_path_error"] is None
+    assert cfg["reward"] == {"object_weight": 2.0, "grip_load": 0.0, "anchor_pos_weight": 0.0}
+    assert "replay" not in cfg["curriculum"]  # not known, so not made up
+    assert old.curriculum.schedule == [(0, 0.0), (120, 1.5)] and old.curriculum.lo == 1.5
+    assert old.extra == {"record_note": "rebuilt"}
+    # A current record is taken as written: the fill-in is keyed on the version.
+    new = RunRecord.from_dict({"version": RECORD_VERSION, "kind": "residual",
+                               "env_config": {"leg_scale": 0.05}})
+    assert "waist_scale" not in new.env_config
+
+
+def test_a_record_round_trips_through_its_file(tmp_path):
+    record = RunRecord.load(CHECKPOINTS / "residual_tracker_3100")
+    record.save(tmp_path)
+    again = RunRecord.load(tmp_path / "haul_run.json")
+    assert again == record
+    assert json.loads((tmp_path / "haul_run.json").read_text())["curriculum_range"] == [4.0, 5.0]
+
+
+def test_a_resume_keeps_settings_unless_asked_and_records_what_it_changed():
+    record = RunRecord.load(CHECKPOINTS / "residual_loco_5000")
+    assert record.kept("reward", "grip_load", None, 0.0) == 1.0
+    assert record.kept("reward", "grip_load", 0.5, 0.0) == 0.5
+    assert record.kept(None, "episode_s", None, 10.0) == 30.0
+    assert RunRecord(kind="residual").kept(None, "episode_s", None, 10.0) == 10.0
+    cfg = env_config(episode_s=10.0, max_path_error=None,
+                     curriculum={"max_failure": 0.5, "replay": 0.5},
+                     reward={"grip_load": 1.0, "anchor_pos_weight": 0.5})
+    changes = record.resume_changes(cfg)
+    assert [c["iteration"] for c in changes] == [5000] * 3
+    assert [c["change"] for c in changes] == [
+        "resumed with training episodes of 10.0 s (were 30.0 s)",
+        "resumed with max_path_error 1.0 -> None m",
+        "resumed with curriculum replay 0.25 -> 0.5"]
+    assert RunRecord(kind="residual").resume_changes(cfg) == []
+
+
+def test_unreadable_records_name_the_file(tmp_path):
+    with pytest.raises(RunRecordError, match=str(tmp_path / "haul_run.json")):
+        RunRecord.load(tmp_path)
+    (tmp_path / "haul_run.json").write_text(json.dumps({"version": RECORD_VERSION + 1,
+                                                        "kind": "residual"}))
+    with pytest.raises(RunRecordError, match="newer"):
+        RunRecord.load(tmp_path)
+    (tmp_path / "haul_run.json").write_text("{}")
+    with pytest.raises(RunRecordError, match="no 'kind'"):
+        RunRecord.load(tmp_path)
