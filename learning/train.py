@@ -331,7 +331,7 @@ def carry_config(cfg: TrainConfig, prev: RunRecord, base: str) -> CarryEnvConfig
 
 
 @dataclass
-class _Start:
+class StartPoint:
     """Where a run's iterations, env-steps and wall time start counting."""
 
     iterations: int = 0
@@ -341,10 +341,10 @@ class _Start:
 
 
 def start_point(runner, env: CarryEnv, cfg: TrainConfig, env_cfg: CarryEnvConfig,
-                prev: RunRecord) -> _Start:
+                prev: RunRecord) -> StartPoint:
     """Load what the run continues (its own latest checkpoint, or another
     run's with --init-from) and the counts it continues from."""
-    start = _Start(changes=list(prev.schedule_changes) + prev.resume_changes(env_cfg))
+    start = StartPoint(changes=list(prev.schedule_changes) + prev.resume_changes(env_cfg))
     if cfg.init_from is not None:
         parent = init_from(runner, Path(cfg.init_from), env_cfg, cfg.kind)
         # The parent's iterations count in this run's budget and numbering.
@@ -352,7 +352,7 @@ def start_point(runner, env: CarryEnv, cfg: TrainConfig, env_cfg: CarryEnvConfig
         change = parent.started_from_change(
             cfg.init_from, env_cfg, recorded_overrides(dataclasses.asdict(env_cfg)),
             recorded_overrides(parent.env_config))
-        return _Start(iterations=parent.iterations, env_steps=parent.env_steps or None,
+        return StartPoint(iterations=parent.iterations, env_steps=parent.env_steps or None,
                       wall_s=parent.wall_s, changes=list(parent.schedule_changes) + [change])
     if cfg.resume:
         cp = latest_checkpoint(Path(cfg.out))

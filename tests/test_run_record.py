@@ -115,3 +115,19 @@ def test_unreadable_records_name_the_file(tmp_path):
     (tmp_path / "haul_run.json").write_text("{}")
     with pytest.raises(RunRecordError, match="no 'kind'"):
         RunRecord.load(tmp_path)
+
+
+def test_the_train_command_line_becomes_a_train_config():
+    from datagen.cli.learn import train_config
+    from datagen.cli.main import build_parser
+
+    args = build_parser().parse_args(
+        ["train", "residual", "--dataset", "datasets/carry24", "--iterations", "250",
+         "--init-from", "runs/a/model_2850.pt", "--waist-scale", "0.25", "--episode-s", "30",
+         "--grip-penalty", "1", "--max-path-error", "1.0", "--threads", "1"])
+    cfg = train_config(args, Path("runs/b"))
+    assert (cfg.kind, cfg.iterations, cfg.envs, cfg.threads) == ("residual", 250, 32, 1)
+    assert cfg.init_from == Path("runs/a/model_2850.pt") and cfg.base is None
+    assert cfg.fixed.asked() == {"waist_scale": 0.25}
+    assert (cfg.kept.episode_s, cfg.kept.grip_penalty, cfg.kept.max_path_error) == (30, 1, 1)
+    assert cfg.kept.mass_replay is None and cfg.kept.curriculum_failure is None
