@@ -25,6 +25,7 @@ from learning.evaluate import (
     table,
 )
 from learning.grasp import GraspMonitor, GripStrength
+from learning.run_record import RunRecord
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -201,7 +202,7 @@ def test_end_cause_names_the_first_of_drop_fall_and_object_errors():
 
 
 def test_an_earlier_checkpoint_reports_its_own_budget_not_the_runs_latest():
-    meta = {"iterations": 2180, "env_steps": 2180 * 48 * 32}
+    meta = RunRecord(kind="residual", iterations=2180, env_steps=2180 * 48 * 32)
     assert checkpoint_budget(Path("runs/r/model_2170.pt"), meta) == (2170, 2170 * 48 * 32)
     assert checkpoint_budget(Path("runs/r/model_2180.pt"), meta) == (2180, 2180 * 48 * 32)
     assert checkpoint_budget(Path("runs/r/best.pt"), meta) == (2180, 2180 * 48 * 32)
@@ -390,6 +391,20 @@ def test_finetuned_tracker_starts_at_the_tracker_base(carry_env_parts, tmp_path)
         dataclasses.replace(base_cfg, actor_obs="tracker")  # still a residual: refused
 
 
+def unversioned_copy(checkpoint: Path, dst: Path) -> Path:
+    """A copy of a delivered residual checkpoint whose run record (the one it
+    carries and its folder's) is written as records were before the waist had
+    its own scale: no version and no waist_scale, so the waist ran at leg_scale."""
+    state = torch.load(checkpoint, weights_only=False)
+    record = state["infos"]["haul_run"]
+    record.pop("version", None)
+    record["env_config"].pop("waist_scale")
+    dst.parent.mkdir(parents=True)
+    torch.save(state, dst)
+    (dst.parent / "haul_run.json").write_text(json.dumps(record))
+    return dst
+
+
 def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts, tmp_path):
     """--init-from with a larger waist scale: the started policy's joint targets
     (mean action × scale) and its noise in radians are those of its parent."""
@@ -397,7 +412,8 @@ def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts,
     from learning.ppo import PPOConfig, make_runner
     from learning.train import init_from
 
-    parent = ROOT / "learning" / "checkpoints" / "residual_tracker_1000" / "model_1000.pt"
+    parent = unversioned_copy(ROOT / "learning" / "checkpoints" / "residual_tracker_3100"
+                              / "model_3100.pt", tmp_path / "parent" / "model_3100.pt")
     meta = json.loads((parent.parent / "haul_run.json").read_text())
     assert "waist_scale" not in meta["env_config"]  # recorded before the waist had its own
     motions, build = carry_env_parts
@@ -481,11 +497,9 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert meta["env_config"]["max_path_error"] == 1.5
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     # Each checkpoint carries the run's record as of itself.
-    from learning.ppo import run_record
-
-    first = run_record(run / "model_2.pt")
-    assert first["iterations"] == 2 and first["env_config"]["episode_s"] == 10.0
-    assert run_record(run / "model_4.pt") == json.loads(json.dumps(meta))
+    first = RunRecord.of_checkpoint(run / "model_2.pt")
+    assert first.iterations == 2 and first.env_config["episode_s"] == 10.0
+    assert RunRecord.of_checkpoint(run / "model_4.pt").to_dict() == meta
     out = tmp_path / "eval"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", str(run / "model_4.pt"),
                         "--dataset", str(ds), "--masses", "1,2", "--episodes", "2",
