@@ -112,6 +112,13 @@ class ObjectBuild:
             for side, g in self.meta["grasps"].items()
         }
 
+    @property
+    def carry_pose(self) -> dict[str, Any]:
+        """Planned grasp-midpoint pose in the heading frame (builds made before the
+        plan was recorded get it from their extents)."""
+        return self.meta.get("carry_pose") or _carry_pose(
+            self.visual_mesh, self.grasp_frames, self.meta.get("grasp_plan"))
+
     @functools.cached_property
     def visual_mesh(self) -> trimesh.Trimesh:
         return _read_obj(self.dir / self.meta["files"]["visual"])

@@ -201,7 +201,7 @@ def cmd_grasps(args: argparse.Namespace) -> int:
         "build_dir": str(b.dir),
         "grasp_source": b.meta["grasp_source"],
         "grasps": b.meta["grasps"],
-        "carry_pose": b.meta.get("carry_pose"),
+        "carry_pose": b.carry_pose,
         "choice": plan["choice"],
         "candidates": [c | {"rank": i, "rig_check": checks.get(i)}
                        for i, c in enumerate(plan["candidates"])],

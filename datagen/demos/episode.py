@@ -113,7 +113,7 @@ def carry_hands_for(carry, build) -> tuple[float, float, float]:
     """The recipe's grasp-midpoint position, else the build's planned one."""
     if carry.hands is not None:
         return tuple(carry.hands)
-    planned = (build.meta.get("carry_pose") or {}).get("hands")
+    planned = build.carry_pose.get("hands")
     return tuple(planned) if planned else DEFAULT_HANDS
 
 
