@@ -101,6 +101,8 @@ def register(sub, rig_sub) -> None:
     b.add_argument("--envs", type=int, default=64, help="train: parallel envs")
     b.add_argument("--threads", type=int, default=2, help="train: simulation threads")
     b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
+    b.add_argument("--profile", action="store_true",
+                   help="datagen: also profile one episode and print where its time goes")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
     tr = rig_sub.add_parser("track", help="replay a reference with an exported tracker ONNX")
@@ -118,7 +120,12 @@ def _print_doc(doc: dict, as_json: bool) -> None:
         emit_json(doc)
     else:
         for k, v in doc.items():
-            print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
+            if isinstance(v, dict):
+                print(f"{k}:")
+                for kk, vv in v.items():
+                    print(f"  {kk}: {vv:.1%}" if kk != "total_s" else f"  {kk}: {vv:.2f}")
+            else:
+                print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -130,7 +137,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     else:
         from datagen.demos.bench import bench_datagen
 
-        doc = bench_datagen(workers=args.workers)
+        doc = bench_datagen(workers=args.workers, profile=args.profile)
     _print_doc(doc, args.json)
     return 0
 

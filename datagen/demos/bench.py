@@ -31,7 +31,7 @@ segments = [{type = "walk", distance = 3.0, speed = 0.4}, {type = "turn", angle_
 """
 
 
-def bench_datagen(*, workers: int = 2, episodes: int = 6) -> dict:
+def bench_datagen(*, workers: int = 2, episodes: int = 6, profile: bool = False) -> dict:
     from datagen.dataset.writer import write_shard
     from datagen.demos.episode import EpisodeRunner, plan_episode
     from datagen.demos.generate import generate
@@ -55,6 +55,11 @@ def bench_datagen(*, workers: int = 2, episodes: int = 6) -> dict:
     bare = n / (time.perf_counter() - t0)
     res = runner.run(ep, build)
     loop = res.physics_steps / res.wall_s
+    breakdown = None
+    if profile:
+        from datagen.demos.profile import profile_call
+
+        breakdown = profile_call(lambda: runner.run(ep, build))
     frames = len(res.frames["timestamp"])
     with tempfile.TemporaryDirectory() as tmp:
         # The first shard pays lerobot's import; time the second.
@@ -68,7 +73,7 @@ def bench_datagen(*, workers: int = 2, episodes: int = 6) -> dict:
             t0 = time.perf_counter()
             generate(recipe, out=Path(tmp) / f"w{w}", workers=w, progress=False)
             walls[w] = time.perf_counter() - t0
-    return {
+    doc = {
         "bare_mj_step_per_s": bare,
         "loop_physics_steps_per_s": loop,
         "loop_cost_vs_bare": bare / loop,
@@ -83,3 +88,6 @@ def bench_datagen(*, workers: int = 2, episodes: int = 6) -> dict:
         "note": "generate walls include each run's worker start-up (imports, ~10 s a "
                 "process) and the final aggregation",
     }
+    if breakdown is not None:
+        doc["profile_episode_shares"] = breakdown
+    return doc
