@@ -19,7 +19,11 @@ log = logging.getLogger(__name__)
 def register(subparsers) -> None:
     """Add ``view`` to ``haul``'s subcommands."""
     v = subparsers.add_parser("view", help="browse a dataset in the browser (viser)")
-    v.add_argument("dir", help="dataset folder (LeRobot v3.0, written by haul generate)")
+    v.add_argument("dir", nargs="?",
+                   help="dataset folder (LeRobot v3.0, written by haul generate)")
+    v.add_argument("--object", metavar="BUILD_DIR",
+                   help="instead of a dataset: an object build held by the standing robot, "
+                   "with its grasp frames, carry pose and grasp plan")
     v.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default loopback only; 0.0.0.0 for all interfaces)")
     v.add_argument("--port", type=int, default=8080,
@@ -59,6 +63,10 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
     t0 = time.perf_counter()
     if not 0 <= args.port <= 65535:
         raise ViewerError(f"--port {args.port} is not a TCP port (0..65535)")
+    if (args.dir is None) == (getattr(args, "object", None) is None):
+        raise ViewerError("haul view takes a dataset folder or --object BUILD_DIR (one of them)")
+    if args.object is not None:
+        return _run_build_view(args, ready=ready)
     store = EpisodeStore(args.dir)
     store.check_index(args.episode)
     compare = EpisodeStore(args.compare) if args.compare else None
@@ -80,6 +88,26 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
               f"(first frame ready in {elapsed:.1f} s; Ctrl-C to stop)", flush=True)
         if args.host not in ("127.0.0.1", "localhost", "::1"):
             print(f"haul view: bound to {args.host}: reachable from other machines", flush=True)
+        while True:
+            if ready is not None and ready(viewer):
+                break
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
+    return 0
+
+
+def _run_build_view(args: argparse.Namespace, *, ready=None) -> int:
+    check_host(args.host)
+    from web.build_view import BuildViewer
+
+    viewer = BuildViewer(args.object, host=args.host, port=args.port)
+    _stop_on_sigterm()
+    try:
+        print(f"haul view: {viewer.build.name} held in its carry pose at {viewer.url} "
+              "(Ctrl-C to stop)", flush=True)
         while True:
             if ready is not None and ready(viewer):
                 break

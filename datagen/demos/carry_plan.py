@@ -230,3 +230,44 @@ def plan_build(source: str | Path, **build_kwargs: Any):
             "(--grasp left=X,Y,Z --grasp right=X,Y,Z) or --rotate the mesh"
         )
     return build_object(source, **build_kwargs, grasp_choice=choice, grasp_checks=checks)
+
+
+@dataclass(frozen=True)
+class StandingCarry:
+    """The G1 standing with ``build`` held in its planned carry pose (world frame,
+    robot at the origin facing +x)."""
+
+    root_pose: np.ndarray  # (7,) pelvis position + quaternion
+    joint_pos: np.ndarray  # (29,)
+    object_pose: np.ndarray  # (7,)
+    palm_targets: dict[str, np.ndarray]  # 4x4 palm-site poses
+    ik_position_error: float
+
+
+def standing_carry(build, *, hands: np.ndarray | None = None) -> StandingCarry:
+    """Solve the arms onto ``build``'s grasp frames at its carry pose (or ``hands``)."""
+    pose = gait_poses()[0]
+    hands = np.asarray(build.carry_pose.get("hands") or (0.40, 0.0, 0.92), float) \
+        if hands is None else np.asarray(hands, float)
+    grasp = build.grasp_frames
+    mid = (grasp["left"][0] + grasp["right"][0]) / 2
+    obj_pos = hands - mid
+    obj_quat = np.array([1.0, 0.0, 0.0, 0.0])
+    scene = _scene(build)
+    rig, m = scene.rig, scene.rig.model
+    data = mujoco.MjData(m)
+    rig.reset(data, pos=(0.0, 0.0, pose.root_height), yaw=0.0)
+    data.qpos[rig.qpos_adr] = pose.joints
+    oq = scene.object_qpos_adr
+    data.qpos[oq:oq + 3] = obj_pos
+    data.qpos[oq + 3:oq + 7] = obj_quat
+    targets = {s: pose_matrix(obj_pos + grasp[s][0], grasp[s][1]) for s in ("left", "right")}
+    ik = BimanualIK(rig, IKConfig(), dt=0.02)
+    ik.set_posture(data.qpos.copy())
+    for _ in range(60):
+        ik.solve(data.qpos, targets)
+    joints = pose.joints.copy()
+    joints[list(g1.ARM_JOINTS)] = ik.arm_q
+    root = np.concatenate([[0.0, 0.0, pose.root_height], [1.0, 0.0, 0.0, 0.0]])
+    return StandingCarry(root, joints, np.concatenate([obj_pos, obj_quat]), targets,
+                         ik.errors(targets)[0])
