@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from datagen.sim.figure2 import FRAME, object_angles
 from datagen.sim.rig import CONTROL_DT
-from datagen.sim.rotations import quat_conj, quat_mul, quat_to_euler_xyz, yaw_of, yaw_quat
 from learning.carry_env import CarryEnv, CarryEnvConfig, CurriculumConfig, recorded_overrides
 from learning.ppo import run_record
 from learning.rollouts import RolloutRecorder
@@ -194,15 +194,14 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
         m = env.last_metrics
         s = env.state
         d = done.numpy()
+        angles = object_angles(s["root_pose"][:, 3:7], s["object_pose"][:, 3:7])
         for e in np.nonzero(alive)[0]:
             sums["anchor"][e] += m["anchor_pos_error"][e]
             max_anchor[e] = max(max_anchor[e], m["anchor_pos_error"][e])
             sums["joint"][e] += m["joint_error"][e]
             sums["obj_rot"][e] += m["object_rot_error"][e]
             counts[e] += 1
-            hq = yaw_quat(yaw_of(s["root_pose"][e, 3:7]))
-            rel = quat_mul(quat_conj(hq), s["object_pose"][e, 3:7])
-            rpy[e].append(quat_to_euler_xyz(rel))
+            rpy[e].append(angles[e])
             if d[e]:
                 timeout = bool(extras["time_outs"][e])
                 alive[e] = False
@@ -384,8 +383,8 @@ def ends_table(results: list[dict]) -> str:
 
 
 def figure(results: list[dict], path: Path, *, mass: float | None = None) -> Path:
-    """Object roll, pitch, yaw relative to the robot's base, one panel per method,
-    at ``mass`` (default: each result's first mass), the first trial's."""
+    """The Figure-2 object roll, pitch, yaw (``datagen.sim.figure2``), one panel
+    per method, at ``mass`` (default: each result's first mass), the first trial's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -404,7 +403,7 @@ def figure(results: list[dict], path: Path, *, mass: float | None = None) -> Pat
         for i, name in enumerate(("roll", "pitch", "yaw")):
             ax.plot(t, a[:, i], label=name)
         ax.set_title(f"{method_label(r)} ({key} kg)")
-        ax.set_ylabel("rad")
+        ax.set_ylabel(f"object angle (rad)\n{FRAME}", fontsize=8)
         ax.legend(loc="upper right")
     axes[-1, 0].set_xlabel("time (s)")
     fig.tight_layout()

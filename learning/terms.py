@@ -9,15 +9,14 @@ from __future__ import annotations
 import numpy as np
 
 from datagen.sim.rotations import (
+    heading_quat,
     quat_conj,
     quat_geodesic,
     quat_mul,
     quat_rotate,
     quat_rotate_inverse,
-    quat_to_mat,
-    yaw_of,
-    yaw_quat,
 )
+from datagen.sim.rotations import rot6d as rot6d  # re-exported: observations are built from terms
 
 
 def gaussian(err: np.ndarray, sigma: float) -> np.ndarray:
@@ -55,7 +54,7 @@ def heading_frame(root_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(origin on the floor below the pelvis, yaw-only quaternion) per env."""
     origin = root_pose[:, :3].copy()
     origin[:, 2] = 0.0
-    return origin, yaw_quat(yaw_of(root_pose[:, 3:7]))
+    return origin, heading_quat(root_pose[:, 3:7])
 
 
 def in_heading_frame(root_pose: np.ndarray, pos: np.ndarray, quat: np.ndarray
@@ -72,12 +71,6 @@ def relative_object_errors(root_pose: np.ndarray, obj_pose: np.ndarray, ref_root
     p, q = in_heading_frame(root_pose, obj_pose[:, :3], obj_pose[:, 3:7])
     rp, rq = in_heading_frame(ref_root, ref_obj[:, :3], ref_obj[:, 3:7])
     return np.linalg.norm(p - rp, axis=-1), quat_geodesic(q, rq)
-
-
-def rot6d(q: np.ndarray) -> np.ndarray:
-    """First two columns of the rotation matrix: a continuous orientation code."""
-    m = quat_to_mat(q)
-    return m[..., :, :2].reshape(*q.shape[:-1], 6)
 
 
 def projected_gravity(root_quat: np.ndarray) -> np.ndarray:
@@ -99,8 +92,7 @@ def align_reference_bodies(anchor_pos: np.ndarray, anchor_quat: np.ndarray,
 
     BeyondMimic scores body poses relative to the anchor this way, so global
     drift is scored once (by the anchor terms) and not again by every body."""
-    delta_yaw = yaw_of(quat_mul(anchor_quat, quat_conj(ref_anchor_quat)))
-    dq = yaw_quat(delta_yaw)  # (N, 4)
+    dq = heading_quat(quat_mul(anchor_quat, quat_conj(ref_anchor_quat)))  # (N, 4)
     origin = anchor_pos.copy()
     origin[:, 2] = ref_anchor_pos[:, 2]
     B = ref_body_pos.shape[1]

@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from datagen.sim import g1
 from datagen.sim.policy_config import builtin_policy
 from datagen.sim.rig import CONTROL_DT, DECIMATION, RigBuilder, RigConfig
-from datagen.sim.rotations import quat_geodesic, quat_mul, quat_rotate_inverse, yaw_quat
+from datagen.sim.rotations import euler_xyz_to_quat, quat_geodesic, quat_mul, quat_rotate_inverse
 from datagen.sim.tracking_policy import (
     TRACKER_OBS_LAYOUT,
     TrackerInputs,
@@ -241,7 +241,8 @@ class TrackEnv:
         if rand:
             u = self.rng.uniform(-1, 1, (k, 6))
             root[:, :3] += u[:, :3] * np.array(dr.reset_pose[:3])
-            root[:, 3:] = quat_mul(_rpy_quat(u[:, 3:] * np.array(dr.reset_pose[3:])), root[:, 3:])
+            root[:, 3:] = quat_mul(euler_xyz_to_quat(u[:, 3:] * np.array(dr.reset_pose[3:])),
+                                    root[:, 3:])
             root_vel += self.rng.uniform(-1, 1, (k, 6)) * np.array(dr.reset_velocity)
             q = np.clip(q + self.rng.uniform(-dr.reset_joint, dr.reset_joint, q.shape),
                         self.q_lo, self.q_hi)
@@ -447,13 +448,3 @@ class TrackEnv:
 
     def close(self) -> None:
         self.sim.close()
-
-
-def _rpy_quat(rpy: np.ndarray) -> np.ndarray:
-    """Quaternions (N, 4) of roll-pitch-yaw rotations (z · y · x)."""
-    r, p, y = rpy[:, 0], rpy[:, 1], rpy[:, 2]
-    z = np.zeros_like(r)
-    qx = np.stack([np.cos(r / 2), np.sin(r / 2), z, z], -1)
-    qy = np.stack([np.cos(p / 2), z, np.sin(p / 2), z], -1)
-    return quat_mul(yaw_quat(y), quat_mul(qy, qx))
-

@@ -209,10 +209,10 @@ def test_plots_cursor_follows_the_timeline(viewer):
     assert max(np.ptp(y) for y in rpy) < 90  # held in the hands: small angles
 
 
-def test_object_rpy_is_relative_to_the_base():
+def test_object_rpy_is_relative_to_the_heading():
     from datagen.sim.rotations import quat_mul
     from web.episode_store import Episode
-    from web.plots import object_rpy_in_base
+    from web.plots import object_rpy_in_heading
 
     yaw = np.linspace(0, 1.0, 5)
     root = np.zeros((5, 7))
@@ -222,7 +222,7 @@ def test_object_rpy_is_relative_to_the_base():
     obj[:, 3:] = quat_mul(root[:, 3:], np.broadcast_to(rel, (5, 4)))
     ep = Episode(0, 50.0, {"observation.root_pose": root, "observation.state": np.zeros((5, 29)),
                            "observation.object_pose": obj})
-    rpy = object_rpy_in_base(ep)
+    rpy = object_rpy_in_heading(ep)
     np.testing.assert_allclose(rpy[:, 0], np.degrees(0.2), atol=1e-6)
     np.testing.assert_allclose(rpy[:, 1:], 0.0, atol=1e-6)
 

@@ -11,9 +11,10 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from datagen.sim import g1
+from datagen.sim.figure2 import AXIS_LABEL, FRAME, object_angles
+from datagen.sim.rotations import quat_conj, quat_mul, quat_normalize, quat_to_rotvec, tilt_of
 from web.episode_store import Episode
 
 log = logging.getLogger(__name__)
@@ -40,21 +41,21 @@ class PlotSpec:
     title: str
     unit: str
     series: list[Series]
+    axis_label: str = ""  # the y axis's
 
 
-def _rot(q_wxyz: np.ndarray) -> Rotation:
-    q = np.asarray(q_wxyz, float)
-    return Rotation.from_quat(q[..., [1, 2, 3, 0]])
+def _quats(pose: np.ndarray) -> np.ndarray:
+    # Stored as float32: normalize in float64 before taking angles.
+    return quat_normalize(np.asarray(pose[:, 3:7], float))
 
 
-def object_rpy_in_base(ep: Episode) -> np.ndarray | None:
-    """Object roll, pitch, yaw (deg) relative to the pelvis orientation
-    (the reference paper's Figure 2), yaw unwrapped."""
+def object_rpy_in_heading(ep: Episode) -> np.ndarray | None:
+    """The Figure-2 object roll, pitch, yaw (deg, ``datagen.sim.figure2``)
+    relative to the robot's heading frame, unwrapped over time."""
     obj = ep.get("observation.object_pose")
     if obj is None:
         return None
-    rel = _rot(ep.root_pose[:, 3:7]).inv() * _rot(obj[:, 3:7])
-    rpy = rel.as_euler("xyz")  # extrinsic x-y-z = roll, pitch, yaw
+    rpy = object_angles(_quats(ep.root_pose), _quats(obj))
     return np.degrees(np.unwrap(rpy, axis=0))
 
 
@@ -78,17 +79,16 @@ def torso_tilt_deg(ep: Episode) -> np.ndarray | None:
     a = ep.get("observation.anchor_pose")
     if a is None:
         return None
-    z = _rot(a[:, 3:7]).apply([0.0, 0.0, 1.0])
-    return np.degrees(np.arccos(np.clip(z[:, 2], -1, 1)))
+    return np.degrees(tilt_of(_quats(a)))
 
 
 def episode_plots(ep: Episode, *, joint: int = 0) -> list[PlotSpec]:
     out = []
-    rpy = object_rpy_in_base(ep)
+    rpy = object_rpy_in_heading(ep)
     if rpy is not None:
-        out.append(PlotSpec("object_rpy", "object roll / pitch / yaw relative to base", "deg",
-                            [Series(n, rpy[:, i]) for i, n in enumerate(("roll", "pitch",
-                                                                          "yaw"))]))
+        out.append(PlotSpec("object_rpy", AXIS_LABEL, "deg",
+                            [Series(n, rpy[:, i]) for i, n in enumerate(("roll", "pitch", "yaw"))],
+                            axis_label=f"deg, {FRAME}"))
     pe = palm_errors(ep)
     if pe is not None:
         out.append(PlotSpec("palm_error", "palm tracking error (hand vs IK target)", "cm",
@@ -132,7 +132,8 @@ def compare_plots(ep: Episode, other: Episode) -> list[PlotSpec]:
     if oa is not None and ob is not None:
         series.append(Series("object position (cm)",
                              100 * np.linalg.norm(oa[:n, :3] - ob[:n, :3], axis=1)))
-        ang = (_rot(oa[:n, 3:7]).inv() * _rot(ob[:n, 3:7])).magnitude()
+        ang = np.linalg.norm(quat_to_rotvec(quat_mul(quat_conj(_quats(oa[:n])), _quats(ob[:n]))),
+                             axis=-1)
         series.append(Series("object angle (deg)", np.degrees(ang)))
     # Pad to the shown episode's length so the cursor shares its frame axis.
     for s in series:
@@ -160,7 +161,8 @@ class Plot:
         self.handle = gui.add_uplot(
             data=self._data(0), series=tuple(series), title=title,
             scales={"x": {"time": False}, "cursor": {"range": (0.0, 1.0)}},
-            axes=({"label": "t (s)"}, {}), height=height, aspect=2.0)
+            axes=({"label": "t (s)"}, {"label": spec.axis_label} if spec.axis_label else {}),
+            height=height, aspect=2.0)
 
     def _data(self, ci: int) -> tuple[np.ndarray, ...]:
         cur = np.zeros(len(self.x))

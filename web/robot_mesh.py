@@ -17,7 +17,7 @@ import numpy as np
 from datagen.sim import g1
 from datagen.sim.kinematics import body_poses, robot_rig
 from datagen.sim.rig import Rig
-from datagen.sim.rotations import quat_rotate
+from datagen.sim.rotations import quat_rotate, quat_to_mat
 
 log = logging.getLogger(__name__)
 
@@ -28,12 +28,6 @@ class BodyMesh:
     vertices: np.ndarray  # (V, 3) float32, body frame
     faces: np.ndarray  # (F, 3) uint32
     rgb: tuple[int, int, int]
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    m = np.empty(9)
-    mujoco.mju_quat2Mat(m, np.asarray(q, dtype=np.float64))
-    return m.reshape(3, 3)
 
 
 @cache
@@ -51,7 +45,7 @@ def robot_meshes() -> tuple[BodyMesh, ...]:
         mid = int(m.geom_dataid[g])
         v0, nv = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
         f0, nf = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
-        verts = m.mesh_vert[v0:v0 + nv] @ _quat_to_mat(m.geom_quat[g]).T + m.geom_pos[g]
+        verts = m.mesh_vert[v0:v0 + nv] @ quat_to_mat(m.geom_quat[g]).T + m.geom_pos[g]
         faces = m.mesh_face[f0:f0 + nf]
         rgba = m.mat_rgba[m.geom_matid[g]] if m.geom_matid[g] >= 0 else m.geom_rgba[g]
         rgb = tuple(int(round(255 * c)) for c in rgba[:3])

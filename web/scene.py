@@ -9,6 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from datagen.sim.rotations import mat_to_quat
 from web.robot_mesh import body_names, robot_meshes
 
 log = logging.getLogger(__name__)
@@ -135,13 +136,10 @@ def stand_boxes(stands: list[dict]) -> list[BoxGeom]:
     m = spec.compile()
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
-    out = []
-    for g in range(m.ngeom):
-        q = np.empty(4)
-        mujoco.mju_mat2Quat(q, d.geom_xmat[g])
-        out.append(BoxGeom(m.geom(g).name, 2 * m.geom_size[g].copy(), d.geom_xpos[g].copy(), q,
-                           tuple(int(round(255 * c)) for c in m.geom_rgba[g][:3])))
-    return out
+    quats = mat_to_quat(d.geom_xmat.reshape(-1, 3, 3))
+    return [BoxGeom(m.geom(g).name, 2 * m.geom_size[g].copy(), d.geom_xpos[g].copy(), quats[g],
+                    tuple(int(round(255 * c)) for c in m.geom_rgba[g][:3]))
+            for g in range(m.ngeom)]
 
 
 class StaticScene:

@@ -43,7 +43,13 @@ import numpy as np
 
 from datagen.dataset.reader import NO_OBJECT, DatasetError, open_dataset, write_jsonl
 from datagen.sim import g1
-from datagen.sim.rotations import quat_normalize, quat_rotate_inverse, quat_slerp, yaw_of
+from datagen.sim.rotations import (
+    heading_quat,
+    quat_normalize,
+    quat_rotate_inverse,
+    quat_slerp,
+    yaw_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -321,7 +327,7 @@ def motion_frames(root_pose: np.ndarray, joint_pos: np.ndarray, *, fps_in: float
         z = kin["body_pos_w"][:, j, 2]
         v = np.linalg.norm(kin["body_lin_vel_w"][:, j, :2], axis=1)
         contacts[:, i] = (z <= z.min() + CONTACT_HEIGHT) & (v < CONTACT_SPEED)
-    heading_vel = quat_rotate_inverse(_yaw_quats(quat), root_vel[:, :3])
+    heading_vel = quat_rotate_inverse(heading_quat(quat), root_vel[:, :3])
     yaw_rate = np.gradient(np.unwrap(yaw_of(quat)), 1.0 / fps_out) if n > 1 else np.zeros(n)
     command = np.stack([heading_vel[:, 0], heading_vel[:, 1], yaw_rate], axis=1)
     com, com_vel = kin["robot_com"], kin["robot_com_vel"]
@@ -344,12 +350,6 @@ def motion_frames(root_pose: np.ndarray, joint_pos: np.ndarray, *, fps_in: float
         "capture_point": xi, "support_margin": stability.margins(xi, polys),
         "action": jp.copy(),
     }
-
-
-def _yaw_quats(quat: np.ndarray) -> np.ndarray:
-    from datagen.sim.rotations import yaw_quat
-
-    return yaw_quat(yaw_of(quat))
 
 
 def import_motions(path: str | Path, out: str | Path, *, fmt: str,

@@ -24,6 +24,7 @@ from datagen.sim.locomotion import LocomotionPolicy, RobotState
 from datagen.sim.policy_config import LocoPolicyConfig, builtin_policy
 from datagen.sim.rig import CONTROL_DT, DECIMATION, RigConfig
 from datagen.sim.rotations import (
+    euler_xyz_to_quat,
     mat_to_quat,
     quat_mul,
     quat_rotate,
@@ -98,9 +99,7 @@ def _compose(p1, q1, p2, q2) -> tuple[np.ndarray, np.ndarray]:
 
 def carry_object_pose(build, hands: np.ndarray, rpy_deg) -> tuple[np.ndarray, np.ndarray]:
     """Object origin pose in the heading frame that puts the grasp midpoint at ``hands``."""
-    r, p, y = np.radians(rpy_deg)
-    q = quat_mul(quat_mul(yaw_quat(y), np.array([np.cos(p / 2), 0, np.sin(p / 2), 0])),
-                 np.array([np.cos(r / 2), np.sin(r / 2), 0, 0]))
+    q = euler_xyz_to_quat(np.radians(rpy_deg))
     mid = (build.grasp_frames["left"][0] + build.grasp_frames["right"][0]) / 2
     return hands - quat_rotate(q, mid), q
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from datagen.demos.episode import PHASE_ID, EpisodeResult
 from datagen.demos.recipe import GateSpec
-from datagen.sim.rotations import quat_rotate
+from datagen.sim.rotations import tilt_of
 
 CARRY_PHASES = (PHASE_ID["lift"], PHASE_ID["carry"], PHASE_ID["place"])
 
@@ -42,8 +42,7 @@ def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarra
     gates.append(GateResult("non_finite_state", 0.0 if finite else 1.0, 0.0, finite))
     gates.append(_check("min_pelvis_height", float(f["root_pose"][:, 2].min()),
                         bounds.min_pelvis_height, lower=True))
-    up = quat_rotate(f["anchor_pose"][:, 3:], np.array([0.0, 0.0, 1.0]))
-    tilt = np.arccos(np.clip(up[:, 2], -1, 1))
+    tilt = tilt_of(f["anchor_pose"][:, 3:])
     gates.append(_check("max_torso_tilt", float(tilt.max()), bounds.max_torso_tilt))
     closed = f["hands_closed"].astype(bool)
     weld = f["weld"][closed] if closed.any() else np.zeros((1, 2))

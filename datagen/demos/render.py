@@ -38,6 +38,7 @@ import numpy as np
 
 from datagen.demos.errors import DemoError
 from datagen.demos.recipe import VIDEO_CAMERAS as CAMERAS
+from datagen.sim.rotations import mat_to_quat, yaw_of
 
 log = logging.getLogger(__name__)
 
@@ -191,10 +192,7 @@ def _xyaxes_quat(x: np.ndarray, y: np.ndarray) -> list[float]:
     y = y - x * (x @ y)
     y = y / np.linalg.norm(y)
     z = np.cross(x, y)
-    mat = np.stack([x, y, z], axis=1)
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, mat.reshape(9))
-    return q.tolist()
+    return mat_to_quat(np.stack([x, y, z], axis=1)).tolist()
 
 
 class Renderer:
@@ -256,8 +254,6 @@ class Renderer:
 
 
 def _smoothed_heading(root_quat: np.ndarray, fps: float, tau: float = 0.5) -> np.ndarray:
-    from datagen.sim.rotations import yaw_of
-
     yaw = np.unwrap(yaw_of(np.asarray(root_quat, float)))
     out = np.empty_like(yaw)
     a = 1.0 - np.exp(-1.0 / (fps * tau))

@@ -17,6 +17,7 @@ import numpy as np
 
 from datagen.sim import g1
 from datagen.sim.errors import SimError
+from datagen.sim.rotations import yaw_quat
 
 log = logging.getLogger(__name__)
 
@@ -221,7 +222,7 @@ class Rig:
         mujoco.mj_resetData(self.model, data)
         a = self.root_qpos_adr
         data.qpos[a:a + 3] = pos
-        data.qpos[a + 3:a + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        data.qpos[a + 3:a + 7] = yaw_quat(yaw)
         q = g1.DEFAULT_JOINT_POS if joint_pos is None else joint_pos
         data.qpos[self.qpos_adr] = q
         data.ctrl[self.ctrl_idx] = q

@@ -1,13 +1,21 @@
-"""Batched quaternion and frame helpers (numpy, quaternions as w, x, y, z).
+"""The rotation toolkit: batched quaternion and frame helpers (numpy, w, x, y, z).
 
-MuJoCo's own ``mju_*`` helpers work on one quaternion at a time; the rig, the
-recorder and the training environments need them over batches of envs.
+Every function broadcasts over leading axes. MuJoCo's ``mju_*`` helpers work
+on one quaternion at a time, so single quaternions take MuJoCo's path (the
+per-step hot path) and batches take the same formulas in numpy, which give
+bit-identical products (checked against MuJoCo and scipy in
+``tests/test_rotations.py``). Conventions: Hamilton products, ``q ⊗ v ⊗ q*``
+rotates body-frame vectors into the world; Euler angles are roll, pitch, yaw
+with ``R = Rz(yaw) · Ry(pitch) · Rx(roll)``; quaternions built from matrices
+have ``w >= 0``.
 """
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+
+_UP = np.array([0.0, 0.0, 1.0])
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -30,12 +38,14 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
+    """Conjugates: the inverse rotations of unit quaternions."""
     out = np.array(q, dtype=float, copy=True)
     out[..., 1:] *= -1.0
     return out
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Quaternions scaled to unit length over the last axis."""
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
@@ -67,6 +77,7 @@ def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (normalized first)."""
     w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
     return np.stack(
         [
@@ -78,6 +89,12 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     )
 
 
+def rot6d(q: np.ndarray) -> np.ndarray:
+    """First two columns of the rotation matrix (..., 6): a continuous orientation code."""
+    m = quat_to_mat(q)
+    return m[..., :, :2].reshape(*np.shape(q)[:-1], 6)
+
+
 def mat_to_quat(m: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) to unit quaternions with w >= 0."""
     m = np.asarray(m, dtype=float)
@@ -85,25 +102,26 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
         q = np.empty(4)
         mujoco.mju_mat2Quat(q, m.reshape(9))
         return q if q[0] >= 0 else -q
-    flat = m.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for i, r in enumerate(flat):
-        tr = r[0, 0] + r[1, 1] + r[2, 2]
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-            q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-            q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-            q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-        q = np.asarray(q)
-        out[i] = q if q[0] >= 0 else -q
-    return quat_normalize(out).reshape(m.shape[:-2] + (4,))
+    flat = m.reshape(-1, 9)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = flat.T
+    tr = r00 + r11 + r22
+    # Shepperd's method: solve for the largest of w, x, y, z first (4 · it² is
+    # the largest of these four), so no row divides by a small number.
+    d = np.stack([tr + 1.0, 1.0 + r00 - r11 - r22, 1.0 + r11 - r00 - r22, 1.0 + r22 - r00 - r11])
+    # The clamp only touches branches a row does not choose (theirs are >= 1).
+    s = np.sqrt(np.maximum(d, 1e-300)) * 2
+    wx, wy, wz = r21 - r12, r02 - r20, r10 - r01
+    xy, xz, yz = r01 + r10, r02 + r20, r12 + r21
+    branches = np.stack([
+        np.stack([0.25 * s[0], wx / s[0], wy / s[0], wz / s[0]], -1),
+        np.stack([wx / s[1], 0.25 * s[1], xy / s[1], xz / s[1]], -1),
+        np.stack([wy / s[2], xy / s[2], 0.25 * s[2], yz / s[2]], -1),
+        np.stack([wz / s[3], xz / s[3], yz / s[3], 0.25 * s[3]], -1),
+    ])  # (branch, row, 4)
+    pick = np.where(tr > 0, 0, np.where((r00 > r11) & (r00 > r22), 1, np.where(r11 > r22, 2, 3)))
+    q = branches[pick, np.arange(len(flat))]
+    q = np.where(q[:, :1] < 0, -q, q)
+    return quat_normalize(q).reshape(m.shape[:-2] + (4,))
 
 
 def yaw_of(q: np.ndarray) -> np.ndarray:
@@ -113,9 +131,21 @@ def yaw_of(q: np.ndarray) -> np.ndarray:
 
 
 def yaw_quat(yaw: np.ndarray | float) -> np.ndarray:
+    """Quaternions of rotations by ``yaw`` (rad) about world z."""
     yaw = np.asarray(yaw, dtype=float)
     zeros = np.zeros_like(yaw)
     return np.stack([np.cos(yaw / 2), zeros, zeros, np.sin(yaw / 2)], axis=-1)
+
+
+def heading_quat(q: np.ndarray) -> np.ndarray:
+    """The heading (yaw-only) frames of body quaternions: their roll and pitch dropped."""
+    return yaw_quat(yaw_of(q))
+
+
+def tilt_of(q: np.ndarray) -> np.ndarray:
+    """Angle (rad, in [0, π]) between each body's z axis and world z."""
+    up = quat_rotate(q, _UP)
+    return np.arccos(np.clip(up[..., 2], -1, 1))
 
 
 def quat_angle(q: np.ndarray) -> np.ndarray:
@@ -129,6 +159,21 @@ def quat_geodesic(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return quat_angle(quat_mul(quat_conj(a), b))
 
 
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis · angle, angle in [0, π]) of quaternions (..., 3).
+
+    ``2 · atan2(|v|, w)`` keeps full precision at small angles, where the
+    ``arccos(w)`` of ``quat_angle`` loses half the digits."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)
+    w, v = q[..., 0], q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    tiny = s < 1e-12
+    # angle / s → 2 / w as s → 0.
+    scale = np.where(tiny, 2.0 / np.where(tiny, w, 1.0), 2.0 * np.arctan2(s, w) / np.where(tiny, 1.0, s))
+    return v * scale[..., None]
+
+
 def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw (intrinsic z-y'-x'' convention, as ``atan2`` formulas)."""
     w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
@@ -138,7 +183,20 @@ def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
+def euler_xyz_to_quat(rpy: np.ndarray) -> np.ndarray:
+    """Quaternions of roll, pitch, yaw (..., 3) in rad, ``Rz(yaw) · Ry(pitch) · Rx(roll)``:
+    the inverse of ``quat_to_euler_xyz``."""
+    rpy = np.asarray(rpy, dtype=float)
+    c, s = np.cos(rpy / 2), np.sin(rpy / 2)
+    zero = np.zeros_like(c[..., 0])
+    qx = np.stack([c[..., 0], s[..., 0], zero, zero], axis=-1)
+    qy = np.stack([c[..., 1], zero, s[..., 1], zero], axis=-1)
+    qz = np.stack([c[..., 2], zero, zero, s[..., 2]], axis=-1)
+    return quat_mul(quat_mul(qz, qy), qx)
+
+
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Angles wrapped to [-π, π)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from datagen.sim import g1
 from datagen.sim.rig import Rig, RigBuilder, RigConfig
-from datagen.sim.rotations import quat_rotate
+from datagen.sim.rotations import quat_conj, quat_mul, quat_rotate, yaw_quat
 
 # The object is simulated with negligible mass so the locomotion policy never
 # meets a disturbance it was not trained for (the reference method's 0.01 g).
@@ -65,7 +65,7 @@ def add_stand(spec: mujoco.MjSpec, stand: StandSpec) -> None:
     """Add a trestle rack to any spec (the rig's scene, a viewer's or a renderer's)."""
     body = spec.worldbody.add_body(
         name=stand.name, pos=[stand.top_center[0], stand.top_center[1], 0.0],
-        quat=[np.cos(stand.yaw / 2), 0, 0, np.sin(stand.yaw / 2)])
+        quat=yaw_quat(stand.yaw))
     h = float(stand.top_center[2])
     top = body.add_geom()
     top.name = f"{stand.name}/top"
@@ -155,15 +155,10 @@ def close_hands(scene: Scene, data: mujoco.MjData) -> None:
     po, qo = data.xpos[scene.object_body], data.xquat[scene.object_body]
     for eq, hand in zip(scene.weld_ids, scene.rig.hand_ids, strict=True):
         ph, qh = data.xpos[hand], data.xquat[hand]
-        qinv = np.zeros(4)
-        mujoco.mju_negQuat(qinv, qh)
-        rel = np.zeros(3)
-        mujoco.mju_rotVecQuat(rel, po - ph, qinv)
-        qrel = np.zeros(4)
-        mujoco.mju_mulQuat(qrel, qinv, qo)
+        qinv = quat_conj(qh)
         m.eq_data[eq, :3] = 0.0
-        m.eq_data[eq, 3:6] = rel
-        m.eq_data[eq, 6:10] = qrel
+        m.eq_data[eq, 3:6] = quat_rotate(qinv, po - ph)
+        m.eq_data[eq, 6:10] = quat_mul(qinv, qo)
         m.eq_data[eq, 10] = 1.0
         data.eq_active[eq] = 1
 
@@ -182,8 +177,7 @@ def weld_errors(scene: Scene, data: mujoco.MjData) -> tuple[float, float]:
             continue
         ph, qh = data.xpos[hand], data.xquat[hand]
         want_p = ph + quat_rotate(qh, m.eq_data[eq, 3:6])
-        want_q = np.zeros(4)
-        mujoco.mju_mulQuat(want_q, qh, m.eq_data[eq, 6:10])
+        want_q = quat_mul(qh, m.eq_data[eq, 6:10])
         pe = max(pe, float(np.linalg.norm(po - want_p)))
         dot = abs(float(np.dot(want_q, qo)))
         ae = max(ae, 2 * float(np.arccos(min(1.0, dot))))

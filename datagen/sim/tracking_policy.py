@@ -32,7 +32,7 @@ import numpy as np
 
 from datagen.sim import g1
 from datagen.sim.errors import SimError
-from datagen.sim.rotations import quat_conj, quat_mul, quat_rotate_inverse, quat_to_mat
+from datagen.sim.rotations import quat_conj, quat_mul, quat_rotate_inverse, rot6d
 
 log = logging.getLogger(__name__)
 
@@ -77,12 +77,6 @@ class TrackerInputs:
     ref_joint_vel: np.ndarray  # (N, 29)
     ref_anchor_pos: np.ndarray  # (N, 3)
     ref_anchor_quat: np.ndarray  # (N, 4)
-
-
-def rot6d(q: np.ndarray) -> np.ndarray:
-    """First two columns of the rotation matrix: a continuous orientation code."""
-    m = quat_to_mat(q)
-    return m[..., :, :2].reshape(*q.shape[:-1], 6)
 
 
 def observation_terms(x: TrackerInputs, last_action: np.ndarray) -> dict[str, np.ndarray]:
