@@ -210,16 +210,17 @@ def test_plots_cursor_follows_the_timeline(viewer):
 
 
 def test_object_rpy_is_relative_to_the_heading():
-    from datagen.sim.rotations import quat_mul
+    from datagen.sim.rotations import euler_xyz_to_quat, quat_mul, yaw_quat
     from web.episode_store import Episode
     from web.plots import object_rpy_in_heading
 
     yaw = np.linspace(0, 1.0, 5)
     root = np.zeros((5, 7))
-    root[:, 3], root[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
-    rel = np.array([np.cos(0.1), np.sin(0.1), 0, 0])  # roll 0.2 rad in the base frame
+    # The pelvis sways (roll 0.1, pitch -0.15 rad); the heading frame ignores it.
+    root[:, 3:] = euler_xyz_to_quat(np.stack([np.full(5, 0.1), np.full(5, -0.15), yaw], 1))
+    rel = np.array([np.cos(0.1), np.sin(0.1), 0, 0])  # roll 0.2 rad in the heading frame
     obj = np.zeros((5, 7))
-    obj[:, 3:] = quat_mul(root[:, 3:], np.broadcast_to(rel, (5, 4)))
+    obj[:, 3:] = quat_mul(yaw_quat(yaw), np.broadcast_to(rel, (5, 4)))
     ep = Episode(0, 50.0, {"observation.root_pose": root, "observation.state": np.zeros((5, 29)),
                            "observation.object_pose": obj})
     rpy = object_rpy_in_heading(ep)

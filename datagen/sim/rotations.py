@@ -1,13 +1,16 @@
 """The rotation toolkit: batched quaternion and frame helpers (numpy, w, x, y, z).
 
-Every function broadcasts over leading axes. MuJoCo's ``mju_*`` helpers work
-on one quaternion at a time, so single quaternions take MuJoCo's path (the
-per-step hot path) and batches take the same formulas in numpy, which give
-bit-identical products (checked against MuJoCo and scipy in
-``tests/test_rotations.py``). Conventions: Hamilton products, ``q ⊗ v ⊗ q*``
-rotates body-frame vectors into the world; Euler angles are roll, pitch, yaw
-with ``R = Rz(yaw) · Ry(pitch) · Rx(roll)``; quaternions built from matrices
-have ``w >= 0``.
+Every function broadcasts over leading axes and has no Python loop over rows.
+MuJoCo's ``mju_*`` helpers work on one quaternion at a time, so a single
+quaternion takes MuJoCo's path (the per-step hot path of the controllers) and
+batches take the same formulas in numpy: products agree with MuJoCo bit for
+bit, rotated vectors to round-off (``tests/test_rotations.py`` checks every
+function against MuJoCo and scipy's ``Rotation``).
+
+Conventions: Hamilton products; ``q ⊗ v ⊗ q*`` rotates body-frame vectors into
+the world; Euler angles are roll, pitch, yaw with
+``R = Rz(yaw) · Ry(pitch) · Rx(roll)`` (scipy's extrinsic ``"xyz"``);
+quaternions made from matrices have ``w >= 0``.
 """
 
 from __future__ import annotations
@@ -168,9 +171,10 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     q = np.where(q[..., :1] < 0, -q, q)
     w, v = q[..., 0], q[..., 1:]
     s = np.linalg.norm(v, axis=-1)
-    tiny = s < 1e-12
-    # angle / s → 2 / w as s → 0.
-    scale = np.where(tiny, 2.0 / np.where(tiny, w, 1.0), 2.0 * np.arctan2(s, w) / np.where(tiny, 1.0, s))
+    small = s < 1e-12
+    # angle / |v| tends to 2 / w as |v| → 0 (w is then 1 for a unit quaternion).
+    scale = np.where(small, 2.0 / np.where(small, w, 1.0),
+                     2.0 * np.arctan2(s, w) / np.where(small, 1.0, s))
     return v * scale[..., None]
 
 
