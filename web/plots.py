@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.sim import g1
-from datagen.sim.figure2 import AXIS_LABEL, FRAME, object_angles
+from datagen.sim.figure2 import FRAME, TITLE, object_angles
 from datagen.sim.rotations import quat_conj, quat_mul, quat_normalize, quat_to_rotvec, tilt_of
 from web.episode_store import Episode
 
@@ -86,7 +86,7 @@ def episode_plots(ep: Episode, *, joint: int = 0) -> list[PlotSpec]:
     out = []
     rpy = object_rpy_in_heading(ep)
     if rpy is not None:
-        out.append(PlotSpec("object_rpy", AXIS_LABEL, "deg",
+        out.append(PlotSpec("object_rpy", TITLE, "deg",
                             [Series(n, rpy[:, i]) for i, n in enumerate(("roll", "pitch", "yaw"))],
                             axis_label=f"deg, {FRAME}"))
     pe = palm_errors(ep)

@@ -14,7 +14,7 @@ import numpy as np
 from datagen.sim.rotations import heading_quat, quat_conj, quat_mul, quat_to_euler_xyz
 
 FRAME = "relative to the robot's heading frame"
-AXIS_LABEL = f"object roll / pitch / yaw {FRAME}"
+TITLE = f"object roll / pitch / yaw {FRAME}"
 
 
 def object_angles(root_quat: np.ndarray, object_quat: np.ndarray) -> np.ndarray:
