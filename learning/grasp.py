@@ -98,14 +98,6 @@ def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray
     return out
 
 
-def weld_wrench(model: mujoco.MjModel, data: mujoco.MjData, eq_id: int,
-                about: np.ndarray | None = None) -> tuple[float, float]:
-    """(force N, torque N·m) of one weld; see ``weld_wrenches``."""
-    pts = None if about is None else np.asarray(about, dtype=float).reshape(1, 3)
-    f, t = weld_wrenches(model, data, np.array([eq_id]), pts)[0]
-    return float(f), float(t)
-
-
 class GraspMonitor:
     """Tracks overload per hand and releases welds that exceed the grip.
 

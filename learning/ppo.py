@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -124,10 +124,6 @@ def run_record(checkpoint: Path) -> dict:
 def latest_checkpoint(run_dir: Path) -> Path | None:
     cps = sorted(run_dir.glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     return cps[-1] if cps else None
-
-
-def config_dict(cfg) -> dict:
-    return asdict(cfg)
 
 
 def update_with_threads(runner, threads: int) -> None:

@@ -1,7 +1,7 @@
 """Policy rollouts saved as haul datasets, so ``haul view ROLLOUTS --compare REFERENCE``
 shows what a policy did next to the demonstration it tracked.
 
-Each evaluated trial is recorded with Stage 1's own recorder (``datagen.demos.episode``)
+Each evaluated trial is recorded with Stage 1's own recorder (``datagen.demos.recorder``)
 from the carry scene's state, so a rollout has every column a generated
 demonstration has (robot, object, hands, feet, contacts, CoM, capture point,
 support margin) and loads with ``LeRobotDataset`` like one. Its
@@ -12,12 +12,12 @@ and start, and how the trial ended.
 from __future__ import annotations
 
 import shutil
-import types
 from pathlib import Path
 
 import numpy as np
 
-from datagen.demos.episode import _Contacts, _Recorder
+from datagen.dataset.provenance import HAUL_FORMAT, REPO_PREFIX, package_versions
+from datagen.demos.recorder import Contacts, EpisodeRecorder
 
 
 class RolloutRecorder:
@@ -25,8 +25,8 @@ class RolloutRecorder:
 
     def __init__(self, env, steps: int) -> None:
         self.env = env
-        self.recs = [_Recorder(steps + 1) for _ in range(env.num_envs)]
-        self.contacts = [_Contacts(sc) for sc in env.scenes]
+        self.recs = [EpisodeRecorder(steps + 1) for _ in range(env.num_envs)]
+        self.contacts = [Contacts(sc) for sc in env.scenes]
         self.k = np.zeros(env.num_envs, dtype=int)
 
     def record(self, alive: np.ndarray, targets: np.ndarray) -> None:
@@ -50,8 +50,7 @@ class RolloutRecorder:
     def frames(self, e: int, mass: float) -> dict[str, np.ndarray]:
         rec = self.recs[e]
         rec.truncate(max(int(self.k[e]), 1))
-        return rec.finish(self.env.scenes[e], self.env.build,
-                          types.SimpleNamespace(nominal_mass=mass))
+        return rec.finish(self.env.scenes[e], self.env.build, mass=mass)
 
 
 def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[dict, dict]],
@@ -61,7 +60,6 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
     from datagen.dataset.card import write_card
     from datagen.dataset.reader import read_jsonl, write_jsonl
     from datagen.dataset.writer import aggregate, swap_in, write_json, write_shard
-    from datagen.demos.generate import REPO_PREFIX, _versions
 
     out = Path(out)
     work = out.with_name(out.name + ".work")
@@ -88,8 +86,8 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
     meta = staging / "meta"
     write_jsonl(meta / "haul_episodes.jsonl", rows)
     write_json(meta / "haul.json", {
-        "format": "haul-dataset/1", "kind": "policy-rollouts", "policy": policy,
-        "reference_dataset": str(Path(reference).resolve()), "versions": _versions(),
+        "format": HAUL_FORMAT, "kind": "policy-rollouts", "policy": policy,
+        "reference_dataset": str(Path(reference).resolve()), "versions": package_versions(),
         "complete": True,
     })
     src_objects = Path(reference) / "meta" / "objects"

@@ -106,11 +106,6 @@ def disk(name: str, center, axis, od: float, thickness: float, bore: float = 0.0
     return tube(name, a, b, od)
 
 
-def rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
 def quat_from_matrix(r: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a rotation matrix, with w >= 0."""
     from scipy.spatial.transform import Rotation

@@ -164,6 +164,3 @@ def _shift(i_c: np.ndarray, m: float, d: np.ndarray) -> np.ndarray:
     """Parallel-axis theorem: inertia about a point displaced by ``-d`` from the CoM."""
     return i_c + m * (np.dot(d, d) * np.eye(3) - np.outer(d, d))
 
-
-def scaled_inertia(inertia: np.ndarray, old_mass: float, new_mass: float) -> np.ndarray:
-    return inertia * (new_mass / old_mass)

@@ -41,6 +41,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from datagen.dataset.provenance import HAUL_FORMAT, package_versions
 from datagen.dataset.reader import NO_OBJECT, DatasetError, open_dataset, write_jsonl
 from datagen.sim import g1
 from datagen.sim.rotations import quat_normalize, quat_rotate_inverse, quat_slerp, yaw_of
@@ -155,13 +156,6 @@ def body_kinematics(root_pose: np.ndarray, joint_pos: np.ndarray, *, qvel: np.nd
         out["robot_com"][t] = d.subtree_com[rig.pelvis_id]
         out["robot_com_vel"][t] = d.subtree_linvel[rig.pelvis_id]
     return out
-
-
-def mjlab_body_names() -> list[str]:
-    """mjlab's G1 body order (its MJCF's, pelvis first): the npz body axis."""
-    from datagen.sim.kinematics import robot_body_names
-
-    return robot_body_names()
 
 
 # -- export -----------------------------------------------------------------------
@@ -358,7 +352,6 @@ def import_motions(path: str | Path, out: str | Path, *, fmt: str,
     from datagen.dataset.card import write_card
     from datagen.dataset.ops import quiet_tools
     from datagen.dataset.writer import FPS, aggregate, swap_in, write_json, write_shard
-    from datagen.demos.generate import _versions
 
     _check_format(fmt)
     src = Path(path)
@@ -394,9 +387,9 @@ def import_motions(path: str | Path, out: str | Path, *, fmt: str,
         meta = staging / "meta"
         write_jsonl(meta / "haul_episodes.jsonl", episodes)
         write_json(meta / "haul.json", {
-            "format": "haul-dataset/1", "recipe": None, "seed": None,
+            "format": HAUL_FORMAT, "recipe": None, "seed": None,
             "episodes_requested": len(episodes), "complete": True,
-            "versions": _versions(),
+            "versions": package_versions(),
             "source": f"imported from {len(files)} {fmt} file(s) at {src}",
             "generation": {"imported": len(episodes), "wall_s": time.perf_counter() - t0},
         })

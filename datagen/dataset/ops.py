@@ -25,13 +25,12 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from datagen.dataset.provenance import HAUL_FORMAT
 from datagen.dataset.reader import Dataset, DatasetError, open_dataset, write_jsonl
 
 log = logging.getLogger(__name__)
 
 WHERE_KEYS = ("object", "mass")
-SPLIT_NAMES = ("train", "validation")
-WHERE_NAMES = ("selected", "rest")
 
 
 @dataclass(frozen=True)
@@ -116,7 +115,7 @@ def _finish(src: list[Dataset], dst: Path, episodes: list[dict], *, source: str)
         e["episode_index"] = i
         out_eps.append(e)
     write_jsonl(meta / "haul_episodes.jsonl", out_eps)
-    base = dict(src[0].haul) if src[0].haul else {"format": "haul-dataset/1"}
+    base = dict(src[0].haul) if src[0].haul else {"format": HAUL_FORMAT}
     if len(src) > 1:
         recipes = [d.haul.get("recipe") for d in src]
         if any(r != recipes[0] for r in recipes):

@@ -22,7 +22,6 @@ from datagen.dataset.errors import DatasetError
 
 log = logging.getLogger(__name__)
 
-HAUL_FORMAT = "haul-dataset/1"
 NO_OBJECT = "none"
 
 

@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.dataset.provenance import HAUL_FORMAT, REPO_PREFIX, package_versions
 from datagen.demos.errors import DemoError
 from datagen.demos.recipe import Recipe, parse_recipe, recipe_summary
 
 log = logging.getLogger(__name__)
 
-REPO_PREFIX = "haul"
 
 
 class GenerateError(DemoError):
@@ -192,19 +192,6 @@ class Summary:
         return "\n".join(lines)
 
 
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for pkg in ("haul", "lerobot", "mujoco", "mink", "holosoma-inference", "onnxruntime",
-                "numpy", "coacd", "trimesh"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "unknown"
-    return out
-
-
 class _Executor:
     """Serial, process-pool or Ray execution of attempts, in submission order."""
 
@@ -307,13 +294,13 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
         episodes.append(e)
     write_jsonl(meta / "haul_episodes.jsonl", episodes)
     write_json(meta / "haul.json", {
-        "format": "haul-dataset/1",
+        "format": HAUL_FORMAT,
         "recipe": {"name": recipe.name, "digest": recipe.digest, "source": recipe.source},
         "recipe_resolved": recipe_summary(recipe),
         "seed": recipe.seed,
         "episodes_requested": target,
         "complete": len(infos) >= target,
-        "versions": _versions(),
+        "versions": package_versions(),
         "generation": stats,
     })
     (staging / "recipe.toml").write_text(recipe.source)

@@ -238,9 +238,6 @@ class Recipe:
     def digest(self) -> str:
         return hashlib.sha256(self.source.encode()).hexdigest()[:16]
 
-    def with_overrides(self, **kw) -> Recipe:
-        return dataclasses.replace(self, **kw)
-
 
 def _convert(tp, value, where: str):
     origin = typing.get_origin(tp)

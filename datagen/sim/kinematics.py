@@ -59,17 +59,3 @@ def _posed(rig: Rig, root_pose: np.ndarray, joint_pos: np.ndarray):
         mujoco.mj_kinematics(m, d)
         yield t, d
 
-
-def site_poses(root_pose: np.ndarray, joint_pos: np.ndarray, sites: list[str], *,
-               rig: Rig | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """World positions (T, S, 3) and rotation matrices (T, S, 3, 3) of sites."""
-    rig = rig or robot_rig()
-    m = rig.model
-    ids = [m.site(s).id for s in sites]
-    T = len(np.atleast_2d(root_pose))
-    pos = np.empty((T, len(ids), 3))
-    mat = np.empty((T, len(ids), 3, 3))
-    for t, d in _posed(rig, root_pose, joint_pos):
-        pos[t] = d.site_xpos[ids]
-        mat[t] = d.site_xmat[ids].reshape(-1, 3, 3)
-    return pos, mat

@@ -32,7 +32,10 @@ class RobotState:
     root_lin_vel: np.ndarray | None = None  # (N, 3) world
 
 
-def _batched_session(path, input_name: str, output_name: str):
+def batched_session(path, input_name: str, output_name: str):
+    """An onnxruntime session of the ONNX MLP at ``path`` with the batch dimension
+    of ``input_name`` and ``output_name`` made symbolic, so N envs run in one call
+    (one intra-op thread: the simulation threads own the cores)."""
     import onnx
     import onnxruntime as ort
 
@@ -68,7 +71,7 @@ class LocomotionPolicy:
         self.num_envs = num_envs
         self.arm_mask = arm_mask
         self.control_dt = control_dt
-        self._session = _batched_session(
+        self._session = batched_session(
             self.config.onnx_path, self.config.input_name, self.config.output_name
         )
         self._mask = np.ones(g1.NUM_JOINTS)
@@ -83,10 +86,6 @@ class LocomotionPolicy:
              ranges.get("ang_vel_yaw", (0, np.inf))[1]]
         )
         self.reset()
-
-    @property
-    def command_range(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._cmd_lo.copy(), self._cmd_hi.copy()
 
     def reset(self, env_ids: np.ndarray | None = None) -> None:
         n = self.num_envs

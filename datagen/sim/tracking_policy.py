@@ -147,7 +147,7 @@ class TrackingPolicy:
     def __init__(self, path: str | Path, *, num_envs: int = 1) -> None:
         import onnx
 
-        from datagen.sim.locomotion import _batched_session
+        from datagen.sim.locomotion import batched_session
 
         path = Path(path)
         if not path.is_file():
@@ -176,7 +176,7 @@ class TrackingPolicy:
         self.kd = _floats(meta, "kd", n, path)
         self.default = _floats(meta, "default_joint_pos", n, path)
         self.scale = _floats(meta, "action_scale", n, path)
-        self.session = _batched_session(path, "obs", "actions")
+        self.session = batched_session(path, "obs", "actions")
         self.num_envs = num_envs
         self.last_action = np.zeros((num_envs, n))
 
