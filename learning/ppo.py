@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-import copy
+import dataclasses
+import functools
+import importlib.util
 import json
 import logging
+import sys
+import types
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,36 +34,100 @@ class PPOConfig:
     seed: int = 0
 
 
+@functools.cache
+def mjlab_rl_config() -> types.ModuleType:
+    """mjlab's rsl-rl configuration dataclasses (``mjlab/rl/config.py``).
+
+    The module is plain dataclasses, but importing it through its package
+    imports all of mjlab and MuJoCo Warp (≈ 13 s here), so it is loaded from its
+    file on its own."""
+    if "mjlab.rl.config" in sys.modules:
+        return sys.modules["mjlab.rl.config"]
+    spec = importlib.util.find_spec("mjlab")
+    if spec is None or not spec.submodule_search_locations:
+        raise ModuleNotFoundError("mjlab is not installed; haul's rsl-rl config needs it")
+    path = Path(next(iter(spec.submodule_search_locations))) / "rl" / "config.py"
+    name = "haul_mjlab_rl_config"
+    mspec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(mspec)
+    sys.modules[name] = module
+    mspec.loader.exec_module(module)
+    return module
+
+
+def runner_config(cfg: PPOConfig):
+    """haul's PPO recipe as mjlab's ``RslRlOnPolicyRunnerCfg``."""
+    rl = mjlab_rl_config()
+    model = {"hidden_dims": tuple(cfg.hidden_dims), "activation": "elu",
+             "obs_normalization": True}
+    return rl.RslRlOnPolicyRunnerCfg(
+        seed=cfg.seed,
+        num_steps_per_env=cfg.num_steps_per_env,
+        save_interval=cfg.save_interval,
+        obs_groups={"actor": ("actor",), "critic": ("critic",)},
+        logger="tensorboard",
+        actor=rl.RslRlModelCfg(**model, distribution_cfg={
+            "class_name": "GaussianDistribution", "init_std": cfg.init_std,
+            "std_type": "scalar"}),
+        critic=rl.RslRlModelCfg(**model),
+        algorithm=rl.RslRlPpoAlgorithmCfg(
+            class_name="learning.runner:HaulPPO",
+            num_learning_epochs=cfg.num_learning_epochs,
+            num_mini_batches=cfg.num_mini_batches,
+            learning_rate=cfg.learning_rate,
+            schedule="adaptive",
+            gamma=cfg.gamma,
+            lam=cfg.lam,
+            entropy_coef=cfg.entropy_coef,
+            desired_kl=cfg.desired_kl,
+            max_grad_norm=1.0,
+            value_loss_coef=1.0,
+            use_clipped_value_loss=True,
+            clip_param=cfg.clip_param,
+        ),
+    )
+
+
+# The keys of mjlab's runner config that rsl-rl's OnPolicyRunner reads; the
+# rest (experiment and run names, resume, wandb, action clipping) are read by
+# mjlab's own train and play scripts.
+RSL_RL_RUNNER_KEYS = ("seed", "num_steps_per_env", "save_interval", "obs_groups", "logger",
+                      "actor", "critic", "algorithm")
+
+
 def runner_cfg(cfg: PPOConfig) -> dict:
-    model = {"class_name": "MLPModel", "hidden_dims": list(cfg.hidden_dims),
-             "activation": "elu", "obs_normalization": True}
-    actor = dict(model, distribution_cfg={"class_name": "GaussianDistribution",
-                                          "init_std": cfg.init_std, "std_type": "scalar"})
-    return {
-        "seed": cfg.seed,
-        "num_steps_per_env": cfg.num_steps_per_env,
-        "save_interval": cfg.save_interval,
-        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
-        "logger": "tensorboard",
-        "multi_gpu": None,
-        "actor": actor,
-        "critic": copy.deepcopy(model),
-        "algorithm": {
-            "class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
-            "num_mini_batches": cfg.num_mini_batches, "learning_rate": cfg.learning_rate,
-            "schedule": "adaptive", "gamma": cfg.gamma, "lam": cfg.lam,
-            "entropy_coef": cfg.entropy_coef, "desired_kl": cfg.desired_kl,
-            "max_grad_norm": 1.0, "value_loss_coef": 1.0, "use_clipped_value_loss": True,
-            "clip_param": cfg.clip_param,
-        },
-    }
+    """The ``train_cfg`` dict rsl-rl's runner takes, from :func:`runner_config`."""
+    full = _lists(dataclasses.asdict(runner_config(cfg)))
+    out = {k: full[k] for k in RSL_RL_RUNNER_KEYS}
+    out["multi_gpu"] = None
+    for key in ("actor", "critic"):
+        # rsl-rl's MLPModel takes no CNN or RNN options, and no distribution
+        # for a deterministic output (as mjlab's runner strips them).
+        m = out[key]
+        for opt in ("cnn_cfg", "distribution_cfg"):
+            if m[opt] is None:
+                del m[opt]
+        if m["rnn_type"] is None:
+            for opt in ("rnn_type", "rnn_hidden_dim", "rnn_num_layers"):
+                del m[opt]
+    return out
+
+
+def _lists(x):
+    """Tuples as lists, in nested dicts, as rsl-rl's configs are written."""
+    if isinstance(x, dict):
+        return {k: _lists(v) for k, v in x.items()}
+    if isinstance(x, tuple | list):
+        return [_lists(v) for v in x]
+    return x
 
 
 def make_runner(env, cfg: PPOConfig, log_dir: Path, *, zero_last_layer: bool,
                 device: str = "cpu"):
-    from rsl_rl.runners import OnPolicyRunner
+    """A :class:`learning.runner.HaulRunner` on ``env`` with haul's config."""
+    from learning.runner import HaulRunner
 
-    runner = OnPolicyRunner(env, runner_cfg(cfg), log_dir=str(log_dir), device=device)
+    runner = HaulRunner(env, runner_cfg(cfg), log_dir=str(log_dir), device=device)
     if zero_last_layer:
         zero_actor_output(runner)
     return runner
@@ -91,19 +159,6 @@ def reset_learning_rate(runner, lr: float) -> None:
         g["lr"] = lr
 
 
-def learn(runner, iterations: int) -> None:
-    """``runner.learn`` without rsl-rl's own checkpoint saves: haul saves
-    model_<iterations>.pt itself. rsl-rl numbers its files by its own counter,
-    which lags haul's after a resume or ``--init-from``, so its saves landed on
-    the names of earlier haul checkpoints and overwrote them with later weights
-    (until session 5, when only new names were cleaned up)."""
-    runner.save = lambda *args, **kwargs: None
-    try:
-        runner.learn(iterations)
-    finally:
-        del runner.save  # the class's own save again
-
-
 def save_run_meta(run_dir: Path, meta: dict) -> None:
     (run_dir / "haul_run.json").write_text(json.dumps(meta, indent=2, default=str))
 
@@ -127,22 +182,6 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 
 def update_with_threads(runner, threads: int) -> None:
-    """Run PPO's update on ``threads`` torch threads and the rollout on one.
-
-    During the rollout the simulation threads own the cores and a torch pool
-    only contends with them; during the update the simulation is idle and the
-    backward passes of two 512-256-128 MLPs are the whole cost (measured on 2
-    cores: 0.30 s an iteration on two threads, 0.54 s on one)."""
-    import functools
-
-    update = runner.alg.update
-
-    @functools.wraps(update)
-    def threaded_update(*args, **kwargs):
-        torch.set_num_threads(threads)
-        try:
-            return update(*args, **kwargs)
-        finally:
-            torch.set_num_threads(1)
-
-    runner.alg.update = threaded_update
+    """Run PPO's updates on ``threads`` torch threads and rollouts on one
+    (see :class:`learning.runner.HaulPPO`)."""
+    runner.alg.update_threads = threads

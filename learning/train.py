@@ -42,7 +42,6 @@ from learning.motion import load_motions
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
-    learn,
     make_runner,
     reset_learning_rate,
     run_record,
@@ -365,7 +364,7 @@ def train(kind: str, *, dataset: Path, out: Path, iterations: int, envs: int = 3
         if frozen:
             n = min(n, warmup - it_now)
         set_actor_trainable(runner, not frozen)
-        learn(runner, n)
+        runner.learn(n)
         done += n
         if frozen and start_it + done >= warmup:
             reset_learning_rate(runner, ppo.learning_rate)

@@ -35,7 +35,6 @@ from learning.motion import Motion
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
-    learn,
     make_runner,
     reset_learning_rate,
     save_run_meta,
@@ -275,7 +274,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             set_actor_trainable(runner, not frozen)
             t_chunk = time.perf_counter()
             with contextlib.redirect_stdout(rsl_log):
-                learn(runner, n)
+                runner.learn(n)
             done += n
             rate = n * ppo.num_steps_per_env * envs / (time.perf_counter() - t_chunk)
             runner.save(str(out / f"model_{start_it + done}.pt"))
