@@ -209,6 +209,50 @@ def _T(p, q) -> np.ndarray:
     return pose_matrix(p, q)
 
 
+ARM_IDX = list(g1.ARM_JOINTS)
+
+
+@dataclass
+class PhaseState:
+    """What the hand script carries from one control step to the next.
+
+    Targets are palm-site poses per side (4x4, world); object poses are
+    (position, quaternion wxyz), world."""
+
+    hands_closed: bool
+    # Palm poses in the object frame from the moment the hands closed; empty
+    # until then, when the build's nominal grasp frames stand in.
+    grasp_rel: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    last_targets: dict[str, np.ndarray] | None = None
+    reach_from: dict[str, np.ndarray] | None = None  # the targets as the reach began
+    grasp: dict[str, np.ndarray] | None = None  # the grasp sites as the reach began
+    close_at: tuple[np.ndarray, np.ndarray] | None = None  # the object as the hands closed
+    lift_from: tuple[np.ndarray, np.ndarray] | None = None  # the object as the lift began
+    place_from: tuple[np.ndarray, np.ndarray] | None = None  # the carry pose as the place began
+    free_from: dict[str, np.ndarray] | None = None  # the targets as the retreat began
+
+
+@dataclass
+class _EpisodeSim:
+    """One episode's simulation: the scene, its data and its controllers."""
+
+    ep: EpisodePlan
+    build: object
+    scene: Scene
+    data: mujoco.MjData
+    tracker: CommandTracker
+    ik: BimanualIK
+    contacts: Contacts
+    stand_place: tuple[np.ndarray, np.ndarray] | None
+
+
+def phase_progress(phase: np.ndarray) -> list[float]:
+    """Per control step, the fraction of its phase done by the end of the step."""
+    start = {int(p): int(np.nonzero(phase == p)[0][0]) for p in np.unique(phase)}
+    length = {p: int(np.sum(phase == p)) for p in start}
+    return [(k - start[int(p)] + 1) / max(length[int(p)], 1) for k, p in enumerate(phase)]
+
+
 class EpisodeRunner:
     """Runs planned episodes; reusable across episodes of one recipe in one process."""
 
@@ -223,7 +267,43 @@ class EpisodeRunner:
 
     def run(self, ep: EpisodePlan, build) -> EpisodeResult:
         t_wall = time.perf_counter()
-        recipe = self.recipe
+        sim = self._start(ep, build)
+        rig, d = sim.scene.rig, sim.data
+        rec = EpisodeRecorder(ep.steps)
+        state = PhaseState(hands_closed=ep.mode == "start-grasped")
+        progress = phase_progress(ep.phase)
+        physics_steps = 0
+        ik_err_max = 0.0
+        for k in range(ep.steps):
+            ph = int(ep.phase[k])
+            name = PHASES[ph]
+            root = rig.root_pose(d)
+            hp, hq = _heading_pose(root[0], root[1], float(yaw_of(root[3:7])))
+            self._hands(sim, state, name)
+            targets = self._targets(sim, state, name, progress[k], hp, hq)
+            state.last_targets = targets
+            joint_targets, ik_err = self._control(sim, k, root, targets)
+            if ik_err is not None:
+                if name in ("carry", "lift", "place") or ep.mode == "start-grasped":
+                    ik_err_max = max(ik_err_max, ik_err)
+                rec.ik_error[k] = ik_err
+            else:
+                rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
+            self._record(sim, rec, k, ph, state, targets, joint_targets)
+            physics_steps += self._step(sim, joint_targets)
+            rec.torque[k] = rig.joint_torques(d)
+            if not np.isfinite(d.qpos).all():
+                rec.truncate(k + 1)
+                break
+        frames = rec.finish(sim.scene, build, mass=ep.nominal_mass)
+        figures = {"ik_error_max_carry": float(ik_err_max)}
+        wall = time.perf_counter() - t_wall
+        return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
+                             physics_steps)
+
+    # -- the episode's start ----------------------------------------------------
+    def _start(self, ep: EpisodePlan, build) -> _EpisodeSim:
+        """The scene at the episode's first step, with fresh controllers."""
         if ep.mode == "pick-and-place":
             obj_pos, obj_quat = ep.rest_poses[0]
         else:
@@ -241,187 +321,205 @@ class EpisodeRunner:
         d.qpos[oq:oq + 3] = obj_pos
         d.qpos[oq + 3:oq + 7] = obj_quat
         mujoco.mj_forward(m, d)
-
-        loco = self.loco
-        loco.reset()
-        tracker = CommandTracker(1, dt=CONTROL_DT)
-        ik = BimanualIK(rig, self.ik_config, dt=CONTROL_DT)
-        arm_idx = list(g1.ARM_JOINTS)
-        arm_dofs = rig.qvel_adr[arm_idx]
-        contacts = Contacts(scene)
-
-        grasp_rel: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.loco.reset()
+        sim = _EpisodeSim(
+            ep=ep, build=build, scene=scene, data=d,
+            tracker=CommandTracker(1, dt=CONTROL_DT),
+            ik=BimanualIK(rig, self.ik_config, dt=CONTROL_DT),
+            contacts=Contacts(scene),
+            stand_place=ep.rest_poses[1] if len(ep.rest_poses) > 1 else None,
+        )
         if ep.mode == "start-grasped":
-            # Put the arms on the carry pose before the first step, then close.
-            targets = self._object_palm_targets(build, obj_pos, obj_quat, None)
-            for _ in range(60):
-                ik.solve(d.qpos, targets)
-            q = d.qpos.copy()
-            q[rig.qpos_adr[arm_idx]] = ik.arm_q
-            d.qpos[:] = q
-            d.ctrl[rig.ctrl_idx[arm_idx]] = ik.arm_q
-            mujoco.mj_forward(m, d)
-            # The object goes where the hands really are (each palm on its
-            # grasp frame, averaged), and the carry targets stay the nominal
-            # grasp frames: a carry pose the arms cannot reach stays an IK error.
-            ests = []
-            for i, s in enumerate(SIDES):
-                pp, pq = site_pose(d, rig.palm_site_ids[i])
-                gp, gq = build.grasp_frames[s]
-                gq_inv = gq * np.array([1, -1, -1, -1])
-                oq_est = quat_mul(pq, gq_inv)
-                ests.append((pp - quat_rotate(oq_est, gp), oq_est))
-            d.qpos[oq:oq + 3] = (ests[0][0] + ests[1][0]) / 2
-            d.qpos[oq + 3:oq + 7] = quat_slerp(ests[0][1], ests[1][1], 0.5)
-            mujoco.mj_forward(m, d)
-            close_hands(scene, d)
-            grasp_rel = {}
-        ik.set_posture(d.qpos.copy())
+            self._grasp_at_start(sim, obj_pos, obj_quat)
+        sim.ik.set_posture(d.qpos.copy())
+        return sim
 
-        T = ep.steps
-        rec = EpisodeRecorder(T)
-        ref = ep.reference
-        phase = ep.phase
-        stand_place = ep.rest_poses[1] if len(ep.rest_poses) > 1 else None
-        phase_start = {int(p): int(np.nonzero(phase == p)[0][0]) for p in np.unique(phase)}
-        phase_len = {p: int(np.sum(phase == p)) for p in phase_start}
-        hands_closed = ep.mode == "start-grasped"
-        physics_steps = 0
-        seg_targets: dict = {}
-        ik_err_max = 0.0
-        last_targets = None
-        free_from: dict | None = None
-        for k in range(T):
-            ph = int(phase[k])
-            name = PHASES[ph]
-            tau = (k - phase_start[ph] + 1) / max(phase_len[ph], 1)
-            root = rig.root_pose(d)
-            hp, hq = _heading_pose(root[0], root[1], float(yaw_of(root[3:7])))
-            # -- hand script ------------------------------------------------
-            if name == "close" and not hands_closed:
-                close_hands(scene, d)
-                grasp_rel = self._palm_in_object(scene, d)
-                hands_closed = True
-            if name == "release" and hands_closed:
-                open_hands(scene, d)
-                hands_closed = False
-            if name in ("settle", "approach") and ep.mode == "pick-and-place":
-                targets = self._free_targets(hp, hq)
-            elif name == "reach":
-                if "reach_from" not in seg_targets:
-                    seg_targets["reach_from"] = last_targets or self._free_targets(hp, hq)
-                if "grasp" not in seg_targets:
-                    # Frozen at the start of the reach: the hands go where the
-                    # object was, and a knocked object shows up as IK error.
-                    seg_targets["grasp"] = {s: _T(*site_pose(d, scene.grasp_site_ids[i]))
-                                            for i, s in enumerate(SIDES)}
-                grasp = seg_targets["grasp"]
-                back = quat_rotate(hq, np.array([-recipe.task.pregrasp_offset, 0, 0]))
-                pre = {s: grasp[s].copy() for s in SIDES}
-                for s in SIDES:
-                    pre[s][:3, 3] += back
-                if tau < 0.6:
-                    targets = _blend(seg_targets["reach_from"], pre, _smooth(tau / 0.6))
-                else:
-                    targets = _blend(pre, grasp, _smooth((tau - 0.6) / 0.4))
-            elif name == "close":
-                # Hold the chain as it closed: the targets become the palms'
-                # poses on the object, so the two arms do not fight the weld.
-                if "close_at" not in seg_targets:
-                    seg_targets["close_at"] = (d.xpos[scene.object_body].copy(),
-                                               d.xquat[scene.object_body].copy())
-                targets = self._object_palm_targets(build, *seg_targets["close_at"], grasp_rel)
-            elif name in ("lift", "carry", "place") or (name in ("settle", "end")
-                                                        and ep.mode == "start-grasped"):
-                cp, cq = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
-                if name == "lift":
-                    if "lift_from" not in seg_targets:
-                        seg_targets["lift_from"] = (d.xpos[scene.object_body].copy(),
-                                                    d.xquat[scene.object_body].copy())
-                    p0, q0 = seg_targets["lift_from"]
-                    s_ = _smooth(tau)
-                    op, oqq = p0 + s_ * (cp - p0), quat_slerp(q0, cq, s_)
-                elif name == "place":
-                    if "place_from" not in seg_targets:
-                        seg_targets["place_from"] = (cp, cq)
-                    p0, q0 = seg_targets["place_from"]
-                    p1, q1 = stand_place
-                    s_ = _smooth(tau / 0.7)
-                    op, oqq = p0 + s_ * (p1 - p0), quat_slerp(q0, q1, s_)
-                else:
-                    op, oqq = cp, cq
-                targets = self._object_palm_targets(build, op, oqq, grasp_rel)
-            elif name == "release":
-                targets = last_targets
-            else:  # retreat / end after a release
-                if free_from is None:
-                    free_from = last_targets
-                back = quat_rotate(hq, np.array([-recipe.task.pregrasp_offset, 0, 0]))
-                pulled = {s: free_from[s].copy() for s in SIDES}
-                for s in SIDES:
-                    pulled[s][:3, 3] += back
-                if name == "retreat" and tau < 0.3:
-                    targets = _blend(free_from, pulled, _smooth(tau / 0.3))
-                else:
-                    w = _smooth((tau - 0.3) / 0.7) if name == "retreat" else 1.0
-                    targets = _blend(pulled, self._free_targets(hp, hq), w)
-            last_targets = targets
-            # -- controllers --------------------------------------------------
-            state = RobotState(
-                joint_pos=rig.joint_pos(d)[None], joint_vel=rig.joint_vel(d)[None],
-                root_quat=root[None, 3:7], root_ang_vel=rig.root_ang_vel_body(d)[None],
-                root_lin_vel=rig.root_lin_vel_world(d)[None],
-            )
-            # The policy answers a command change about a quarter second late;
-            # feeding the reference velocity that far ahead stops it on the mark.
-            ahead = ref.velocity[min(k + _LOOKAHEAD, T - 1)]
-            cmd = tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
+    def _grasp_at_start(self, sim: _EpisodeSim, obj_pos: np.ndarray,
+                        obj_quat: np.ndarray) -> None:
+        """Put the arms on the carry pose before the first step, then close."""
+        scene, d, ik, build = sim.scene, sim.data, sim.ik, sim.build
+        rig = scene.rig
+        m = rig.model
+        targets = self._object_palm_targets(build, obj_pos, obj_quat, None)
+        for _ in range(60):
+            ik.solve(d.qpos, targets)
+        q = d.qpos.copy()
+        q[rig.qpos_adr[ARM_IDX]] = ik.arm_q
+        d.qpos[:] = q
+        d.ctrl[rig.ctrl_idx[ARM_IDX]] = ik.arm_q
+        mujoco.mj_forward(m, d)
+        # The object goes where the hands really are (each palm on its
+        # grasp frame, averaged), and the carry targets stay the nominal
+        # grasp frames: a carry pose the arms cannot reach stays an IK error.
+        ests = []
+        for i, s in enumerate(SIDES):
+            pp, pq = site_pose(d, rig.palm_site_ids[i])
+            gp, gq = build.grasp_frames[s]
+            gq_inv = gq * np.array([1, -1, -1, -1])
+            oq_est = quat_mul(pq, gq_inv)
+            ests.append((pp - quat_rotate(oq_est, gp), oq_est))
+        oq = scene.object_qpos_adr
+        d.qpos[oq:oq + 3] = (ests[0][0] + ests[1][0]) / 2
+        d.qpos[oq + 3:oq + 7] = quat_slerp(ests[0][1], ests[1][1], 0.5)
+        mujoco.mj_forward(m, d)
+        close_hands(scene, d)
+
+    # -- the hand script --------------------------------------------------------
+    def _hands(self, sim: _EpisodeSim, state: PhaseState, name: str) -> None:
+        """Close the hands (grasp welds on) in the close phase, open them in the release."""
+        if name == "close" and not state.hands_closed:
+            close_hands(sim.scene, sim.data)
+            state.grasp_rel = self._palm_in_object(sim.scene, sim.data)
+            state.hands_closed = True
+        if name == "release" and state.hands_closed:
+            open_hands(sim.scene, sim.data)
+            state.hands_closed = False
+
+    def _targets(self, sim: _EpisodeSim, state: PhaseState, name: str, tau: float,
+                 hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """The palm targets of phase ``name`` at progress ``tau`` through it."""
+        mode = sim.ep.mode
+        if name in ("settle", "approach") and mode == "pick-and-place":
+            return self._free_targets(hp, hq)
+        if name == "reach":
+            return self._reach_targets(sim, state, tau, hp, hq)
+        if name == "close":
+            # Hold the chain as it closed: the targets become the palms'
+            # poses on the object, so the two arms do not fight the weld.
+            if state.close_at is None:
+                state.close_at = self._object_pose(sim)
+            return self._object_palm_targets(sim.build, *state.close_at, state.grasp_rel)
+        if name in ("lift", "carry", "place") or (name in ("settle", "end")
+                                                  and mode == "start-grasped"):
+            return self._carry_targets(sim, state, name, tau, hp, hq)
+        if name == "release":
+            return state.last_targets
+        return self._retreat_targets(state, name, tau, hp, hq)
+
+    def _reach_targets(self, sim: _EpisodeSim, state: PhaseState, tau: float,
+                       hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """From the free hands to a pre-grasp pose behind the grasp, then onto it."""
+        if state.reach_from is None:
+            state.reach_from = state.last_targets or self._free_targets(hp, hq)
+        if state.grasp is None:
+            # Frozen at the start of the reach: the hands go where the
+            # object was, and a knocked object shows up as IK error.
+            state.grasp = {s: _T(*site_pose(sim.data, sim.scene.grasp_site_ids[i]))
+                           for i, s in enumerate(SIDES)}
+        grasp = state.grasp
+        back = quat_rotate(hq, np.array([-self.recipe.task.pregrasp_offset, 0, 0]))
+        pre = {s: grasp[s].copy() for s in SIDES}
+        for s in SIDES:
+            pre[s][:3, 3] += back
+        if tau < 0.6:
+            return _blend(state.reach_from, pre, _smooth(tau / 0.6))
+        return _blend(pre, grasp, _smooth((tau - 0.6) / 0.4))
+
+    def _carry_targets(self, sim: _EpisodeSim, state: PhaseState, name: str, tau: float,
+                       hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """The held object on the carry pose; lifted to it, or set down from it."""
+        ep = sim.ep
+        cp, cq = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
+        if name == "lift":
+            if state.lift_from is None:
+                state.lift_from = self._object_pose(sim)
+            p0, q0 = state.lift_from
+            s_ = _smooth(tau)
+            op, oqq = p0 + s_ * (cp - p0), quat_slerp(q0, cq, s_)
+        elif name == "place":
+            if state.place_from is None:
+                state.place_from = (cp, cq)
+            p0, q0 = state.place_from
+            p1, q1 = sim.stand_place
+            s_ = _smooth(tau / 0.7)
+            op, oqq = p0 + s_ * (p1 - p0), quat_slerp(q0, q1, s_)
+        else:
+            op, oqq = cp, cq
+        return self._object_palm_targets(sim.build, op, oqq, state.grasp_rel)
+
+    def _retreat_targets(self, state: PhaseState, name: str, tau: float,
+                         hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """After a release: pull the hands back off the object, then to the free pose."""
+        if state.free_from is None:
+            state.free_from = state.last_targets
+        free_from = state.free_from
+        back = quat_rotate(hq, np.array([-self.recipe.task.pregrasp_offset, 0, 0]))
+        pulled = {s: free_from[s].copy() for s in SIDES}
+        for s in SIDES:
+            pulled[s][:3, 3] += back
+        if name == "retreat" and tau < 0.3:
+            return _blend(free_from, pulled, _smooth(tau / 0.3))
+        w = _smooth((tau - 0.3) / 0.7) if name == "retreat" else 1.0
+        return _blend(pulled, self._free_targets(hp, hq), w)
+
+    @staticmethod
+    def _object_pose(sim: _EpisodeSim) -> tuple[np.ndarray, np.ndarray]:
+        ob = sim.scene.object_body
+        return sim.data.xpos[ob].copy(), sim.data.xquat[ob].copy()
+
+    # -- controllers, recording, physics ----------------------------------------
+    def _control(self, sim: _EpisodeSim, k: int, root: np.ndarray,
+                 targets: dict[str, np.ndarray]) -> tuple[np.ndarray, float | None]:
+        """Joint targets for step ``k`` (legs and waist from the policy, arms from
+        IK) and the palm IK error when IK ran this step."""
+        rig, d, ref, loco = sim.scene.rig, sim.data, sim.ep.reference, self.loco
+        state = RobotState(
+            joint_pos=rig.joint_pos(d)[None], joint_vel=rig.joint_vel(d)[None],
+            root_quat=root[None, 3:7], root_ang_vel=rig.root_ang_vel_body(d)[None],
+            root_lin_vel=rig.root_lin_vel_world(d)[None],
+        )
+        # The policy answers a command change about a quarter second late;
+        # feeding the reference velocity that far ahead stops it on the mark.
+        ahead = ref.velocity[min(k + _LOOKAHEAD, sim.ep.steps - 1)]
+        cmd = sim.tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
                                   root_pos=root[None, :3], ref_pose=ref.pose[k][None])
-            loco.set_command(cmd)
-            joint_targets = loco.act(state)[0]
-            if k % recipe.ik_every == 0:
-                arm_q = ik.solve(d.qpos, targets)
-                pe, _ = ik.errors(targets)
-                if name in ("carry", "lift", "place") or ep.mode == "start-grasped":
-                    ik_err_max = max(ik_err_max, pe)
-                rec.ik_error[k] = pe
-            else:
-                arm_q = ik.arm_q
-                rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
-            joint_targets[arm_idx] = arm_q
-            # -- record the observation at time t, with the action taken --------
-            # mj_step leaves body poses from before its last integration; bring
-            # them (and the CoM quantities) up to the recorded qpos/qvel.
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_comVel(m, d)
-            rec.observe(k, scene, d, contacts)
-            rec.action[k] = joint_targets
-            rec.command[k] = ref.velocity[k]
-            rec.policy_command[k] = loco.command[0]
-            rec.hands_closed[k] = hands_closed
-            rec.phase[k] = ph
-            rec.ref_pose[k] = ref.pose[k]
-            for i, s in enumerate(SIDES):
-                rec.targets[k, 7 * i:7 * i + 3] = targets[s][:3, 3]
-                rec.targets[k, 7 * i + 3:7 * i + 7] = mat_to_quat(targets[s][:3, :3])
-            rec.weld[k] = weld_errors(scene, d) if hands_closed else (0.0, 0.0)
-            # -- step -------------------------------------------------------------
-            rig.set_targets(d, joint_targets)
-            for _ in range(DECIMATION):
-                d.qfrc_applied[:] = 0.0
-                d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
-                mujoco.mj_step(m, d)
-            physics_steps += DECIMATION
-            rec.torque[k] = rig.joint_torques(d)
-            if not np.isfinite(d.qpos).all():
-                rec.truncate(k + 1)
-                break
-        frames = rec.finish(scene, build, mass=ep.nominal_mass)
-        figures = {"ik_error_max_carry": float(ik_err_max)}
-        wall = time.perf_counter() - t_wall
-        return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
-                             physics_steps)
+        loco.set_command(cmd)
+        joint_targets = loco.act(state)[0]
+        ik_err = None
+        if k % self.recipe.ik_every == 0:
+            arm_q = sim.ik.solve(d.qpos, targets)
+            ik_err, _ = sim.ik.errors(targets)
+        else:
+            arm_q = sim.ik.arm_q
+        joint_targets[ARM_IDX] = arm_q
+        return joint_targets, ik_err
+
+    def _record(self, sim: _EpisodeSim, rec: EpisodeRecorder, k: int, ph: int,
+                state: PhaseState, targets: dict[str, np.ndarray],
+                joint_targets: np.ndarray) -> None:
+        """Record the observation at step ``k`` with the action taken."""
+        scene, d, ref = sim.scene, sim.data, sim.ep.reference
+        m = scene.rig.model
+        # mj_step leaves body poses from before its last integration; bring
+        # them (and the CoM quantities) up to the recorded qpos/qvel.
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        rec.observe(k, scene, d, sim.contacts)
+        rec.action[k] = joint_targets
+        rec.command[k] = ref.velocity[k]
+        rec.policy_command[k] = self.loco.command[0]
+        rec.hands_closed[k] = state.hands_closed
+        rec.phase[k] = ph
+        rec.ref_pose[k] = ref.pose[k]
+        for i, s in enumerate(SIDES):
+            rec.targets[k, 7 * i:7 * i + 3] = targets[s][:3, 3]
+            rec.targets[k, 7 * i + 3:7 * i + 7] = mat_to_quat(targets[s][:3, :3])
+        rec.weld[k] = weld_errors(scene, d) if state.hands_closed else (0.0, 0.0)
+
+    @staticmethod
+    def _step(sim: _EpisodeSim, joint_targets: np.ndarray) -> int:
+        """One control step of physics, gravity compensated on the arms; the
+        number of physics steps taken."""
+        rig, d = sim.scene.rig, sim.data
+        m = rig.model
+        arm_dofs = rig.qvel_adr[ARM_IDX]
+        rig.set_targets(d, joint_targets)
+        for _ in range(DECIMATION):
+            d.qfrc_applied[:] = 0.0
+            d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
+            mujoco.mj_step(m, d)
+        return DECIMATION
 
     # -- targets ----------------------------------------------------------------
     @staticmethod
