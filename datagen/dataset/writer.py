@@ -94,64 +94,102 @@ def frame_arrays(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-_PATCHED = False
-
-
 def quiet_lerobot() -> None:
     """Keep lerobot's torchcodec fallback traceback and datasets' progress bars
-    out of haul's output, and skip lerobot's per-row image embedding when a
-    dataset has no image features."""
-    global _PATCHED
+    out of haul's output."""
     warnings.filterwarnings("ignore", message=".*torchcodec.*")
     for name in ("lerobot", "datasets", "torchcodec", "huggingface_hub"):
         logging.getLogger(name).setLevel(logging.ERROR)
-    if _PATCHED:
-        return
-    from lerobot.datasets import dataset_writer
-
     import datasets
 
     datasets.disable_progress_bars()
-    embed = dataset_writer.embed_images
-
-    def embed_if_images(ds):
-        # lerobot 0.6.1 maps every row through embed_table_storage even with
-        # no images (≈ 2 ms a frame here, the writer's ceiling); with no Image
-        # feature that map is the identity, so it is skipped.
-        if any(isinstance(f, datasets.Image) for f in ds.features.values()):
-            return embed(ds)
-        return ds
-
-    dataset_writer.embed_images = embed_if_images
-    _PATCHED = True
 
 
 def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray], task: str,
                 extra_features: dict | None = None, videos: dict | None = None) -> None:
     """Write one episode as a complete LeRobot dataset at ``shard_dir`` (atomically)."""
     quiet_lerobot()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     tmp = shard_dir.with_name(shard_dir.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
     feats = features()
     if extra_features:
         feats.update(extra_features)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=feats, root=tmp,
-                               robot_type=ROBOT_TYPE, use_videos=bool(videos))
     arrays = frame_arrays(frames)
-    n = len(frames["timestamp"])
+    if videos:
+        _write_with_videos(tmp, repo_id=repo_id, features=feats, arrays=arrays, task=task,
+                           videos=videos)
+    else:
+        _write_without_videos(tmp, repo_id=repo_id, features=feats, arrays=arrays, task=task)
+    os.replace(tmp, shard_dir)
+
+
+def _write_with_videos(root: Path, *, repo_id: str, features: dict,
+                       arrays: dict[str, np.ndarray], task: str, videos: dict) -> None:
+    """Through ``LeRobotDataset``'s frame-by-frame writer, which encodes the videos."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=features, root=root,
+                               robot_type=ROBOT_TYPE, use_videos=True)
+    n = len(arrays["action"])
     for i in range(n):
         frame = {k: v[i] for k, v in arrays.items()}
-        if videos:
-            for k, imgs in videos.items():
-                frame[k] = imgs[i]
+        for k, imgs in videos.items():
+            frame[k] = imgs[i]
         frame["task"] = task
         ds.add_frame(frame)
     ds.save_episode()
     ds.finalize()
-    os.replace(tmp, shard_dir)
+
+
+def _write_without_videos(root: Path, *, repo_id: str, features: dict,
+                          arrays: dict[str, np.ndarray], task: str) -> None:
+    """Through lerobot's metadata writer, with the frames written as one table.
+
+    ``LeRobotDataset.save_episode`` maps every row through image embedding
+    even when a dataset has no images (≈ 1.1 ms a frame here, the writer's
+    ceiling), and validates each frame as it is added. Here the episode is one
+    batch: lerobot computes its stats and writes its metadata, and the frame
+    table gets the schema lerobot derives from the features. The result equals
+    ``LeRobotDataset``'s column for column (tests/test_dataset_writer.py)."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import compute_episode_stats
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.feature_utils import get_hf_features_from_features
+
+    import datasets
+
+    meta = LeRobotDatasetMetadata.create(repo_id=repo_id, fps=FPS, features=features,
+                                         root=root, robot_type=ROBOT_TYPE, use_videos=False)
+    n = len(arrays["action"])
+    meta.save_episode_tasks([task])
+    values = {
+        "timestamp": np.arange(n) / FPS,
+        "frame_index": np.arange(n),
+        "episode_index": np.zeros(n, dtype=np.int64),
+        "index": np.arange(n),
+        "task_index": np.full(n, meta.get_task_index(task), dtype=np.int64),
+    }
+    for key, v in arrays.items():
+        # One-value features are stored as scalars (lerobot's datasets.Value).
+        values[key] = v.reshape(n) if tuple(meta.features[key]["shape"]) == (1,) else v
+    # In lerobot's feature order: the stats (and so the metadata columns) follow it.
+    episode = {key: values[key] for key in meta.features}
+    stats = compute_episode_stats(episode, meta.features)
+    hf_features = get_hf_features_from_features(meta.features)
+    table = datasets.Dataset.from_dict({k: episode[k] for k in hf_features},
+                                       features=hf_features, split="train")
+    path = root / meta.data_path.format(chunk_index=0, file_index=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrow = table.with_format("arrow")[:]
+    with pq.ParquetWriter(path, schema=arrow.schema, compression="snappy",
+                          use_dictionary=True) as writer:
+        writer.write_table(arrow)
+    meta.save_episode(0, n, [task], stats, {
+        "data/chunk_index": 0, "data/file_index": 0,
+        "dataset_from_index": 0, "dataset_to_index": n,
+    })
+    meta.finalize()
 
 
 def aggregate(shards: list[Path], out: Path, *, repo_id: str) -> Path:
