@@ -427,6 +427,11 @@ class TrackEnv:
         return (self.obs, torch.as_tensor(reward, dtype=torch.float32),
                 torch.as_tensor(done), extras)
 
+    def recent_episodes(self, n: int = 200) -> list[dict]:
+        """The last ``n`` ended episodes: their length (``length_s``) and whether
+        they ended in a fall (``fell``)."""
+        return self._ended[-n:]
+
     def _push(self) -> None:
         if not (self.cfg.randomize and not self.evaluate):
             return

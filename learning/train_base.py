@@ -152,7 +152,7 @@ def warm_start(env: TrackEnv, actor: torch.nn.Module, iterations: int, *, steps:
         stats.iterations += 1
         stats.env_steps += steps * n
         stats.loss = float(np.mean(losses[-4:]))
-        recent = env._ended[-200:]
+        recent = env.recent_episodes(200)
         stats.episode_length_s = (float(np.mean([x["length_s"] for x in recent]))
                                   if recent else float("nan"))
         if progress is not None:
@@ -290,7 +290,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
         lg = runner.logger
         rew = float(np.mean(lg.rewbuffer)) if len(lg.rewbuffer) else float("nan")
         ep_len = float(np.mean(lg.lenbuffer)) * 0.02 if len(lg.lenbuffer) else float("nan")
-        recent = env._ended[-200:]
+        recent = env.recent_episodes(200)
         fall = float(np.mean([x["fell"] for x in recent])) if recent else float("nan")
         it_total = start_it + done
         env_steps = int(ws.get("env_steps", 0)) + it_total * ppo.num_steps_per_env * envs

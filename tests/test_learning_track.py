@@ -211,6 +211,7 @@ def test_env_terminates_on_a_fall_and_resets(env):
     assert not extras["time_outs"][1]
     assert env.episode_length_buf.tolist() == [1, 0, 1]
     assert torch.isfinite(rew).all()
+    assert env.recent_episodes(1) == [{"length_s": 0.02, "fell": True}]
 
 
 def test_episode_times_out_at_the_reference_end(env):
