@@ -42,7 +42,6 @@ from learning.motion import load_motions
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
-    learn,
     make_runner,
     reset_learning_rate,
     set_actor_trainable,
@@ -408,7 +407,7 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
         if frozen:
             n = min(n, warmup - it_now)
         set_actor_trainable(runner, not frozen)
-        learn(runner, n)
+        runner.learn(n)
         done += n
         if frozen and start.iterations + done >= warmup:
             reset_learning_rate(runner, ppo.learning_rate)

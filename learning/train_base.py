@@ -34,7 +34,6 @@ from learning.motion import Motion
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
-    learn,
     make_runner,
     reset_learning_rate,
     set_actor_trainable,
@@ -152,7 +151,7 @@ def warm_start(env: TrackEnv, actor: torch.nn.Module, iterations: int, *, steps:
         stats.iterations += 1
         stats.env_steps += steps * n
         stats.loss = float(np.mean(losses[-4:]))
-        recent = env._ended[-200:]
+        recent = env.recent_episodes(200)
         stats.episode_length_s = (float(np.mean([x["length_s"] for x in recent]))
                                   if recent else float("nan"))
         if progress is not None:
@@ -273,7 +272,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
             set_actor_trainable(runner, not frozen)
             t_chunk = time.perf_counter()
             with contextlib.redirect_stdout(rsl_log):
-                learn(runner, n)
+                runner.learn(n)
             done += n
             rate = n * ppo.num_steps_per_env * envs / (time.perf_counter() - t_chunk)
             runner.save(str(out / f"model_{start_it + done}.pt"))
@@ -289,7 +288,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
         lg = runner.logger
         rew = float(np.mean(lg.rewbuffer)) if len(lg.rewbuffer) else float("nan")
         ep_len = float(np.mean(lg.lenbuffer)) * 0.02 if len(lg.lenbuffer) else float("nan")
-        recent = env._ended[-200:]
+        recent = env.recent_episodes(200)
         fall = float(np.mean([x["fell"] for x in recent])) if recent else float("nan")
         it_total = start_it + done
         env_steps = int(ws.get("env_steps", 0)) + it_total * ppo.num_steps_per_env * envs

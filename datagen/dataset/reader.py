@@ -33,7 +33,6 @@ if TYPE_CHECKING:  # lerobot (and torch with it) is imported only when a dataset
 
 log = logging.getLogger(__name__)
 
-HAUL_FORMAT = "haul-dataset/1"
 NO_OBJECT = "none"
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from datagen.demos.recorder import Contacts
 from datagen.sim import g1
 from datagen.sim.command_tracking import CommandTracker
 from datagen.sim.ik import BimanualIK, IKConfig, pose_matrix
@@ -101,24 +102,6 @@ def _object_pose(build, cand: dict[str, Any], hands: np.ndarray) -> tuple[np.nda
     return hands - mid, quat
 
 
-def _robot_contact_depth(scene, data: mujoco.MjData, hands_bodies: set[int]) -> float:
-    """Deepest object-robot penetration (m), hands excluded."""
-    m = scene.rig.model
-    robot = set(int(b) for b in scene.rig.robot_body_ids)
-    obj = set(int(g) for g in scene.object_geoms)
-    deepest = 0.0
-    for i in range(data.ncon):
-        c = data.contact[i]
-        g1_, g2_ = int(c.geom1), int(c.geom2)
-        if (g1_ in obj) == (g2_ in obj):
-            continue
-        other = g2_ if g1_ in obj else g1_
-        body = int(m.geom_bodyid[other])
-        if body in robot and body not in hands_bodies:
-            deepest = max(deepest, -float(c.dist))
-    return deepest
-
-
 def check_candidate(build, cand: dict[str, Any], *, index: int) -> dict[str, Any]:
     """One candidate on the rig: the nearest carry pose (moving the hands forward from
     the planned one) at which the object clears the robot over every gait pose and
@@ -151,7 +134,7 @@ def _check_at(build, cand: dict[str, Any], hands: np.ndarray) -> dict[str, Any]:
     targets = {side: pose_matrix(hands + np.asarray(cand[side], float) - mid,
                                  np.array([1.0, 0.0, 0.0, 0.0])) for side in ("left", "right")}
     oq = scene.object_qpos_adr
-    hand_bodies = {m.body(b).id for b in g1.ANKLE_AND_HAND_BODIES if "wrist" in b}
+    contacts = Contacts(scene)
     arm_adr = rig.qpos_adr[list(g1.ARM_JOINTS)]
     lim = m.jnt_range[[m.joint(g1.JOINT_NAMES[i]).id for i in g1.ARM_JOINTS]]
     depth, pe, oe, margin = 0.0, 0.0, 0.0, np.inf
@@ -166,7 +149,7 @@ def _check_at(build, cand: dict[str, Any], hands: np.ndarray) -> dict[str, Any]:
             ik.solve(data.qpos, targets)
         data.qpos[arm_adr] = ik.arm_q
         mujoco.mj_forward(m, data)
-        depth = max(depth, _robot_contact_depth(scene, data, hand_bodies))
+        depth = max(depth, contacts.read(data)[1])
         p_err, o_err = ik.errors(targets)
         pe, oe = max(pe, p_err), max(oe, o_err)
         margin = min(margin, float(np.min(np.minimum(ik.arm_q - lim[:, 0], lim[:, 1] - ik.arm_q))))

@@ -17,6 +17,7 @@ import numpy as np
 
 from datagen.demos.path import Reference, Segment, describe, plan, random_segments
 from datagen.demos.recipe import Recipe
+from datagen.demos.recorder import Contacts, EpisodeRecorder, site_pose
 from datagen.sim import g1
 from datagen.sim.command_tracking import CommandTracker
 from datagen.sim.ik import BimanualIK, IKConfig, pose_matrix
@@ -215,52 +216,52 @@ class EpisodeResult:
     physics_steps: int
 
 
-class _Contacts:
-    """Classifies the active contacts of a scene by what touches what."""
-
-    def __init__(self, scene: Scene) -> None:
-        m = scene.rig.model
-        self.m = m
-        body = m.geom_bodyid
-        robot = set(int(b) for b in scene.rig.robot_body_ids)
-        hands = set(m.body(b).id for b in g1.ANKLE_AND_HAND_BODIES if "wrist" in b)
-        self.is_floor = np.zeros(m.ngeom, dtype=bool)
-        self.is_floor[scene.rig.floor_geom] = True
-        self.is_stand = np.zeros(m.ngeom, dtype=bool)
-        self.is_stand[scene.stand_geoms] = True
-        self.is_object = np.zeros(m.ngeom, dtype=bool)
-        self.is_object[scene.object_geoms] = True
-        self.is_robot_body = np.array([int(body[g]) in robot and int(body[g]) not in hands
-                                       for g in range(m.ngeom)])
-        self.foot_of = np.full(m.ngeom, -1)
-        for i, fb in enumerate(scene.rig.foot_ids):
-            self.foot_of[body == fb] = i
-
-    def read(self, data: mujoco.MjData) -> tuple[np.ndarray, float, bool]:
-        """(foot contact flags (2,), deepest object-robot penetration m, object on floor)."""
-        feet = np.zeros(2, dtype=bool)
-        pen = 0.0
-        obj_floor = False
-        for i in range(data.ncon):
-            c = data.contact[i]
-            g1_, g2_ = c.geom1, c.geom2
-            for a, b in ((g1_, g2_), (g2_, g1_)):
-                if self.foot_of[a] >= 0 and (self.is_floor[b] or self.is_stand[b]):
-                    feet[self.foot_of[a]] = True
-                if self.is_object[a]:
-                    if self.is_robot_body[b]:
-                        pen = max(pen, -float(c.dist))
-                    elif self.is_floor[b]:
-                        obj_floor = True
-        return feet, pen, obj_floor
-
-
-def _site_pose(data: mujoco.MjData, sid: int) -> tuple[np.ndarray, np.ndarray]:
-    return data.site_xpos[sid].copy(), mat_to_quat(data.site_xmat[sid].reshape(3, 3))
-
-
 def _T(p, q) -> np.ndarray:
     return pose_matrix(p, q)
+
+
+ARM_IDX = list(g1.ARM_JOINTS)
+
+
+@dataclass
+class PhaseState:
+    """What the hand script carries from one control step to the next.
+
+    Targets are palm-site poses per side (4x4, world); object poses are
+    (position, quaternion wxyz), world."""
+
+    hands_closed: bool
+    # Palm poses in the object frame from the moment the hands closed; empty
+    # until then, when the build's nominal grasp frames stand in.
+    grasp_rel: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    last_targets: dict[str, np.ndarray] | None = None
+    reach_from: dict[str, np.ndarray] | None = None  # the targets as the reach began
+    grasp: dict[str, np.ndarray] | None = None  # the grasp sites as the reach began
+    close_at: tuple[np.ndarray, np.ndarray] | None = None  # the object as the hands closed
+    lift_from: tuple[np.ndarray, np.ndarray] | None = None  # the object as the lift began
+    place_from: tuple[np.ndarray, np.ndarray] | None = None  # the carry pose as the place began
+    free_from: dict[str, np.ndarray] | None = None  # the targets as the retreat began
+
+
+@dataclass
+class _EpisodeSim:
+    """One episode's simulation: the scene, its data and its controllers."""
+
+    ep: EpisodePlan
+    build: object
+    scene: Scene
+    data: mujoco.MjData
+    tracker: CommandTracker
+    ik: BimanualIK
+    contacts: Contacts
+    stand_place: tuple[np.ndarray, np.ndarray] | None
+
+
+def phase_progress(phase: np.ndarray) -> list[float]:
+    """Per control step, the fraction of its phase done by the end of the step."""
+    start = {int(p): int(np.nonzero(phase == p)[0][0]) for p in np.unique(phase)}
+    length = {p: int(np.sum(phase == p)) for p in start}
+    return [(k - start[int(p)] + 1) / max(length[int(p)], 1) for k, p in enumerate(phase)]
 
 
 class EpisodeRunner:
@@ -273,13 +274,47 @@ class EpisodeRunner:
         self.ik_config = IKConfig()
         # One ONNX session per process: creating it costs most of a second.
         self.loco = LocomotionPolicy(self.policy_cfg, num_envs=1, arm_mask=True)
-        from datagen.sim import g1 as _g1
-
-        self.effort_limit = _g1.actuator_constants().effort_limit.copy()
+        self.effort_limit = g1.actuator_constants().effort_limit.copy()
 
     def run(self, ep: EpisodePlan, build) -> EpisodeResult:
         t_wall = time.perf_counter()
-        recipe = self.recipe
+        sim = self._start(ep, build)
+        rig, d = sim.scene.rig, sim.data
+        rec = EpisodeRecorder(ep.steps)
+        state = PhaseState(hands_closed=ep.mode == "start-grasped")
+        progress = phase_progress(ep.phase)
+        physics_steps = 0
+        ik_err_max = 0.0
+        for k in range(ep.steps):
+            ph = int(ep.phase[k])
+            name = PHASES[ph]
+            root = rig.root_pose(d)
+            hp, hq = _heading_pose(root[0], root[1], float(yaw_of(root[3:7])))
+            self._hands(sim, state, name)
+            targets = self._targets(sim, state, name, progress[k], hp, hq)
+            state.last_targets = targets
+            joint_targets, ik_err = self._control(sim, k, root, targets)
+            if ik_err is not None:
+                if name in ("carry", "lift", "place") or ep.mode == "start-grasped":
+                    ik_err_max = max(ik_err_max, ik_err)
+                rec.ik_error[k] = ik_err
+            else:
+                rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
+            self._record(sim, rec, k, ph, state, targets, joint_targets)
+            physics_steps += self._step(sim, joint_targets)
+            rec.torque[k] = rig.joint_torques(d)
+            if not np.isfinite(d.qpos).all():
+                rec.truncate(k + 1)
+                break
+        frames = rec.finish(sim.scene, build, mass=ep.nominal_mass)
+        figures = {"ik_error_max_carry": float(ik_err_max)}
+        wall = time.perf_counter() - t_wall
+        return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
+                             physics_steps)
+
+    # -- the episode's start ----------------------------------------------------
+    def _start(self, ep: EpisodePlan, build) -> _EpisodeSim:
+        """The scene at the episode's first step, with fresh controllers."""
         if ep.mode == "pick-and-place":
             obj_pos, obj_quat = ep.rest_poses[0]
         else:
@@ -297,187 +332,205 @@ class EpisodeRunner:
         d.qpos[oq:oq + 3] = obj_pos
         d.qpos[oq + 3:oq + 7] = obj_quat
         mujoco.mj_forward(m, d)
-
-        loco = self.loco
-        loco.reset()
-        tracker = CommandTracker(1, dt=CONTROL_DT)
-        ik = BimanualIK(rig, self.ik_config, dt=CONTROL_DT)
-        arm_idx = list(g1.ARM_JOINTS)
-        arm_dofs = rig.qvel_adr[arm_idx]
-        contacts = _Contacts(scene)
-
-        grasp_rel: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.loco.reset()
+        sim = _EpisodeSim(
+            ep=ep, build=build, scene=scene, data=d,
+            tracker=CommandTracker(1, dt=CONTROL_DT),
+            ik=BimanualIK(rig, self.ik_config, dt=CONTROL_DT),
+            contacts=Contacts(scene),
+            stand_place=ep.rest_poses[1] if len(ep.rest_poses) > 1 else None,
+        )
         if ep.mode == "start-grasped":
-            # Put the arms on the carry pose before the first step, then close.
-            targets = self._object_palm_targets(build, obj_pos, obj_quat, None)
-            for _ in range(60):
-                ik.solve(d.qpos, targets)
-            q = d.qpos.copy()
-            q[rig.qpos_adr[arm_idx]] = ik.arm_q
-            d.qpos[:] = q
-            d.ctrl[rig.ctrl_idx[arm_idx]] = ik.arm_q
-            mujoco.mj_forward(m, d)
-            # The object goes where the hands really are (each palm on its
-            # grasp frame, averaged), and the carry targets stay the nominal
-            # grasp frames: a carry pose the arms cannot reach stays an IK error.
-            ests = []
-            for i, s in enumerate(SIDES):
-                pp, pq = _site_pose(d, rig.palm_site_ids[i])
-                gp, gq = build.grasp_frames[s]
-                gq_inv = gq * np.array([1, -1, -1, -1])
-                oq_est = quat_mul(pq, gq_inv)
-                ests.append((pp - quat_rotate(oq_est, gp), oq_est))
-            d.qpos[oq:oq + 3] = (ests[0][0] + ests[1][0]) / 2
-            d.qpos[oq + 3:oq + 7] = quat_slerp(ests[0][1], ests[1][1], 0.5)
-            mujoco.mj_forward(m, d)
-            close_hands(scene, d)
-            grasp_rel = {}
-        ik.set_posture(d.qpos.copy())
+            self._grasp_at_start(sim, obj_pos, obj_quat)
+        sim.ik.set_posture(d.qpos.copy())
+        return sim
 
-        T = ep.steps
-        rec = _Recorder(T)
-        ref = ep.reference
-        phase = ep.phase
-        stand_place = ep.rest_poses[1] if len(ep.rest_poses) > 1 else None
-        phase_start = {int(p): int(np.nonzero(phase == p)[0][0]) for p in np.unique(phase)}
-        phase_len = {p: int(np.sum(phase == p)) for p in phase_start}
-        hands_closed = ep.mode == "start-grasped"
-        physics_steps = 0
-        seg_targets: dict = {}
-        ik_err_max = 0.0
-        last_targets = None
-        free_from: dict | None = None
-        for k in range(T):
-            ph = int(phase[k])
-            name = PHASES[ph]
-            tau = (k - phase_start[ph] + 1) / max(phase_len[ph], 1)
-            root = rig.root_pose(d)
-            hp, hq = _heading_pose(root[0], root[1], float(yaw_of(root[3:7])))
-            # -- hand script ------------------------------------------------
-            if name == "close" and not hands_closed:
-                close_hands(scene, d)
-                grasp_rel = self._palm_in_object(scene, d)
-                hands_closed = True
-            if name == "release" and hands_closed:
-                open_hands(scene, d)
-                hands_closed = False
-            if name in ("settle", "approach") and ep.mode == "pick-and-place":
-                targets = self._free_targets(hp, hq)
-            elif name == "reach":
-                if "reach_from" not in seg_targets:
-                    seg_targets["reach_from"] = last_targets or self._free_targets(hp, hq)
-                if "grasp" not in seg_targets:
-                    # Frozen at the start of the reach: the hands go where the
-                    # object was, and a knocked object shows up as IK error.
-                    seg_targets["grasp"] = {s: _T(*_site_pose(d, scene.grasp_site_ids[i]))
-                                            for i, s in enumerate(SIDES)}
-                grasp = seg_targets["grasp"]
-                back = quat_rotate(hq, np.array([-recipe.task.pregrasp_offset, 0, 0]))
-                pre = {s: grasp[s].copy() for s in SIDES}
-                for s in SIDES:
-                    pre[s][:3, 3] += back
-                if tau < 0.6:
-                    targets = _blend(seg_targets["reach_from"], pre, _smooth(tau / 0.6))
-                else:
-                    targets = _blend(pre, grasp, _smooth((tau - 0.6) / 0.4))
-            elif name == "close":
-                # Hold the chain as it closed: the targets become the palms'
-                # poses on the object, so the two arms do not fight the weld.
-                if "close_at" not in seg_targets:
-                    seg_targets["close_at"] = (d.xpos[scene.object_body].copy(),
-                                               d.xquat[scene.object_body].copy())
-                targets = self._object_palm_targets(build, *seg_targets["close_at"], grasp_rel)
-            elif name in ("lift", "carry", "place") or (name in ("settle", "end")
-                                                        and ep.mode == "start-grasped"):
-                cp, cq = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
-                if name == "lift":
-                    if "lift_from" not in seg_targets:
-                        seg_targets["lift_from"] = (d.xpos[scene.object_body].copy(),
-                                                    d.xquat[scene.object_body].copy())
-                    p0, q0 = seg_targets["lift_from"]
-                    s_ = _smooth(tau)
-                    op, oqq = p0 + s_ * (cp - p0), quat_slerp(q0, cq, s_)
-                elif name == "place":
-                    if "place_from" not in seg_targets:
-                        seg_targets["place_from"] = (cp, cq)
-                    p0, q0 = seg_targets["place_from"]
-                    p1, q1 = stand_place
-                    s_ = _smooth(tau / 0.7)
-                    op, oqq = p0 + s_ * (p1 - p0), quat_slerp(q0, q1, s_)
-                else:
-                    op, oqq = cp, cq
-                targets = self._object_palm_targets(build, op, oqq, grasp_rel)
-            elif name == "release":
-                targets = last_targets
-            else:  # retreat / end after a release
-                if free_from is None:
-                    free_from = last_targets
-                back = quat_rotate(hq, np.array([-recipe.task.pregrasp_offset, 0, 0]))
-                pulled = {s: free_from[s].copy() for s in SIDES}
-                for s in SIDES:
-                    pulled[s][:3, 3] += back
-                if name == "retreat" and tau < 0.3:
-                    targets = _blend(free_from, pulled, _smooth(tau / 0.3))
-                else:
-                    w = _smooth((tau - 0.3) / 0.7) if name == "retreat" else 1.0
-                    targets = _blend(pulled, self._free_targets(hp, hq), w)
-            last_targets = targets
-            # -- controllers --------------------------------------------------
-            state = RobotState(
-                joint_pos=rig.joint_pos(d)[None], joint_vel=rig.joint_vel(d)[None],
-                root_quat=root[None, 3:7], root_ang_vel=rig.root_ang_vel_body(d)[None],
-                root_lin_vel=rig.root_lin_vel_world(d)[None],
-            )
-            # The policy answers a command change about a quarter second late;
-            # feeding the reference velocity that far ahead stops it on the mark.
-            ahead = ref.velocity[min(k + _LOOKAHEAD, T - 1)]
-            cmd = tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
+    def _grasp_at_start(self, sim: _EpisodeSim, obj_pos: np.ndarray,
+                        obj_quat: np.ndarray) -> None:
+        """Put the arms on the carry pose before the first step, then close."""
+        scene, d, ik, build = sim.scene, sim.data, sim.ik, sim.build
+        rig = scene.rig
+        m = rig.model
+        targets = self._object_palm_targets(build, obj_pos, obj_quat, None)
+        for _ in range(60):
+            ik.solve(d.qpos, targets)
+        q = d.qpos.copy()
+        q[rig.qpos_adr[ARM_IDX]] = ik.arm_q
+        d.qpos[:] = q
+        d.ctrl[rig.ctrl_idx[ARM_IDX]] = ik.arm_q
+        mujoco.mj_forward(m, d)
+        # The object goes where the hands really are (each palm on its
+        # grasp frame, averaged), and the carry targets stay the nominal
+        # grasp frames: a carry pose the arms cannot reach stays an IK error.
+        ests = []
+        for i, s in enumerate(SIDES):
+            pp, pq = site_pose(d, rig.palm_site_ids[i])
+            gp, gq = build.grasp_frames[s]
+            gq_inv = gq * np.array([1, -1, -1, -1])
+            oq_est = quat_mul(pq, gq_inv)
+            ests.append((pp - quat_rotate(oq_est, gp), oq_est))
+        oq = scene.object_qpos_adr
+        d.qpos[oq:oq + 3] = (ests[0][0] + ests[1][0]) / 2
+        d.qpos[oq + 3:oq + 7] = quat_slerp(ests[0][1], ests[1][1], 0.5)
+        mujoco.mj_forward(m, d)
+        close_hands(scene, d)
+
+    # -- the hand script --------------------------------------------------------
+    def _hands(self, sim: _EpisodeSim, state: PhaseState, name: str) -> None:
+        """Close the hands (grasp welds on) in the close phase, open them in the release."""
+        if name == "close" and not state.hands_closed:
+            close_hands(sim.scene, sim.data)
+            state.grasp_rel = self._palm_in_object(sim.scene, sim.data)
+            state.hands_closed = True
+        if name == "release" and state.hands_closed:
+            open_hands(sim.scene, sim.data)
+            state.hands_closed = False
+
+    def _targets(self, sim: _EpisodeSim, state: PhaseState, name: str, tau: float,
+                 hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """The palm targets of phase ``name`` at progress ``tau`` through it."""
+        mode = sim.ep.mode
+        if name in ("settle", "approach") and mode == "pick-and-place":
+            return self._free_targets(hp, hq)
+        if name == "reach":
+            return self._reach_targets(sim, state, tau, hp, hq)
+        if name == "close":
+            # Hold the chain as it closed: the targets become the palms'
+            # poses on the object, so the two arms do not fight the weld.
+            if state.close_at is None:
+                state.close_at = self._object_pose(sim)
+            return self._object_palm_targets(sim.build, *state.close_at, state.grasp_rel)
+        if name in ("lift", "carry", "place") or (name in ("settle", "end")
+                                                  and mode == "start-grasped"):
+            return self._carry_targets(sim, state, name, tau, hp, hq)
+        if name == "release":
+            return state.last_targets
+        return self._retreat_targets(state, name, tau, hp, hq)
+
+    def _reach_targets(self, sim: _EpisodeSim, state: PhaseState, tau: float,
+                       hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """From the free hands to a pre-grasp pose behind the grasp, then onto it."""
+        if state.reach_from is None:
+            state.reach_from = state.last_targets or self._free_targets(hp, hq)
+        if state.grasp is None:
+            # Frozen at the start of the reach: the hands go where the
+            # object was, and a knocked object shows up as IK error.
+            state.grasp = {s: _T(*site_pose(sim.data, sim.scene.grasp_site_ids[i]))
+                           for i, s in enumerate(SIDES)}
+        grasp = state.grasp
+        back = quat_rotate(hq, np.array([-self.recipe.task.pregrasp_offset, 0, 0]))
+        pre = {s: grasp[s].copy() for s in SIDES}
+        for s in SIDES:
+            pre[s][:3, 3] += back
+        if tau < 0.6:
+            return _blend(state.reach_from, pre, _smooth(tau / 0.6))
+        return _blend(pre, grasp, _smooth((tau - 0.6) / 0.4))
+
+    def _carry_targets(self, sim: _EpisodeSim, state: PhaseState, name: str, tau: float,
+                       hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """The held object on the carry pose; lifted to it, or set down from it."""
+        ep = sim.ep
+        cp, cq = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
+        if name == "lift":
+            if state.lift_from is None:
+                state.lift_from = self._object_pose(sim)
+            p0, q0 = state.lift_from
+            s_ = _smooth(tau)
+            op, oqq = p0 + s_ * (cp - p0), quat_slerp(q0, cq, s_)
+        elif name == "place":
+            if state.place_from is None:
+                state.place_from = (cp, cq)
+            p0, q0 = state.place_from
+            p1, q1 = sim.stand_place
+            s_ = _smooth(tau / 0.7)
+            op, oqq = p0 + s_ * (p1 - p0), quat_slerp(q0, q1, s_)
+        else:
+            op, oqq = cp, cq
+        return self._object_palm_targets(sim.build, op, oqq, state.grasp_rel)
+
+    def _retreat_targets(self, state: PhaseState, name: str, tau: float,
+                         hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
+        """After a release: pull the hands back off the object, then to the free pose."""
+        if state.free_from is None:
+            state.free_from = state.last_targets
+        free_from = state.free_from
+        back = quat_rotate(hq, np.array([-self.recipe.task.pregrasp_offset, 0, 0]))
+        pulled = {s: free_from[s].copy() for s in SIDES}
+        for s in SIDES:
+            pulled[s][:3, 3] += back
+        if name == "retreat" and tau < 0.3:
+            return _blend(free_from, pulled, _smooth(tau / 0.3))
+        w = _smooth((tau - 0.3) / 0.7) if name == "retreat" else 1.0
+        return _blend(pulled, self._free_targets(hp, hq), w)
+
+    @staticmethod
+    def _object_pose(sim: _EpisodeSim) -> tuple[np.ndarray, np.ndarray]:
+        ob = sim.scene.object_body
+        return sim.data.xpos[ob].copy(), sim.data.xquat[ob].copy()
+
+    # -- controllers, recording, physics ----------------------------------------
+    def _control(self, sim: _EpisodeSim, k: int, root: np.ndarray,
+                 targets: dict[str, np.ndarray]) -> tuple[np.ndarray, float | None]:
+        """Joint targets for step ``k`` (legs and waist from the policy, arms from
+        IK) and the palm IK error when IK ran this step."""
+        rig, d, ref, loco = sim.scene.rig, sim.data, sim.ep.reference, self.loco
+        state = RobotState(
+            joint_pos=rig.joint_pos(d)[None], joint_vel=rig.joint_vel(d)[None],
+            root_quat=root[None, 3:7], root_ang_vel=rig.root_ang_vel_body(d)[None],
+            root_lin_vel=rig.root_lin_vel_world(d)[None],
+        )
+        # The policy answers a command change about a quarter second late;
+        # feeding the reference velocity that far ahead stops it on the mark.
+        ahead = ref.velocity[min(k + _LOOKAHEAD, sim.ep.steps - 1)]
+        cmd = sim.tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
                                   root_pos=root[None, :3], ref_pose=ref.pose[k][None])
-            loco.set_command(cmd)
-            joint_targets = loco.act(state)[0]
-            if k % recipe.ik_every == 0:
-                arm_q = ik.solve(d.qpos, targets)
-                pe, _ = ik.errors(targets)
-                if name in ("carry", "lift", "place") or ep.mode == "start-grasped":
-                    ik_err_max = max(ik_err_max, pe)
-                rec.ik_error[k] = pe
-            else:
-                arm_q = ik.arm_q
-                rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
-            joint_targets[arm_idx] = arm_q
-            # -- record the observation at time t, with the action taken --------
-            # mj_step leaves body poses from before its last integration; bring
-            # them (and the CoM quantities) up to the recorded qpos/qvel.
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_comVel(m, d)
-            rec.observe(k, scene, d, contacts)
-            rec.action[k] = joint_targets
-            rec.command[k] = ref.velocity[k]
-            rec.policy_command[k] = loco.command[0]
-            rec.hands_closed[k] = hands_closed
-            rec.phase[k] = ph
-            rec.ref_pose[k] = ref.pose[k]
-            for i, s in enumerate(SIDES):
-                rec.targets[k, 7 * i:7 * i + 3] = targets[s][:3, 3]
-                rec.targets[k, 7 * i + 3:7 * i + 7] = mat_to_quat(targets[s][:3, :3])
-            rec.weld[k] = weld_errors(scene, d) if hands_closed else (0.0, 0.0)
-            # -- step -------------------------------------------------------------
-            rig.set_targets(d, joint_targets)
-            for _ in range(DECIMATION):
-                d.qfrc_applied[:] = 0.0
-                d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
-                mujoco.mj_step(m, d)
-            physics_steps += DECIMATION
-            rec.torque[k] = rig.joint_torques(d)
-            if not np.isfinite(d.qpos).all():
-                rec.truncate(k + 1)
-                break
-        frames = rec.finish(scene, build, ep)
-        figures = {"ik_error_max_carry": float(ik_err_max)}
-        wall = time.perf_counter() - t_wall
-        return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
-                             physics_steps)
+        loco.set_command(cmd)
+        joint_targets = loco.act(state)[0]
+        ik_err = None
+        if k % self.recipe.ik_every == 0:
+            arm_q = sim.ik.solve(d.qpos, targets)
+            ik_err, _ = sim.ik.errors(targets)
+        else:
+            arm_q = sim.ik.arm_q
+        joint_targets[ARM_IDX] = arm_q
+        return joint_targets, ik_err
+
+    def _record(self, sim: _EpisodeSim, rec: EpisodeRecorder, k: int, ph: int,
+                state: PhaseState, targets: dict[str, np.ndarray],
+                joint_targets: np.ndarray) -> None:
+        """Record the observation at step ``k`` with the action taken."""
+        scene, d, ref = sim.scene, sim.data, sim.ep.reference
+        m = scene.rig.model
+        # mj_step leaves body poses from before its last integration; bring
+        # them (and the CoM quantities) up to the recorded qpos/qvel.
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        rec.observe(k, scene, d, sim.contacts)
+        rec.action[k] = joint_targets
+        rec.command[k] = ref.velocity[k]
+        rec.policy_command[k] = self.loco.command[0]
+        rec.hands_closed[k] = state.hands_closed
+        rec.phase[k] = ph
+        rec.ref_pose[k] = ref.pose[k]
+        for i, s in enumerate(SIDES):
+            rec.targets[k, 7 * i:7 * i + 3] = targets[s][:3, 3]
+            rec.targets[k, 7 * i + 3:7 * i + 7] = mat_to_quat(targets[s][:3, :3])
+        rec.weld[k] = weld_errors(scene, d) if state.hands_closed else (0.0, 0.0)
+
+    @staticmethod
+    def _step(sim: _EpisodeSim, joint_targets: np.ndarray) -> int:
+        """One control step of physics, gravity compensated on the arms; the
+        number of physics steps taken."""
+        rig, d = sim.scene.rig, sim.data
+        m = rig.model
+        arm_dofs = rig.qvel_adr[ARM_IDX]
+        rig.set_targets(d, joint_targets)
+        for _ in range(DECIMATION):
+            d.qfrc_applied[:] = 0.0
+            d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
+            mujoco.mj_step(m, d)
+        return DECIMATION
 
     # -- targets ----------------------------------------------------------------
     @staticmethod
@@ -499,7 +552,7 @@ class EpisodeRunner:
         qinv = qo * np.array([1, -1, -1, -1])
         out = {}
         for i, s in enumerate(SIDES):
-            pp, pq = _site_pose(d, scene.rig.palm_site_ids[i])
+            pp, pq = site_pose(d, scene.rig.palm_site_ids[i])
             out[s] = (quat_rotate(qinv, pp - po), quat_mul(qinv, pq))
         return out
 
@@ -513,109 +566,3 @@ def _blend(a: dict, b: dict, w: float) -> dict[str, np.ndarray]:
         T[:3, :3] = pose_matrix(np.zeros(3), quat_slerp(qa, qb, w))[:3, :3]
         out[s] = T
     return out
-
-
-class _Recorder:
-    def __init__(self, T: int) -> None:
-        z = np.zeros
-        self.n = T
-        self.joint_pos = z((T, 29))
-        self.joint_vel = z((T, 29))
-        self.action = z((T, 29))
-        self.torque = z((T, 29))
-        self.root_pose = z((T, 7))
-        self.root_vel = z((T, 6))
-        self.anchor_pose = z((T, 7))
-        self.anchor_vel = z((T, 6))
-        self.object_pose = z((T, 7))
-        self.object_vel = z((T, 6))
-        self.hand_poses = z((T, 14))
-        self.targets = z((T, 14))
-        self.foot_poses = z((T, 14))
-        self.contacts = z((T, 2))
-        self.command = z((T, 3))
-        self.policy_command = z((T, 3))
-        self.hands_closed = z(T, dtype=bool)
-        self.phase = z(T, dtype=np.int16)
-        self.robot_com = z((T, 3))
-        self.robot_com_vel = z((T, 3))
-        self.penetration = z(T)
-        self.object_floor = z(T, dtype=bool)
-        self.weld = z((T, 2))
-        self.ik_error = z(T)
-        self.ref_pose = z((T, 3))
-
-    def observe(self, k: int, scene: Scene, d: mujoco.MjData, contacts: _Contacts) -> None:
-        rig = scene.rig
-        m = rig.model
-        self.joint_pos[k] = rig.joint_pos(d)
-        self.joint_vel[k] = rig.joint_vel(d)
-        self.root_pose[k] = rig.root_pose(d)
-        self.root_vel[k, :3] = rig.root_lin_vel_world(d)
-        self.root_vel[k, 3:] = rig.root_ang_vel_body(d)
-        tid = rig.torso_id
-        self.anchor_pose[k, :3] = d.xpos[tid]
-        self.anchor_pose[k, 3:] = d.xquat[tid]
-        v6 = np.zeros(6)
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, tid, v6, 0)
-        self.anchor_vel[k, :3] = v6[3:]
-        self.anchor_vel[k, 3:] = v6[:3]
-        ob = scene.object_body
-        self.object_pose[k, :3] = d.xpos[ob]
-        self.object_pose[k, 3:] = d.xquat[ob]
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, ob, v6, 0)
-        self.object_vel[k, :3] = v6[3:]
-        self.object_vel[k, 3:] = v6[:3]
-        for i, sid in enumerate(rig.palm_site_ids):
-            p, q = _site_pose(d, sid)
-            self.hand_poses[k, 7 * i:7 * i + 3] = p
-            self.hand_poses[k, 7 * i + 3:7 * i + 7] = q
-        for i, fid in enumerate(rig.foot_ids):
-            self.foot_poses[k, 7 * i:7 * i + 3] = d.xpos[fid]
-            self.foot_poses[k, 7 * i + 3:7 * i + 7] = d.xquat[fid]
-        feet, pen, obj_floor = contacts.read(d)
-        self.contacts[k] = feet
-        self.penetration[k] = pen
-        self.object_floor[k] = obj_floor
-        mujoco.mj_subtreeVel(m, d)
-        self.robot_com[k] = d.subtree_com[rig.pelvis_id]
-        self.robot_com_vel[k] = d.subtree_linvel[rig.pelvis_id]
-
-    def truncate(self, n: int) -> None:
-        for k, v in list(vars(self).items()):
-            if isinstance(v, np.ndarray) and len(v) == self.n:
-                setattr(self, k, v[:n])
-        self.n = n
-
-    def finish(self, scene: Scene, build, ep: EpisodePlan) -> dict[str, np.ndarray]:
-        from datagen.sim import stability
-
-        n = self.n
-        out = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
-        out["timestamp"] = np.arange(n) * CONTROL_DT
-        # Stability with the object's nominal (not simulated) mass.
-        com_local = np.broadcast_to(build.com, (n, 3))
-        oq = self.object_pose[:, 3:]
-        r = quat_rotate(oq, com_local)
-        obj_com = self.object_pose[:, :3] + r
-        obj_com_vel = self.object_vel[:, :3] + np.cross(self.object_vel[:, 3:], r)
-        mass = ep.nominal_mass
-        c = stability.combined_com(scene.robot_mass, self.robot_com, mass, obj_com)
-        cv = stability.combined_com(scene.robot_mass, self.robot_com_vel, mass, obj_com_vel)
-        xi = stability.capture_point(c, cv)
-        fp = self.foot_poses.reshape(n, 2, 7)
-        corners = stability.foot_corners(fp[..., :3], fp[..., 3:])
-        polys = [stability.support_polygon(corners[i], self.contacts[i] > 0) for i in range(n)]
-        out["combined_com"] = c
-        out["capture_point"] = xi
-        out["support_margin"] = stability.margins(xi, polys)
-        out["object_com"] = obj_com
-        out["object_com_vel"] = obj_com_vel
-        out["_polygons"] = polys  # type: ignore[assignment]
-        # The static support polygon (both soles, as the reference method's
-        # definition of unwieldy uses) for the critical mass.
-        both = np.ones(2, dtype=bool)
-        out["_static_polygons"] = [stability.support_polygon(corners[i], both)  # type: ignore
-                                   for i in range(n)]
-        out["robot_mass"] = np.array(scene.robot_mass)
-        return out
