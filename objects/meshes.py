@@ -144,7 +144,9 @@ def check_units(mesh: trimesh.Trimesh, name: str, units: str | None, scale: floa
 
 def _cancel_duplicate_faces(m: trimesh.Trimesh) -> None:
     """Drop repeated triangles: same-orientation copies collapse to one, opposite-orientation
-    pairs cancel (they enclose nothing), so the surface stays closed."""
+    pairs cancel (they enclose nothing), so the surface stays closed. A mesh made only of
+    such pairs is a double-sided surface (as scene exporters write thin parts): it keeps
+    one side of each pair, an open surface, instead of cancelling to nothing."""
     f = np.asarray(m.faces)
     if len(f) == 0:
         return
@@ -157,6 +159,11 @@ def _cancel_duplicate_faces(m: trimesh.Trimesh) -> None:
     net = np.zeros(len(uniq), int)
     np.add.at(net, inv.ravel(), sign)
     inv = inv.ravel()
+    if np.all(net == 0):  # a double-sided surface: keep the first side of each pair
+        first = np.unique(inv, return_index=True)[1]
+        net = np.ones_like(net)
+        sign = np.zeros(len(f), int)
+        sign[first] = 1
     want = np.sign(net)[inv]
     cand = np.nonzero((want != 0) & (sign == want))[0]
     _, firsts = np.unique(inv[cand], return_index=True)

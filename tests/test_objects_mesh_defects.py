@@ -134,3 +134,15 @@ def test_built_hulls_respect_the_vertex_limit(tmp_path):
     b = build_object(path, mass=1.0, grasps=GRASPS, coacd={**FAST_COACD, "max_ch_vertex": 64},
                      out_dir=tmp_path / "b")
     assert max(b.meta["collision"]["hull_vertices"]) <= 64
+
+
+def test_double_sided_surface_keeps_one_side(tmp_path):
+    # Scene exporters write thin parts with every triangle twice, once each way;
+    # cancelling the pairs would leave nothing.
+    box = trimesh.creation.box((0.5, 0.6, 0.04))
+    two = trimesh.Trimesh(box.vertices, np.vstack([box.faces, box.faces[:, ::-1]]), process=False)
+    path = tmp_path / "panel.obj"
+    two.export(path)
+    b = build_object(path, mass=1.0, grasps=GRASPS, coacd=FAST_COACD, out_dir=tmp_path / "b")
+    assert b.meta["visual"]["volume"] == pytest.approx(box.volume, rel=1e-6)
+    assert b.meta["visual"]["faces"] == len(box.faces)
