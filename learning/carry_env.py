@@ -1,19 +1,20 @@
 """Batched Stage-3 environment: the G1 carrying a real-mass object along a reference.
 
 N copies of datagen's scene (the rig, the object at its real mass, the hand
-welds with limited grip) step on CPU threads (``mj_step`` releases the GIL).
-The base action comes from a frozen base: the locomotion prior (the pretrained
-locomotion policy on the legs and waist, driven along the reference's root
-path, with the reference's arm joints as arm targets) or an exported tracker.
-The learned policy adds a per-joint-scaled residual. Observations, rewards
-and terminations are computed batched from gathered state (``terms``).
+welds with limited grip) step on a ``SimBackend`` (native MuJoCo on CPU
+threads). The base action comes from a frozen base: the locomotion prior (the
+pretrained locomotion policy on the legs and waist, driven along the
+reference's root path, with the reference's arm joints as arm targets) or an
+exported tracker. The learned policy adds a per-joint-scaled residual.
+Observations are computed batched from gathered state (``terms``), rewards
+and terminations as named pure terms (``carry_terms``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
 from dataclasses import dataclass, field
 
 import mujoco
@@ -26,21 +27,25 @@ from datagen.sim.command_tracking import TrackerGains
 from datagen.sim.locomotion import RobotState
 from datagen.sim.policy_config import builtin_policy
 from datagen.sim.rig import CONTROL_DT, DECIMATION, RigConfig
-from datagen.sim.rotations import quat_geodesic, quat_rotate, quat_rotate_inverse
-from datagen.sim.scene import build_scene, close_hands
+from datagen.sim.rotations import quat_rotate, quat_rotate_inverse
+from datagen.sim.scene import build_scene, weld_data
 from datagen.sim.tracking_policy import (
     TrackerInputs,
     TrackingPolicy,
     action_scale,
     tracker_observation,
 )
-from learning import terms
-from learning.grasp import GraspMonitor, GripStrength
+from learning import carry_terms, terms
+from learning.backends import make_backend
+from learning.carry_terms import RewardConfig, TerminationLimits
+from learning.grasp import GripStrength, grip_check
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
 
 log = logging.getLogger(__name__)
 GRIP_GRACE_STEPS = 10
+GRIP_CHECK_SUBSTEPS = 2  # physics steps between grip checks (10 ms)
+ENDED_KEPT = 200  # ended episodes kept for the training log's rates
 ACTOR_OBS = ("carry", "tracker")
 BASE_GAITS = ("continue", "restart")
 
@@ -112,43 +117,6 @@ class MassCurriculum:
             light = rng.random(n) < self.cfg.replay
             m[light] = rng.uniform(self.cfg.min_mass, hi, size=int(light.sum()))
         return m
-
-
-@dataclass(frozen=True)
-class RewardConfig:
-    object_weight: float = 2.0  # on r_o
-    lam_p: float = 10.0  # 1/m   (exp(-e_p / 0.1 m))
-    lam_w: float = 0.5
-    lam_theta: float = 3.33  # 1/rad (exp(-e_θ / 0.3 rad))
-    joint_weight: float = 0.5
-    joint_sigma: float = 1.0  # rad, L2 over 29 joints
-    anchor_rot_weight: float = 0.5
-    anchor_rot_sigma: float = 0.4  # rad
-    lin_vel_weight: float = 0.5
-    lin_vel_sigma: float = 0.5  # m/s
-    action_rate: float = 0.05
-    joint_limit: float = 1.0
-    # Off by default (runs before session 5 had no such term): a penalty on
-    # each hand's grip load above ``grip_onset`` of its strength. Session 5
-    # measured drops as the cause of most 5-kg failures.
-    grip_load: float = 0.0
-    grip_onset: float = 0.5
-    # Off by default (runs before session 6 had no such term): BeyondMimic's
-    # global anchor (torso) position term, weight 0.5 there. The object errors
-    # are taken in the robot's heading frame, so nothing else rewards staying
-    # on the path: session 5's locomotion-prior residual's torso was 3.7-4.9 m
-    # from it on average at 4-5 kg. σ is wider than BeyondMimic's 0.3 m so that a torso a
-    # metre off still feels a pull back (exp(-1/0.25) = 0.02, against 1e-5).
-    anchor_pos_weight: float = 0.0
-    anchor_pos_sigma: float = 0.5  # m
-
-    def __post_init__(self) -> None:
-        if not (self.grip_load >= 0 and 0 <= self.grip_onset < 1):
-            raise ValueError(f"reward grip_load must be >= 0 and grip_onset in [0, 1), got "
-                             f"{self.grip_load} and {self.grip_onset}")
-        if not (self.anchor_pos_weight >= 0 and self.anchor_pos_sigma > 0):
-            raise ValueError(f"reward anchor_pos_weight must be >= 0 and anchor_pos_sigma > 0, "
-                             f"got {self.anchor_pos_weight} and {self.anchor_pos_sigma}")
 
 
 @dataclass(frozen=True)
@@ -260,7 +228,11 @@ def recorded_overrides(env_config: dict) -> dict:
 
 
 class CarryEnv:
-    """rsl-rl VecEnv interface (``get_observations``, ``step``) over N scenes."""
+    """rsl-rl VecEnv interface (``get_observations``, ``step``) over N carry scenes.
+
+    Besides the VecEnv calls, evaluation uses ``reset_to`` (every world at a
+    chosen reference frame and mass), ``gait_tracks`` (to share the replayed
+    gait phases between batches), ``state``, ``ref_now`` and ``last_metrics``."""
 
     def __init__(self, motions: list[Motion], build, cfg: CarryEnvConfig, *,
                  device: str = "cpu", eval_mass: float | None = None,
@@ -276,17 +248,33 @@ class CarryEnv:
         pol = builtin_policy("ppo")
         self.rig_config = RigConfig(kp=pol.kp, kd=pol.kd)
         m0 = motions[0].at(0)
-        self.scenes = [build_scene(build, config=self.rig_config, object_pos=m0["object_pose"][:3],
-                                   object_quat=m0["object_pose"][3:], mass=build.mass,
-                                   weld_solref=cfg.weld_solref)
-                       for _ in range(n)]
-        self.datas = [mujoco.MjData(s.rig.model) for s in self.scenes]
-        self.grasps = [GraspMonitor(s.weld_ids, cfg.grip, grip_sites=s.grasp_site_ids)
-                       for s in self.scenes]
-        s0 = self.scenes[0]
-        self.rig = s0.rig
-        self._base_inertia = s0.rig.model.body_inertia[s0.object_body].copy()
-        self._base_ipos = s0.rig.model.body_ipos[s0.object_body].copy()
+        # One scene is the template of every world; the backend keeps what
+        # differs per world (the object's mass, inertia and CoM, friction, the
+        # weld poses).
+        self.scene = sc = build_scene(build, config=self.rig_config,
+                                      object_pos=m0["object_pose"][:3],
+                                      object_quat=m0["object_pose"][3:], mass=build.mass,
+                                      weld_solref=cfg.weld_solref)
+        self.rig = rig = sc.rig
+        mm = rig.model
+        self.arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
+        # Watched bodies: the torso (anchor), the object and the hands, whose
+        # poses place the welds at a reset.
+        self._bodies = np.array([rig.torso_id, sc.object_body, *rig.hand_ids])
+        # The feed-forward compensates the arms' weight before each physics
+        # step; kinematics are left as the last step's forward pass computed
+        # them, which the delivered policies were trained and evaluated with.
+        self.sim = make_backend("cpu", mm, n, bodies=self._bodies,
+                                contact_bodies=np.zeros(0, dtype=int), threads=cfg.threads,
+                                root_body=rig.pelvis_id, bias_dofs=self.arm_dofs, refresh=False)
+        self._base_inertia = mm.body_inertia[sc.object_body].copy()
+        self._base_ipos = mm.body_ipos[sc.object_body].copy()
+        foot_bodies = set(rig.foot_ids.tolist())
+        self._foot_geoms = np.array([g for g in range(mm.ngeom) if mm.geom_bodyid[g] in foot_bodies
+                                     and mm.geom_contype[g] != 0])
+        # Floor and feet: randomized together (the feet carry the contact priority).
+        self._friction_geoms = np.r_[rig.floor_geom, self._foot_geoms]
+        self._friction0 = mm.geom_friction[self._friction_geoms].copy()
         self.prior = LocoPrior(n, path_boost=cfg.path_boost)
         self._gait_tracks = None
         if cfg.base == "loco" and cfg.base_gait == "continue":
@@ -299,15 +287,13 @@ class CarryEnv:
         self.curriculum = MassCurriculum(cfg.curriculum)
         self._tracker_scale = action_scale()
         self.scale = residual_scale(cfg)
-        self.pool = ThreadPoolExecutor(cfg.threads) if cfg.threads > 1 else None
-        self.arm_dofs = self.rig.qvel_adr[list(g1.ARM_JOINTS)]
-        mm = self.rig.model
-        self._foot_geoms = np.array([g for g in range(mm.ngeom)
-                                     if mm.geom_bodyid[g] in set(self.rig.foot_ids.tolist())
-                                     and mm.geom_contype[g] != 0])
-        lim = self.rig.joint_limits
+        self.limits = TerminationLimits(
+            max_object_error=cfg.max_object_error, max_object_rot_error=cfg.max_object_rot_error,
+            min_pelvis_height=cfg.min_pelvis_height, max_path_error=cfg.max_path_error)
+        lim = rig.joint_limits
         self.q_lo, self.q_hi = lim[:, 0], lim[:, 1]
         # Per-env episode state.
+        hands = len(sc.weld_ids)
         self.motion_idx = np.zeros(n, dtype=int)
         self.cell_idx = np.zeros(n, dtype=int)
         self.t0 = np.zeros(n, dtype=int)
@@ -316,17 +302,48 @@ class CarryEnv:
         self.base_targets = np.zeros((n, g1.NUM_JOINTS))
         self.dropped = np.zeros(n, dtype=bool)
         self.ep_return = np.zeros(n)
-        self._ended: list[dict] = []
+        # Per hand: consecutive overloaded grip checks, and the control step's
+        # largest wrench-to-strength ratio.
+        self._grip_over = np.zeros((n, hands), dtype=int)
+        self.grip_load = np.zeros((n, hands))
+        self._ended: deque[dict] = deque(maxlen=ENDED_KEPT)
         self.reset_all()
+
+    # -- public interface beyond the VecEnv ----------------------------------------------
+    @property
+    def gait_tracks(self) -> list | None:
+        """The motions' replayed gait phases (None when the base does not start
+        mid-gait): pass them to the next env over the same motions."""
+        return self._gait_tracks
+
+    @property
+    def ended_episodes(self) -> list[dict]:
+        """The last ENDED_KEPT ended episodes, oldest first: length_s, failed, mass,
+        dropped, fell, off_path."""
+        return list(self._ended)
+
+    def reset_to(self, motion_ids: np.ndarray, starts: np.ndarray, *,
+                 masses: np.ndarray | None = None) -> TensorDict:
+        """Start every world's episode at frame ``starts[e]`` of motion
+        ``motion_ids[e]`` (and, given, at ``masses[e]`` kg; later resets draw
+        masses as before). Returns the new observation."""
+        n = self.num_envs
+        if len(motion_ids) != n or len(starts) != n or (masses is not None and len(masses) != n):
+            raise ValueError(f"reset_to takes one motion, start and mass per world ({n})")
+        self._reset(np.arange(n), starts=np.asarray(starts), motion_ids=np.asarray(motion_ids),
+                    masses=None if masses is None else np.asarray(masses, dtype=float))
+        self.update_base()
+        self.obs = self._observe()
+        return self.obs
 
     # -- reset ------------------------------------------------------------------------
     def reset_all(self) -> None:
         self._reset(np.arange(self.num_envs))
-        self._compute_base()
+        self.update_base()
         self.obs = self._observe()
 
     def _reset(self, ids: np.ndarray, *, starts: np.ndarray | None = None,
-               motion_ids: np.ndarray | None = None) -> None:
+               motion_ids: np.ndarray | None = None, masses: np.ndarray | None = None) -> None:
         if len(ids) == 0:
             return
         mi, st, cells = self.sampler.sample(len(ids))
@@ -334,16 +351,19 @@ class CarryEnv:
             mi = motion_ids
         if starts is not None:
             st = starts
-        masses = (np.full(len(ids), self.eval_mass) if self.eval_mass is not None
-                  else self.curriculum.sample(self.rng, len(ids)))
+        if masses is None:
+            masses = (np.full(len(ids), self.eval_mass) if self.eval_mass is not None
+                      else self.curriculum.sample(self.rng, len(ids)))
         for j, e in enumerate(ids):
             self.motion_idx[e], self.t0[e], self.cell_idx[e] = mi[j], st[j], cells[j]
             self.mass[e] = masses[j]
-            self._reset_one(int(e))
+        self._reset_worlds(np.asarray(ids, dtype=int))
         self.episode_length_buf[torch.as_tensor(ids)] = 0
         self.last_action[ids] = 0.0
         self.dropped[ids] = False
         self.ep_return[ids] = 0.0
+        self._grip_over[ids] = 0
+        self.grip_load[ids] = 0.0
         if self._gait_tracks is not None:
             self.prior.reset_along(ids, self._gait_tracks,
                                    [mo.arrays["action"] for mo in self.motions],
@@ -353,39 +373,54 @@ class CarryEnv:
         if self.tracker_base is not None:
             self.tracker_base.reset(ids)
 
-    def _reset_one(self, e: int) -> None:
-        sc, d = self.scenes[e], self.datas[e]
-        m = sc.rig.model
-        ref = self.motions[self.motion_idx[e]].at(self.t0[e])
+    def _reset_worlds(self, ids: np.ndarray) -> None:
+        """Worlds ``ids`` at their episode's mass, randomization and start frame,
+        the object welded in both hands where the reference holds it."""
+        k = len(ids)
+        sc, rig, m = self.scene, self.rig, self.rig.model
         ob = sc.object_body
-        m.body_mass[ob] = self.mass[e]
-        m.body_inertia[ob] = self._base_inertia * self.mass[e] / self.build.mass
+        mass = self.mass[ids]
+        self.sim.set_model_field(ids, "body_mass", ob, mass)
+        self.sim.set_model_field(ids, "body_inertia", ob, np.stack(
+            [self._base_inertia * mass[j] / self.build.mass for j in range(k)]))
+        ipos = np.repeat(self._base_ipos[None], k, axis=0)
         if self.cfg.randomize and self.eval_mass is None:
-            m.body_ipos[ob] = self._base_ipos + self.rng.uniform(-1, 1, 3) * self.cfg.com_offset
-            mu = self.rng.uniform(*self.cfg.friction)
-            m.geom_friction[sc.rig.floor_geom, 0] = mu
-            # Feet carry the contact priority: their friction is the one used.
-            m.geom_friction[self._foot_geoms, 0] = self.rig.config.foot_friction * mu
-        else:
-            m.body_ipos[ob] = self._base_ipos
-        mujoco.mj_resetData(m, d)
-        rig = sc.rig
-        a = rig.root_qpos_adr
-        d.qpos[a:a + 7] = ref["root_pose"]
-        d.qpos[rig.qpos_adr] = ref["joint_pos"]
-        v = rig.root_qvel_adr
-        d.qvel[v:v + 3] = ref["root_vel"][:3]
-        d.qvel[v + 3:v + 6] = ref["root_vel"][3:]
-        d.qvel[rig.qvel_adr] = ref["joint_vel"]
+            friction = np.repeat(self._friction0[None], k, axis=0)
+            for j in range(k):  # per world: CoM shift, then floor friction
+                ipos[j] = self._base_ipos + self.rng.uniform(-1, 1, 3) * self.cfg.com_offset
+                mu = self.rng.uniform(*self.cfg.friction)
+                friction[j, 0, 0] = mu
+                friction[j, 1:, 0] = self.rig.config.foot_friction * mu
+            self.sim.set_model_field(ids, "geom_friction", self._friction_geoms, friction)
+        self.sim.set_model_field(ids, "body_ipos", ob, ipos)
+        qpos = np.repeat(m.qpos0[None], k, axis=0)
+        qvel = np.zeros((k, m.nv))
+        ctrl = np.zeros((k, m.nu))
+        a, v = rig.root_qpos_adr, rig.root_qvel_adr
         oq, ov = sc.object_qpos_adr, sc.object_qvel_adr
-        d.qpos[oq:oq + 7] = ref["object_pose"]
-        d.qvel[ov:ov + 3] = ref["object_vel"][:3]
-        d.qvel[ov + 3:ov + 6] = quat_rotate_inverse(ref["object_pose"][3:], ref["object_vel"][3:])
-        d.ctrl[rig.ctrl_idx] = ref["action"]
-        mujoco.mj_forward(m, d)
-        close_hands(sc, d)
-        mujoco.mj_forward(m, d)
-        self.grasps[e].reset()
+        for j, e in enumerate(ids):
+            ref = self.motions[self.motion_idx[e]].at(self.t0[e])
+            qpos[j, a:a + 7] = ref["root_pose"]
+            qpos[j, rig.qpos_adr] = ref["joint_pos"]
+            qvel[j, v:v + 3] = ref["root_vel"][:3]
+            qvel[j, v + 3:v + 6] = ref["root_vel"][3:]
+            qvel[j, rig.qvel_adr] = ref["joint_vel"]
+            qpos[j, oq:oq + 7] = ref["object_pose"]
+            qvel[j, ov:ov + 3] = ref["object_vel"][:3]
+            qvel[j, ov + 3:ov + 6] = quat_rotate_inverse(ref["object_pose"][3:],
+                                                         ref["object_vel"][3:])
+            ctrl[j, rig.ctrl_idx] = ref["action"]
+        self.sim.reset(ids, qpos, qvel, ctrl)
+        # Close the hands: each weld holds the object where it is now.
+        s = self.sim.state()
+        welds = np.empty((k, len(sc.weld_ids), mujoco.mjNEQDATA))
+        for j, e in enumerate(ids):
+            pos, quat = s.xpos[e], s.xquat[e]
+            for h in range(len(sc.weld_ids)):
+                welds[j, h] = weld_data(pos[2 + h], quat[2 + h], pos[1], quat[1])
+        self.sim.set_model_field(ids, "eq_data", sc.weld_ids, welds)
+        self.sim.set_eq_active(ids, sc.weld_ids, np.ones((k, len(sc.weld_ids)), dtype=bool))
+        self.sim.forward(ids)
 
     # -- reference ---------------------------------------------------------------------
     def _ref(self, ids: np.ndarray, offset: int = 0) -> dict[str, np.ndarray]:
@@ -399,39 +434,26 @@ class CarryEnv:
 
     # -- state ---------------------------------------------------------------------------
     def _gather(self) -> dict[str, np.ndarray]:
-        rig = self.rig
+        s = self.sim.state()
+        rig, sc = self.rig, self.scene
         a, v = rig.root_qpos_adr, rig.root_qvel_adr
-        n = self.num_envs
-        root = np.empty((n, 7))
-        rootv = np.empty((n, 6))
-        q = np.empty((n, 29))
-        qd = np.empty((n, 29))
-        obj = np.empty((n, 7))
-        objv = np.empty((n, 6))
-        anchor = np.empty((n, 7))
-        sc0 = self.scenes[0]
-        oq, ov = sc0.object_qpos_adr, sc0.object_qvel_adr
-        for e, d in enumerate(self.datas):
-            root[e] = d.qpos[a:a + 7]
-            rootv[e] = d.qvel[v:v + 6]
-            q[e] = d.qpos[rig.qpos_adr]
-            qd[e] = d.qvel[rig.qvel_adr]
-            obj[e] = d.qpos[oq:oq + 7]
-            objv[e, :3] = d.qvel[ov:ov + 3]
-            objv[e, 3:] = d.qvel[ov + 3:ov + 6]
-            anchor[e, :3] = d.xpos[rig.torso_id]
-            anchor[e, 3:] = d.xquat[rig.torso_id]
+        oq, ov = sc.object_qpos_adr, sc.object_qvel_adr
+        obj = s.qpos[:, oq:oq + 7].copy()
+        objv = s.qvel[:, ov:ov + 6].copy()
         objv[:, 3:] = quat_rotate(obj[:, 3:], objv[:, 3:])  # body -> world angular velocity
-        return {"root_pose": root, "root_vel": rootv, "joint_pos": q, "joint_vel": qd,
-                "object_pose": obj, "object_vel": objv, "anchor_pose": anchor}
+        return {"root_pose": s.qpos[:, a:a + 7].copy(), "root_vel": s.qvel[:, v:v + 6].copy(),
+                "joint_pos": s.qpos[:, rig.qpos_adr], "joint_vel": s.qvel[:, rig.qvel_adr],
+                "object_pose": obj, "object_vel": objv,
+                "anchor_pose": np.concatenate([s.xpos[:, 0], s.xquat[:, 0]], axis=1)}
 
     def _observe_state(self) -> None:
         self.state = self._gather()
         self.ref_now = self._ref(np.arange(self.num_envs))
 
-    def _compute_base(self) -> None:
-        """The frozen base's joint targets for the current state. Call once per
-        control step: both bases advance internal state (gait phase, last action)."""
+    def update_base(self) -> None:
+        """Observe the state and compute the frozen base's joint targets for it.
+        Call once per control step: both bases advance internal state (gait
+        phase, last action)."""
         self._observe_state()
         s, ref = self.state, self.ref_now
         ids = np.arange(self.num_envs)
@@ -495,32 +517,32 @@ class CarryEnv:
         return self.obs
 
     # -- stepping ----------------------------------------------------------------------
-    def _step_env(self, e: int, targets: np.ndarray) -> None:
-        sc, d = self.scenes[e], self.datas[e]
-        m = sc.rig.model
-        arm_dofs = self.arm_dofs
-        d.ctrl[sc.rig.ctrl_idx] = targets
-        self.grasps[e].begin_step()
-        for k in range(DECIMATION):
-            d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
-            mujoco.mj_step(m, d)
-            # The first 0.2 s after a reset are exempt: the episode starts from a
-            # massless demo's state, and the arms' sag under the sudden load is
-            # an artifact of the reset, not of the policy.
-            if k % 2 == 1 and self.episode_length_buf[e] >= GRIP_GRACE_STEPS \
-                    and self.grasps[e].check(m, d):
-                self.dropped[e] = True
-
-    def _step_range(self, ids, targets) -> None:
-        for e in ids:
-            self._step_env(int(e), targets[e])
-
     def physics(self, targets: np.ndarray) -> None:
-        if self.pool is None:
-            self._step_range(range(self.num_envs), targets)
-            return
-        chunks = np.array_split(np.arange(self.num_envs), self.cfg.threads)
-        list(self.pool.map(lambda c: self._step_range(c, targets), chunks))
+        """One control step of physics toward joint ``targets`` (n, 29), the grip
+        checked every GRIP_CHECK_SUBSTEPS physics steps."""
+        ctrl = np.zeros((self.num_envs, self.rig.model.nu))
+        ctrl[:, self.rig.ctrl_idx] = targets
+        # The first 0.2 s after a reset are exempt: the episode starts from a
+        # massless demo's state, and the arms' sag under the sudden load is
+        # an artifact of the reset, not of the policy.
+        checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
+        self.grip_load[:] = 0.0
+        for _ in range(DECIMATION // GRIP_CHECK_SUBSTEPS):
+            self.sim.step(ctrl, GRIP_CHECK_SUBSTEPS)
+            self._check_grip(checked)
+
+    def _check_grip(self, checked: np.ndarray) -> None:
+        """Release the hands whose wrench has exceeded the grip (``grip_check``)."""
+        welds = self.scene.weld_ids
+        wrench = self.sim.weld_wrenches(welds, self.scene.grasp_site_ids)
+        holding = self.sim.eq_active(welds)
+        self._grip_over, load, let_go = grip_check(wrench, holding & checked[:, None],
+                                                   self._grip_over, self.cfg.grip)
+        self.grip_load = np.maximum(self.grip_load, load)
+        worlds = np.nonzero(let_go.any(axis=1))[0]
+        if len(worlds):
+            self.sim.set_eq_active(worlds, welds, holding[worlds] & ~let_go[worlds])
+            self.dropped[worlds] = True
 
     def targets_for(self, action: np.ndarray) -> np.ndarray:
         if self.cfg.residual:
@@ -536,40 +558,22 @@ class CarryEnv:
         self.last_action = a
         self.episode_length_buf += 1
         self._observe_state()
-        s, ref = self.state, self.ref_now
-        rc = self.cfg.reward
-        e_p, e_r = terms.relative_object_errors(s["root_pose"], s["object_pose"],
-                                                ref["root_pose"], ref["object_pose"])
-        r_obj = terms.object_tracking(e_p, e_r, lam_p=rc.lam_p, lam_w=rc.lam_w,
-                                      lam_theta=rc.lam_theta)
-        e_q = np.linalg.norm(s["joint_pos"] - ref["joint_pos"], axis=1)
-        e_anchor = quat_geodesic(s["anchor_pose"][:, 3:], ref["anchor_pose"][:, 3:])
-        e_v = np.linalg.norm(s["root_vel"][:, :2] - ref["root_vel"][:, :2], axis=1)
-        e_anchor_p = np.linalg.norm(s["anchor_pose"][:, :3] - ref["anchor_pose"][:, :3], axis=1)
-        reward = (rc.object_weight * r_obj
-                  + rc.joint_weight * terms.gaussian(e_q, rc.joint_sigma)
-                  + rc.anchor_rot_weight * terms.gaussian(e_anchor, rc.anchor_rot_sigma)
-                  + rc.lin_vel_weight * terms.gaussian(e_v, rc.lin_vel_sigma)
-                  + rc.anchor_pos_weight * terms.gaussian(e_anchor_p, rc.anchor_pos_sigma)
-                  - rc.action_rate * terms.action_rate(a, prev)
-                  - rc.joint_limit * terms.joint_limit_violation(s["joint_pos"], self.q_lo,
-                                                                 self.q_hi))
-        grip_load = np.stack([g.load for g in self.grasps])
-        if rc.grip_load:
-            reward = reward - rc.grip_load * terms.grip_overload(grip_load, onset=rc.grip_onset)
-        fell = s["root_pose"][:, 2] < self.cfg.min_pelvis_height
-        lost = (e_p > self.cfg.max_object_error) | (e_r > self.cfg.max_object_rot_error)
-        bound = np.inf if self.cfg.max_path_error is None else self.cfg.max_path_error
-        off_path = e_anchor_p > bound
-        terminated = fell | lost | self.dropped | off_path
+        x = carry_terms.carry_inputs(self.state, self.ref_now, action=a, prev_action=prev,
+                                     joint_lo=self.q_lo, joint_hi=self.q_hi,
+                                     grip_load=self.grip_load.copy(), dropped=self.dropped)
+        reward = carry_terms.total_reward(carry_terms.reward_terms(x, self.cfg.reward))
+        term = carry_terms.termination_terms(x, self.limits)
+        terminated = np.any(np.stack(list(term.values())), axis=0)
         timeout = (self.episode_length_buf.numpy() >= self.max_episode_length) | self._ref_done()
         done = terminated | timeout
         self.ep_return += reward
-        self.last_metrics = {"object_pos_error": e_p, "object_rot_error": e_r,
-                             "joint_error": e_q, "anchor_pos_error": e_anchor_p,
-                             "fell": fell, "lost": lost, "off_path": off_path,
-                             "grip_load": grip_load.max(axis=1),
-                             "dropped": self.dropped.copy()}
+        fell, off_path = term["fell"], term["off_path"]
+        self.last_metrics = {"object_pos_error": x.object_pos_error,
+                             "object_rot_error": x.object_rot_error,
+                             "joint_error": x.joint_error, "anchor_pos_error": x.anchor_pos_error,
+                             "fell": fell, "lost": term["object_position"] | term["object_rotation"],
+                             "off_path": off_path, "grip_load": x.grip_load.max(axis=1),
+                             "dropped": term["dropped"]}
         ids = np.nonzero(done)[0]
         log_info = {}
         if len(ids):
@@ -584,27 +588,26 @@ class CarryEnv:
                     self.curriculum.record(bool(f))
             self._reset(ids)
         # Once per step, after the resets, so no base advances its gait twice.
-        self._compute_base()
-        recent = self._ended[-200:]
-        if recent:
+        self.update_base()
+        if self._ended:
+            recent = self._ended
             log_info = {
-                "/carry/episode_length_s": float(np.mean([x["length_s"] for x in recent])),
-                "/carry/failure_rate": float(np.mean([x["failed"] for x in recent])),
-                "/carry/drop_rate": float(np.mean([x["dropped"] for x in recent])),
-                "/carry/off_path_rate": float(np.mean([x["off_path"] for x in recent])),
+                "/carry/episode_length_s": float(np.mean([ep["length_s"] for ep in recent])),
+                "/carry/failure_rate": float(np.mean([ep["failed"] for ep in recent])),
+                "/carry/drop_rate": float(np.mean([ep["dropped"] for ep in recent])),
+                "/carry/off_path_rate": float(np.mean([ep["off_path"] for ep in recent])),
                 "/carry/mass_lo": float(self.curriculum.range[0]),
                 "/carry/mass_hi": float(self.curriculum.range[1]),
             }
         log_info["/carry/grip_load"] = float(np.mean(self.last_metrics["grip_load"]))
-        log_info["/carry/anchor_pos_error"] = float(np.mean(e_anchor_p))
+        log_info["/carry/anchor_pos_error"] = float(np.mean(x.anchor_pos_error))
         self.obs = self._observe()
         extras = {"time_outs": torch.as_tensor(timeout & ~terminated), "log": log_info}
         return (self.obs, torch.as_tensor(reward, dtype=torch.float32),
                 torch.as_tensor(done), extras)
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown()
+        self.sim.close()
 
 
 def env_config(**overrides) -> CarryEnvConfig:

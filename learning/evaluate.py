@@ -167,11 +167,8 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
     n = len(trials)
     env = CarryEnv(motions, build, dataclasses.replace(cfg, num_envs=n), eval_mass=mass,
                    gait_tracks=shared.gait_tracks)
-    shared.gait_tracks = env._gait_tracks
-    env._reset(np.arange(n), starts=np.array([s for _, s in trials]),
-               motion_ids=np.array([m for m, _ in trials]))
-    env._compute_base()
-    env.obs = env._observe()
+    shared.gait_tracks = env.gait_tracks
+    obs = env.reset_to(np.array([m for m, _ in trials]), np.array([s for _, s in trials]))
     if shared.policy is None:
         shared.policy = _Policy(checkpoint, env, meta)
     policy = shared.policy
@@ -185,7 +182,6 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
     rpy: list[list[np.ndarray]] = [[] for _ in range(n)]
     horizon = min(int(max_s / CONTROL_DT), max(mo.length for mo in motions))
     recorder = RolloutRecorder(env, horizon) if record else None
-    obs = env.obs
     for _ in range(horizon):
         act = policy(obs)
         if recorder is not None:

@@ -106,6 +106,23 @@ def weld_wrench(model: mujoco.MjModel, data: mujoco.MjData, eq_id: int,
     return float(f), float(t)
 
 
+def grip_check(wrench: np.ndarray, active: np.ndarray, over: np.ndarray,
+               strength: GripStrength) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One check of the wrenches hands hold against their grip, batched.
+
+    ``wrench`` (..., hands, 2): force and torque per hand; ``active`` (..., hands):
+    hands that hold and are checked now; ``over``: consecutive overloaded checks
+    so far. Returns (``over`` updated, each checked hand's load, the hands that
+    let go now). The load is the larger of the force and torque ratios to the
+    strength (1: the grip slips); a hand lets go after ``hold_steps`` overloaded
+    checks in a row. Hands not checked keep their count and have load 0."""
+    f, t = wrench[..., 0], wrench[..., 1]
+    load = np.where(active, np.maximum(f / strength.force, t / strength.torque), 0.0)
+    exceeded = (f > strength.force) | (t > strength.torque)
+    over = np.where(active, np.where(exceeded, over + 1, 0), over)
+    return over, load, active & (over >= strength.hold_steps)
+
+
 class GraspMonitor:
     """Tracks overload per hand and releases welds that exceed the grip.
 
@@ -146,21 +163,12 @@ class GraspMonitor:
 
     def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """After a physics step: release overloaded welds. True if any hand let go now."""
-        released = False
-        s = self.strength
         w = self.wrenches(model, data)
-        for i, eq in enumerate(self.weld_ids):
-            if not data.eq_active[eq]:
-                continue
-            f, t = w[i]
-            self.peak[i] = np.maximum(self.peak[i], (f, t))
-            self.load[i] = max(self.load[i], f / s.force, t / s.torque)
-            if f > s.force or t > s.torque:
-                self.over[i] += 1
-            else:
-                self.over[i] = 0
-            if self.over[i] >= s.hold_steps:
-                data.eq_active[eq] = 0
-                self.last_release = (i, f, t)
-                released = True
-        return released
+        active = data.eq_active[self.weld_ids].astype(bool)
+        self.peak = np.where(active[:, None], np.maximum(self.peak, w), self.peak)
+        self.over, load, let_go = grip_check(w, active, self.over, self.strength)
+        self.load = np.maximum(self.load, load)
+        for i in np.nonzero(let_go)[0]:
+            data.eq_active[self.weld_ids[i]] = 0
+            self.last_release = (int(i), float(w[i, 0]), float(w[i, 1]))
+        return bool(let_go.any())

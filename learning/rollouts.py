@@ -26,7 +26,7 @@ class RolloutRecorder:
     def __init__(self, env, steps: int) -> None:
         self.env = env
         self.recs = [_Recorder(steps + 1) for _ in range(env.num_envs)]
-        self.contacts = [_Contacts(sc) for sc in env.scenes]
+        self.contacts = _Contacts(env.scene)
         self.k = np.zeros(env.num_envs, dtype=int)
 
     def record(self, alive: np.ndarray, targets: np.ndarray) -> None:
@@ -37,8 +37,8 @@ class RolloutRecorder:
             rec, k = self.recs[e], self.k[e]
             if k >= rec.n:
                 continue
-            sc, d = env.scenes[e], env.datas[e]
-            rec.observe(k, sc, d, self.contacts[e])
+            sc, d = env.scene, env.sim.datas[e]
+            rec.observe(k, sc, d, self.contacts)
             rec.action[k] = targets[e]
             rec.torque[k] = sc.rig.joint_torques(d)
             rec.command[k] = ref["command"][e]
@@ -50,7 +50,7 @@ class RolloutRecorder:
     def frames(self, e: int, mass: float) -> dict[str, np.ndarray]:
         rec = self.recs[e]
         rec.truncate(max(int(self.k[e]), 1))
-        return rec.finish(self.env.scenes[e], self.env.build,
+        return rec.finish(self.env.scene, self.env.build,
                           types.SimpleNamespace(nominal_mass=mass))
 
 

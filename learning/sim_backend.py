@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 BACKENDS = ("cpu", "cuda", "warp-cpu")
 # Model fields the environments randomize per world; both backends support these.
 RANDOMIZABLE_FIELDS = ("geom_friction", "geom_solref", "body_ipos", "body_mass")
+# Per-world fields the carry scene needs as well (the held object's inertia,
+# scaled with its mass, and the hand welds' relative poses); native only so far.
+CARRY_FIELDS = ("body_inertia", "eq_data")
 
 
 class BackendError(LearningError):
@@ -54,6 +57,16 @@ class SimState:
 
 
 class SimBackend(Protocol):
+    """N worlds of one scene. Backends take, besides the watched bodies:
+
+    - ``bias_dofs``: degrees of freedom whose applied force is set to their bias
+      force (gravity and Coriolis) before every physics step, a feed-forward
+      that compensates the arms' own weight;
+    - ``refresh``: whether kinematics and body velocities are recomputed after
+      the last physics step of ``step`` (True), or left as the last step's
+      forward pass computed them, one physics step behind the positions (False).
+    """
+
     num_envs: int
     model: mujoco.MjModel  # the unrandomized template
 
@@ -65,8 +78,24 @@ class SimBackend(Protocol):
               ctrl: np.ndarray) -> None:
         """Reset worlds to full states (time 0, warm start cleared) and run forward."""
 
+    def forward(self, ids: np.ndarray) -> None:
+        """Recompute the derived quantities of worlds ``ids`` (after a change of
+        their model fields or equality flags) and refresh their state."""
+
     def set_qvel(self, ids: np.ndarray, qvel: np.ndarray) -> None:
         """Overwrite velocities (random pushes) without resetting anything else."""
+
+    def set_eq_active(self, ids: np.ndarray, eq_ids: np.ndarray, active: np.ndarray) -> None:
+        """Switch equality constraints ``eq_ids`` on or off in worlds ``ids``
+        (active: (len(ids), len(eq_ids)) bool)."""
+
+    def eq_active(self, eq_ids: np.ndarray) -> np.ndarray:
+        """(n, len(eq_ids)) bool: which of these constraints are on in each world."""
+
+    def weld_wrenches(self, eq_ids: np.ndarray, about_sites: np.ndarray) -> np.ndarray:
+        """(n, len(eq_ids), 2): force (N) and torque (N·m) each weld applies to its
+        second body, a free body, the torque taken about site ``about_sites[i]``
+        (zero for welds that are off), after the last physics step."""
 
     def step(self, ctrl: np.ndarray, substeps: int) -> None:
         """Hold ``ctrl`` (n, nu) for ``substeps`` physics steps in every world."""
@@ -97,8 +126,8 @@ class NativeBackend:
     (a few small array copies)."""
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
-                 contact_bodies: np.ndarray, threads: int = 2,
-                 root_body: int = 1) -> None:
+                 contact_bodies: np.ndarray, threads: int = 2, root_body: int = 1,
+                 bias_dofs: np.ndarray | None = None, refresh: bool = True) -> None:
         if num_envs < 1:
             raise BackendError(f"num_envs must be at least 1, got {num_envs}")
         if threads < 1:
@@ -116,6 +145,8 @@ class NativeBackend:
         self._fields: dict[str, tuple[object, np.ndarray]] = {}
         self.bodies = np.asarray(bodies, dtype=int)
         self.root_body = root_body
+        self.bias_dofs = None if bias_dofs is None else np.asarray(bias_dofs, dtype=int)
+        self.refresh = refresh
         # Body id → column of ``contact`` (−1 for bodies not watched).
         self._contact_col = np.full(model.nbody, -1)
         self._contact_col[np.asarray(contact_bodies, dtype=int)] = np.arange(len(contact_bodies))
@@ -144,9 +175,9 @@ class NativeBackend:
 
     # -- model fields ---------------------------------------------------------------
     def set_model_field(self, ids, name, index, values) -> None:
-        if name not in RANDOMIZABLE_FIELDS:
+        if name not in RANDOMIZABLE_FIELDS + CARRY_FIELDS:
             raise BackendError(f"unknown randomizable field {name!r}; valid fields: "
-                               f"{', '.join(RANDOMIZABLE_FIELDS)}")
+                               f"{', '.join(RANDOMIZABLE_FIELDS + CARRY_FIELDS)}")
         values = np.asarray(values)
         key = name
         if key in self._fields and not _same_index(self._fields[key][0], index):
@@ -167,10 +198,38 @@ class NativeBackend:
             mujoco.mj_forward(m, d)
             self._gather_one(e)
 
+    def forward(self, ids) -> None:
+        for e in np.asarray(ids, dtype=int):
+            mujoco.mj_forward(self.model_of(e), self.datas[e])
+            self._gather_one(e)
+
     def set_qvel(self, ids, qvel) -> None:
         for j, e in enumerate(np.asarray(ids, dtype=int)):
             self.datas[e].qvel[:] = qvel[j]
             self._buf.qvel[e] = qvel[j]
+
+    def set_eq_active(self, ids, eq_ids, active) -> None:
+        eq_ids = np.asarray(eq_ids, dtype=int)
+        active = np.asarray(active, dtype=bool)
+        for j, e in enumerate(np.asarray(ids, dtype=int)):
+            self.datas[e].eq_active[eq_ids] = active[j]
+
+    def eq_active(self, eq_ids) -> np.ndarray:
+        eq_ids = np.asarray(eq_ids, dtype=int)
+        return np.stack([d.eq_active[eq_ids] for d in self.datas]).astype(bool)
+
+    def weld_wrenches(self, eq_ids, about_sites) -> np.ndarray:
+        from learning.grasp import weld_wrenches
+
+        eq_ids, sites = np.asarray(eq_ids, dtype=int), np.asarray(about_sites, dtype=int)
+        out = np.zeros((self.num_envs, len(eq_ids), 2))
+
+        def fill(ids: np.ndarray) -> None:
+            for e in ids:
+                d = self.datas[e]
+                out[e] = weld_wrenches(self.model_of(e), d, eq_ids, d.site_xpos[sites])
+        self._run(fill)
+        return out
 
     # -- stepping -----------------------------------------------------------------------
     def step(self, ctrl: np.ndarray, substeps: int) -> None:
@@ -185,16 +244,23 @@ class NativeBackend:
             list(self.pool.map(fn, self._chunks))
 
     def _step_range(self, ids: np.ndarray) -> None:
+        bias = self.bias_dofs
         for e in ids:
             m, d = self.model_of(e), self.datas[e]
             d.ctrl[:] = self._ctrl[e]
             for _ in range(self._substeps):
+                if bias is not None:
+                    # The bias force of the last forward pass: the state one
+                    # physics step ago, as a controller running at the physics
+                    # rate would see it.
+                    d.qfrc_applied[bias] = d.qfrc_bias[bias]
                 mujoco.mj_step(m, d)
-            # mj_step leaves positions one step ahead of the derived quantities;
-            # recompute kinematics and velocities so observations see one instant.
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_comVel(m, d)
+            if self.refresh:
+                # mj_step leaves positions one step ahead of the derived quantities;
+                # recompute kinematics and velocities so observations see one instant.
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_comPos(m, d)
+                mujoco.mj_comVel(m, d)
             self._gather_one(e)
 
     def _gather_range(self, ids: np.ndarray) -> None:

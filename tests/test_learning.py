@@ -251,7 +251,7 @@ def test_zero_residual_reproduces_the_base(carry_env_parts):
         a.step(torch.zeros(2, 29))
         b.physics(b.base_targets)  # the base alone, no policy in the loop
         b.episode_length_buf += 1
-        b._compute_base()
+        b.update_base()
     np.testing.assert_array_equal(a.state["joint_pos"], b.state["joint_pos"])
     np.testing.assert_array_equal(a.state["object_pose"], b.state["object_pose"])
 
@@ -273,8 +273,7 @@ def test_locomotion_prior_starts_in_the_demonstrations_gait(carry_env_parts):
     for gait in ("continue", "restart"):
         env = CarryEnv(motions, build, env_config(num_envs=2, randomize=False, threads=1,
                                                   base_gait=gait), eval_mass=1.0)
-        env._reset(np.arange(2), starts=np.array([t, t]), motion_ids=np.array([0, 0]))
-        env._compute_base()
+        env.reset_to(np.array([0, 0]), np.array([t, t]))
         err[gait] = float(np.abs(env.base_targets[0, legs] - mo.arrays["action"][t, legs]).max())
     assert err["continue"] < 0.15, err
     assert err["restart"] > 4 * err["continue"], err
@@ -307,7 +306,7 @@ def test_grip_penalty_enters_the_reward_as_its_weight_times_the_overload(carry_e
     # 15 steps: past the grip's 0.2-s grace after a reset.
     pen, r0, r1 = _rewards_beside_plain(carry_env_parts, {"grip_load": 2.0, "grip_onset": 0.0},
                                         mass=3.0, steps=15)
-    load = np.stack([g.load for g in pen.grasps])
+    load = pen.grip_load
     assert (load > 0.05).all() and (load < 1).all()  # 3 kg held: a real, partial load
     np.testing.assert_allclose((r0 - r1).numpy(), 2.0 * np.sum(load**2, axis=1), rtol=1e-5,
                                atol=1e-6)
@@ -341,7 +340,7 @@ def test_path_bound_ends_a_training_episode_as_a_failure(carry_env_parts):
         _, _, done, _ = env.step(torch.zeros(2, 29))
         m = env.last_metrics
         assert not (m["fell"] | m["lost"] | m["dropped"]).any()
-        ended[bound] = (done.numpy(), m["off_path"], list(env._ended))
+        ended[bound] = (done.numpy(), m["off_path"], env.ended_episodes)
         env.close()
     done, off, eps = ended[None]
     assert not done.any() and not off.any() and not eps

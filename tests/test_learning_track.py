@@ -327,7 +327,7 @@ def test_tiny_base_run_trains_resumes_exports_and_replays(ds3, tmp_path):
         a.step(torch.zeros(2, 29))
         b.physics(b.base_targets)
         b.episode_length_buf += 1
-        b._compute_base()
+        b.update_base()
     np.testing.assert_array_equal(a.state["joint_pos"], b.state["joint_pos"])
     assert a.tracker_base is not None and a.tracker_base.path == Path(base)
 

@@ -149,22 +149,29 @@ def build_scene(build, *, config: RigConfig, object_pos, object_quat,
     )
 
 
+def weld_data(hand_pos: np.ndarray, hand_quat: np.ndarray, obj_pos: np.ndarray,
+              obj_quat: np.ndarray) -> np.ndarray:
+    """The ``eq_data`` row of a hand weld that holds the object where it is now
+    relative to the hand (anchor at the hand's origin, torque scale 1)."""
+    qinv = np.zeros(4)
+    mujoco.mju_negQuat(qinv, hand_quat)
+    rel = np.zeros(3)
+    mujoco.mju_rotVecQuat(rel, obj_pos - hand_pos, qinv)
+    qrel = np.zeros(4)
+    mujoco.mju_mulQuat(qrel, qinv, obj_quat)
+    row = np.zeros(mujoco.mjNEQDATA)
+    row[3:6] = rel
+    row[6:10] = qrel
+    row[10] = 1.0
+    return row
+
+
 def close_hands(scene: Scene, data: mujoco.MjData) -> None:
     """Weld each wrist to the object with the relative pose of this instant."""
     m = scene.rig.model
     po, qo = data.xpos[scene.object_body], data.xquat[scene.object_body]
     for eq, hand in zip(scene.weld_ids, scene.rig.hand_ids, strict=True):
-        ph, qh = data.xpos[hand], data.xquat[hand]
-        qinv = np.zeros(4)
-        mujoco.mju_negQuat(qinv, qh)
-        rel = np.zeros(3)
-        mujoco.mju_rotVecQuat(rel, po - ph, qinv)
-        qrel = np.zeros(4)
-        mujoco.mju_mulQuat(qrel, qinv, qo)
-        m.eq_data[eq, :3] = 0.0
-        m.eq_data[eq, 3:6] = rel
-        m.eq_data[eq, 6:10] = qrel
-        m.eq_data[eq, 10] = 1.0
+        m.eq_data[eq] = weld_data(data.xpos[hand], data.xquat[hand], po, qo)
         data.eq_active[eq] = 1
 
 
