@@ -227,8 +227,8 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     through all their held-out references. ``base``: the frozen base for
     ``checkpoint=None`` (the base alone); a checkpoint's own run records its
     base. ``rollouts``: also save every trial as a haul dataset there.
-    ``batch``: trials simulated at once (None: all); each scene holds about a
-    quarter of a GB, so 24 trials at once took 6 GB beside two training runs."""
+    ``batch``: trials simulated at once (None: all); the worlds of a batch share
+    one model per thread, and a batch of 8 takes about 0.45 GB."""
     from learning.train import TrainError, kind_config
 
     datasets = [Path(d) for d in dataset] if isinstance(dataset, list | tuple) else [Path(dataset)]

@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 from learning.errors import LearningError
+from learning.grasp import weld_wrenches
 
 log = logging.getLogger(__name__)
 
@@ -219,8 +220,6 @@ class NativeBackend:
         return np.stack([d.eq_active[eq_ids] for d in self.datas]).astype(bool)
 
     def weld_wrenches(self, eq_ids, about_sites) -> np.ndarray:
-        from learning.grasp import weld_wrenches
-
         eq_ids, sites = np.asarray(eq_ids, dtype=int), np.asarray(about_sites, dtype=int)
         out = np.zeros((self.num_envs, len(eq_ids), 2))
 

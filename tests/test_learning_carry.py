@@ -73,8 +73,7 @@ def test_native_backend_reset_of_one_world_leaves_the_other():
 def test_backend_refresh_recomputes_kinematics_after_the_last_step():
     """``refresh=False`` leaves body poses as the last step's forward pass saw
     them (one physics step behind the positions); True brings them up to date."""
-    fresh, stale = _hanging(1)[1], _hanging(1)[1]
-    stale.refresh = False
+    fresh, stale = _hanging(1)[1], _hanging(1, refresh=False)[1]
     for sim in (fresh, stale):
         sim.set_eq_active([0], [0], np.zeros((1, 1), dtype=bool))
         for _ in range(5):
