@@ -1,7 +1,7 @@
 """Policy rollouts saved as haul datasets, so ``haul view ROLLOUTS --compare REFERENCE``
 shows what a policy did next to the demonstration it tracked.
 
-Each evaluated trial is recorded with Stage 1's own recorder (``datagen.demos.recorder``)
+Each evaluated trial is recorded with Stage 1's own recorder (``datagen.sim.recorder``)
 from the carry scene's state, so a rollout has every column a generated
 demonstration has (robot, object, hands, feet, contacts, CoM, capture point,
 support margin) and loads with ``LeRobotDataset`` like one. Its
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.dataset.provenance import HAUL_FORMAT, REPO_PREFIX, package_versions
-from datagen.demos.recorder import Contacts, EpisodeRecorder
+from datagen.sim.recorder import Contacts, EpisodeRecorder
 
 
 class RolloutRecorder:

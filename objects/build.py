@@ -536,7 +536,7 @@ def build_object(
     (:mod:`objects.grasps`): the mesh is turned into the carry orientation of candidate
     ``grasp_choice`` of the ranked list (0, the best by geometry, unless a rig check
     chose another) and the palms put on it; ``grasp_checks`` (the rig's verdict on each
-    candidate, from ``datagen.demos.carry_plan``) is recorded with the plan.
+    candidate, from ``datagen.sim.carry_plan``) is recorded with the plan.
     """
     t0 = time.perf_counter()
     mass_v = _check_mass(mass)

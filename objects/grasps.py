@@ -23,7 +23,7 @@ object clear of the torso and the legs' swing, its clearance of the floor, how
 much of it blocks the line of sight, and the hand separation's distance from
 the comfortable one. What only a simulation can tell (the arms' reach under
 IK, collisions over the gait) is checked on the rig by
-``datagen.demos.carry_plan``.
+``datagen.sim.carry_plan``.
 """
 
 from __future__ import annotations

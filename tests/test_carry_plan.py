@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from datagen.demos.carry_plan import check_candidate, gait_poses, plan_build
 from datagen.demos.generate import generate
 from datagen.demos.recipe import parse_recipe
+from datagen.sim.carry_plan import check_candidate, gait_poses, plan_build
 
 
 @pytest.fixture(autouse=True)

@@ -45,7 +45,7 @@ class BuildViewer:
                  server=None) -> None:
         import viser
 
-        from datagen.demos.carry_plan import standing_carry
+        from datagen.sim.carry_plan import standing_carry
         from objects import ObjectError, load_build
 
         try:

@@ -174,7 +174,7 @@ def _build(source: str | Path, *, rig_check: bool, **kwargs: Any) -> ObjectBuild
     """A build whose planned grasps (meshes without --grasp) passed the rig's checks,
     unless ``rig_check`` is off (geometry alone)."""
     if rig_check and isinstance(source, Path) and kwargs.get("grasps") is None:
-        from datagen.demos.carry_plan import plan_build
+        from datagen.sim.carry_plan import plan_build
 
         return plan_build(source, **kwargs)
     return build_object(source, **kwargs)

@@ -17,12 +17,12 @@ import numpy as np
 
 from datagen.demos.path import Reference, Segment, describe, plan, random_segments
 from datagen.demos.recipe import Recipe
-from datagen.demos.recorder import Contacts, EpisodeRecorder, site_pose
 from datagen.sim import g1
 from datagen.sim.command_tracking import CommandTracker
 from datagen.sim.ik import BimanualIK, IKConfig, pose_matrix
 from datagen.sim.locomotion import LocomotionPolicy, RobotState
 from datagen.sim.policy_config import LocoPolicyConfig, builtin_policy
+from datagen.sim.recorder import Contacts, EpisodeRecorder, site_pose
 from datagen.sim.rig import CONTROL_DT, DECIMATION, RigConfig
 from datagen.sim.rotations import (
     euler_xyz_to_quat,

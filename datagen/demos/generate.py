@@ -72,7 +72,7 @@ def _build_for(state: dict, params: dict):
     key = json.dumps(params, sort_keys=True)
     if key not in state["builds"]:
         if o.mesh:
-            from datagen.demos.carry_plan import plan_build
+            from datagen.sim.carry_plan import plan_build
 
             # Without given grasps the mesh gets the best planned grasp that
             # passes the rig's reach and gait-collision checks.

@@ -9,22 +9,14 @@ import mujoco
 import numpy as np
 
 from datagen.sim import g1
+from datagen.sim.carry_arms import apply_arm_gravity_compensation, carry_arm_targets, robot_state
 from datagen.sim.command_tracking import CommandTracker
-from datagen.sim.locomotion import LocomotionPolicy, RobotState
+from datagen.sim.locomotion import LocomotionPolicy
 from datagen.sim.policy_config import LocoPolicyConfig, resolve_policy
 from datagen.sim.rig import DECIMATION, Rig, RigBuilder, RigConfig
 from datagen.sim.rotations import wrap_angle, yaw_of
 
-# A fixed forward carrying pose for both arms (shoulder pitch, roll, yaw,
-# elbow, wrist roll, pitch, yaw): forearms level in front of the chest, palms
-# about 0.4 m apart, as if holding a bar.
-CARRY_ARM_LEFT = (-0.45, 0.25, 0.0, 0.65, 0.0, 0.0, 0.0)
-CARRY_ARM_RIGHT = (-0.45, -0.25, 0.0, 0.65, 0.0, 0.0, 0.0)
 ARM_MODES = ("default", "carry")
-
-
-def carry_arm_targets() -> np.ndarray:
-    return np.array(CARRY_ARM_LEFT + CARRY_ARM_RIGHT)
 
 
 @dataclass
@@ -45,24 +37,6 @@ class WalkResult:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def robot_state(rig: Rig, data: mujoco.MjData) -> RobotState:
-    root = rig.root_pose(data)
-    return RobotState(
-        joint_pos=rig.joint_pos(data)[None],
-        joint_vel=rig.joint_vel(data)[None],
-        root_quat=root[None, 3:7],
-        root_ang_vel=rig.root_ang_vel_body(data)[None],
-        root_lin_vel=rig.root_lin_vel_world(data)[None],
-    )
-
-
-def apply_arm_gravity_compensation(rig: Rig, data: mujoco.MjData) -> None:
-    """Feed-forward the arm joints' bias forces (gravity, Coriolis) as applied forces."""
-    arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
-    data.qfrc_applied[:] = 0.0
-    data.qfrc_applied[arm_dofs] = data.qfrc_bias[arm_dofs]
 
 
 def simulate_walk(

@@ -22,12 +22,12 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from datagen.demos.recorder import Contacts
 from datagen.sim import g1
 from datagen.sim.command_tracking import CommandTracker
 from datagen.sim.ik import BimanualIK, IKConfig, pose_matrix
 from datagen.sim.locomotion import LocomotionPolicy
 from datagen.sim.policy_config import resolve_policy
+from datagen.sim.recorder import Contacts
 from datagen.sim.rig import DECIMATION, RigBuilder, RigConfig
 from datagen.sim.rotations import mat_to_quat, quat_mul, yaw_quat
 from datagen.sim.scene import build_scene
@@ -58,7 +58,11 @@ class GaitPose:
 def gait_poses() -> tuple[GaitPose, ...]:
     """Poses of the G1 under the locomotion policy, arms masked in a carrying pose,
     while it walks, turns and side-steps (deterministic: no randomisation)."""
-    from datagen.demos.walk import apply_arm_gravity_compensation, carry_arm_targets, robot_state
+    from datagen.sim.carry_arms import (
+        apply_arm_gravity_compensation,
+        carry_arm_targets,
+        robot_state,
+    )
 
     cfg = resolve_policy("ppo")
     rig = RigBuilder(RigConfig(kp=cfg.kp, kd=cfg.kd)).compile()

@@ -1,0 +1,39 @@
+"""The G1 under the locomotion policy with its arms held in a fixed carrying pose: the
+pose, the policy's view of the robot, and the arms' gravity feed-forward."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from datagen.sim import g1
+from datagen.sim.locomotion import RobotState
+from datagen.sim.rig import Rig
+
+# A fixed forward carrying pose for both arms (shoulder pitch, roll, yaw,
+# elbow, wrist roll, pitch, yaw): forearms level in front of the chest, palms
+# about 0.4 m apart, as if holding a bar.
+CARRY_ARM_LEFT = (-0.45, 0.25, 0.0, 0.65, 0.0, 0.0, 0.0)
+CARRY_ARM_RIGHT = (-0.45, -0.25, 0.0, 0.65, 0.0, 0.0, 0.0)
+
+
+def carry_arm_targets() -> np.ndarray:
+    return np.array(CARRY_ARM_LEFT + CARRY_ARM_RIGHT)
+
+
+def robot_state(rig: Rig, data: mujoco.MjData) -> RobotState:
+    root = rig.root_pose(data)
+    return RobotState(
+        joint_pos=rig.joint_pos(data)[None],
+        joint_vel=rig.joint_vel(data)[None],
+        root_quat=root[None, 3:7],
+        root_ang_vel=rig.root_ang_vel_body(data)[None],
+        root_lin_vel=rig.root_lin_vel_world(data)[None],
+    )
+
+
+def apply_arm_gravity_compensation(rig: Rig, data: mujoco.MjData) -> None:
+    """Feed-forward the arm joints' bias forces (gravity, Coriolis) as applied forces."""
+    arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
+    data.qfrc_applied[:] = 0.0
+    data.qfrc_applied[arm_dofs] = data.qfrc_bias[arm_dofs]
