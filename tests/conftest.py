@@ -22,6 +22,8 @@ mass = 3.0
 
 [carry]
 hands = [0.40, 0.0, 0.92]
+height_range = [0.0, 0.0]
+forward_range = [0.0, 0.0]
 
 [task]
 mode = "start-grasped"
@@ -39,6 +41,7 @@ segments = [
 [randomize]
 floor_friction = [0.9, 1.1]
 start_yaw_deg = [-30.0, 30.0]
+speed_scale = [1.0, 1.0]
 """
 
 

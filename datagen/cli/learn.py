@@ -142,6 +142,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CliError(f"--resume {args.resume} and --out {args.out} name different runs")
         out = Path(args.resume)
     args.resume = args.resume is not None
+    from datagen.dataset.output_dir import check_output
+
+    check_output(out, kind="run", resume=args.resume)
     if args.kind == "base":
         return _train_base(args, out)
     if args.device != "cpu":
@@ -202,6 +205,7 @@ def _parse_masses(text: str) -> list[float]:
 def _cmd_eval(args: argparse.Namespace) -> int:
     if args.checkpoint.endswith(".onnx"):
         return _eval_tracker(args)
+    from datagen.dataset.output_dir import check_output
     from learning.evaluate import ends_table, evaluate, save, strip, table
     from learning.train import TrainError
 
@@ -209,6 +213,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     cp = None if args.checkpoint == "base" else Path(args.checkpoint)
     if cp is not None and not cp.is_file():
         raise CliError(f"checkpoint {cp} does not exist")
+    # The default stays under runs/ so a quick check never overwrites the
+    # evaluation committed beside a delivered checkpoint.
+    out = Path(args.out) if args.out else (
+        Path("runs/eval") / f"{cp.parent.name}-{cp.stem}" if cp else Path("runs/base_eval"))
+    # Both folders are checked before minutes of simulation, not after.
+    check_output(out, kind="eval")
+    if args.rollouts:
+        check_output(args.rollouts, kind="dataset", flag="--rollouts")
     try:
         from learning.train import resolve_base
 
@@ -218,10 +230,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                        rollouts=Path(args.rollouts) if args.rollouts else None)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
-    # The default stays under runs/ so a quick check never overwrites the
-    # evaluation committed beside a delivered checkpoint.
-    out = Path(args.out) if args.out else (
-        Path("runs/eval") / f"{cp.parent.name}-{cp.stem}" if cp else Path("runs/base_eval"))
     save(res, out)
     if args.json:
         emit_json(strip(res))
@@ -234,8 +242,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    from datagen.dataset.output_dir import check_output
     from learning.evaluate import report
 
+    check_output(args.out, kind="report")
     try:
         md = report([Path(f) for f in args.evals], Path(args.out), mass=args.mass)
     except ValueError as exc:
@@ -268,12 +278,15 @@ def _cmd_rig_track(args: argparse.Namespace) -> int:
 
 
 def _eval_tracker(args: argparse.Namespace) -> int:
+    from datagen.dataset.output_dir import check_output
     from datagen.sim.tracking_policy import TrackingPolicyError
     from learning.motion import MotionError, load_motions
     from learning.replay import evaluate_tracker, tracker_table
     from learning.train import TrainError, split_episodes
 
     policy = Path(args.checkpoint)
+    out = Path(args.out) if args.out else Path("runs/eval") / f"{policy.parent.name}-tracking"
+    check_output(out, kind="tracking")
     if len(args.dataset) != 1:
         raise CliError(f"haul eval of a tracker takes one --dataset, got {len(args.dataset)}")
     dataset = Path(args.dataset[0])
@@ -283,7 +296,6 @@ def _eval_tracker(args: argparse.Namespace) -> int:
         doc = evaluate_tracker(policy, motions)
     except (TrackingPolicyError, MotionError, TrainError) as exc:
         raise CliError(str(exc)) from exc
-    out = Path(args.out) if args.out else Path("runs/eval") / f"{policy.parent.name}-tracking"
     out.mkdir(parents=True, exist_ok=True)
     (out / "tracking.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out / "tracking.md").write_text(tracker_table(doc) + "\n")

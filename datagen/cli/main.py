@@ -188,8 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one ``haul`` command. A bad input of any stage prints one line on
-    stderr and exits 2; a real bug keeps its traceback."""
+    """Run one ``haul`` command and return its exit code.
+
+    A bad input of any stage (its error base, or an ``OSError``) prints one
+    line on stderr and exits 2. Anything else is a bug in haul: one line
+    ``haul: internal error: ...`` and exit 1, or with ``-v`` the traceback."""
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -214,3 +217,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("haul: interrupted\n")
         return 130
+    except Exception as exc:
+        if args.verbose:
+            raise
+        first = (str(exc).splitlines() or [""])[0][:300]
+        sys.stderr.write(f"haul: internal error: {type(exc).__name__}: {first} "
+                         "(run with -v for the traceback)\n")
+        return 1

@@ -132,6 +132,10 @@ def cmd_build(args: argparse.Namespace) -> int:
         coacd["preprocess_mode"] = args.preprocess
     if args.seed is not None:
         coacd["seed"] = args.seed
+    if args.out is not None:
+        from datagen.dataset.output_dir import check_output
+
+        check_output(args.out, kind="build")
     source: str | Path = Path(args.object) if is_mesh_path(args.object) else args.object
     b = build_object(
         source,

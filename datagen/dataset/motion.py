@@ -168,10 +168,11 @@ def mjlab_body_names() -> list[str]:
 def export_dataset(path: str | Path, out: str | Path, *, fmt: str,
                    fps: float | None = None) -> dict:
     """Write one motion file per episode of a dataset into ``out``."""
+    from datagen.dataset.output_dir import check_output
+
     _check_format(fmt)
+    out = check_output(out, kind="export")
     ds = open_dataset(path)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     need = ["observation.root_pose", "observation.state"]
     if fmt == "mjlab-npz":
         need += ["observation.root_velocity", "observation.velocity"]
@@ -179,6 +180,7 @@ def export_dataset(path: str | Path, out: str | Path, *, fmt: str,
         if n not in ds.features:
             raise DatasetError(f"{ds.root}: feature {n!r} is missing; {fmt} export needs "
                                f"{', '.join(need)}")
+    out.mkdir(parents=True, exist_ok=True)
     files = []
     for e in ds.episodes:
         i = int(e["episode_index"])
@@ -357,21 +359,21 @@ def import_motions(path: str | Path, out: str | Path, *, fmt: str,
     """Motion file(s) → a haul dataset without objects at haul's 50 fps."""
     from datagen.dataset.card import write_card
     from datagen.dataset.ops import quiet_tools
+    from datagen.dataset.output_dir import check_output
     from datagen.dataset.writer import FPS, aggregate, swap_in, write_json, write_shard
     from datagen.demos.generate import _versions
 
     _check_format(fmt)
     src = Path(path)
     files = _motion_files(src, fmt)
-    out = Path(out).resolve()
-    if out.exists():
-        raise DatasetError(f"{out} already exists; choose another --out")
+    out = check_output(out, kind="dataset")
+    t0 = time.perf_counter()
+    # Every file is read (and refused) before anything is written.
+    motions = [(f, *read_motion(f, fmt, fps=fps)) for f in files]
     work = out.parent / f".{out.name}.haul-import"
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    t0 = time.perf_counter()
-    motions = [(f, *read_motion(f, fmt, fps=fps)) for f in files]
     repo_id = f"haul/{out.name}"
     shards, episodes = [], []
     try:

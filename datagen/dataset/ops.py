@@ -25,6 +25,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from datagen.dataset.output_dir import check_output
 from datagen.dataset.reader import Dataset, DatasetError, open_dataset, write_jsonl
 
 log = logging.getLogger(__name__)
@@ -142,13 +143,6 @@ def _finish(src: list[Dataset], dst: Path, episodes: list[dict], *, source: str)
     write_card(dst)
 
 
-def _prepare_out(out: Path) -> Path:
-    out = Path(out).resolve()
-    if out.exists():
-        raise DatasetError(f"{out} already exists; choose another --out")
-    return out
-
-
 def split(path: str | Path, out: str | Path, *, val_fraction: float | None = None,
           where: str | None = None, seed: int = 0) -> dict:
     """Split by episode: seeded train/validation, or a ``--where`` filter (selected/rest).
@@ -157,6 +151,7 @@ def split(path: str | Path, out: str | Path, *, val_fraction: float | None = Non
     ``out/selected`` and ``out/rest``); a part with no episodes is not written."""
     if (val_fraction is None) == (where is None):
         raise DatasetError("give exactly one of --val-fraction F or --where EXPR")
+    out = check_output(out, kind="dataset")
     ds = open_dataset(path, need_haul=True)
     n = ds.num_episodes
     if val_fraction is not None:
@@ -181,7 +176,6 @@ def split(path: str | Path, out: str | Path, *, val_fraction: float | None = Non
                                f"there: {', '.join(objs)}; masses: "
                                f"{', '.join(f'{m:g}' for m in masses)}")
         parts = {"selected": sel, "rest": [i for i in range(n) if i not in set(sel)]}
-    out = _prepare_out(Path(out))
     parts = {k: v for k, v in parts.items() if v}
     from lerobot.datasets.dataset_tools import split_dataset
 
@@ -206,6 +200,7 @@ def merge(paths: list[str | Path], out: str | Path) -> dict:
     """Merge datasets of the same schema (lerobot's aggregate), in the given order."""
     if len(paths) < 2:
         raise DatasetError(f"merge needs at least 2 datasets, got {len(paths)}")
+    out = check_output(out, kind="dataset")
     dss = [open_dataset(p, need_haul=True) for p in paths]
     ref = dss[0]
     for d in dss[1:]:
@@ -220,7 +215,6 @@ def merge(paths: list[str | Path], out: str | Path) -> dict:
             diff = sorted(set(fa) ^ set(fb)) or sorted(k for k in fa if fa[k] != fb[k])
             raise DatasetError(f"{d.root} and {ref.root} have different schemas (features "
                                f"differing: {', '.join(diff[:8])}); merge needs one schema")
-    out = _prepare_out(Path(out))
     from datagen.dataset.writer import aggregate
 
     with quiet_tools():

@@ -20,6 +20,8 @@ seed = 3
 kind = "scaffold_frame"
 [carry]
 hands = [0.40, 0.0, 0.92]
+height_range = [0.0, 0.0]
+forward_range = [0.0, 0.0]
 [task]
 mode = "start-grasped"
 settle = 0.5
@@ -28,6 +30,8 @@ end_stand = 0.5
 mode = "segments"
 segments = [{type = "walk", distance = 3.0, speed = 0.4}, {type = "turn", angle_deg = 60},
             {type = "walk", distance = 2.0, speed = 0.4}]
+[randomize]
+speed_scale = [1.0, 1.0]
 """
 
 

@@ -21,6 +21,7 @@ import shutil
 import sys
 import time
 from collections import Counter
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,8 @@ from datagen.demos.recipe import Recipe, parse_recipe, recipe_summary
 log = logging.getLogger(__name__)
 
 REPO_PREFIX = "haul"
+# A run whose workers keep dying (out of memory, say) stops, resumable, after this.
+MAX_POOL_RESTARTS = 3
 
 
 class GenerateError(DemoError):
@@ -206,16 +209,19 @@ def _versions() -> dict[str, str]:
 
 
 class _Executor:
-    """Serial, process-pool or Ray execution of attempts, in submission order."""
+    """Serial, process-pool or Ray execution of attempts, in submission order.
+
+    A pool whose worker died (killed, out of memory) fails every attempt in
+    flight with ``BrokenProcessPool``; :meth:`restart` replaces the workers so
+    those attempts can be submitted again."""
 
     def __init__(self, workers: int, ray_address: str | None) -> None:
         self.kind = "ray" if ray_address else ("pool" if workers > 1 else "serial")
         self.workers = workers
         self._pool = None
+        self._children: set = set()
         if self.kind == "pool":
-            import multiprocessing as mp
-
-            self._pool = mp.get_context("spawn").Pool(workers, initializer=_pool_init)
+            self._pool = self._new_pool()
         elif self.kind == "ray":
             # Ray would otherwise re-create `uv run`'s environment in every
             # worker (and fail offline); the cluster's Python already has haul.
@@ -226,11 +232,21 @@ class _Executor:
                 ray.init(address=ray_address, log_to_driver=False, include_dashboard=False)
             self._remote = ray.remote(run_attempt)
 
+    def _new_pool(self):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # Children that exist before the pool are not its workers: close()
+        # ends only the processes this pool started.
+        self._children = set(mp.active_children())
+        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_pool_init)
+
     def submit(self, *args):
         if self.kind == "serial":
             return ("done", run_attempt(*args))
         if self.kind == "pool":
-            return ("async", self._pool.apply_async(run_attempt, args))
+            return ("future", self._pool.submit(run_attempt, *args))
         return ("ray", self._remote.remote(*args))
 
     @staticmethod
@@ -238,8 +254,8 @@ class _Executor:
         kind, h = handle
         if kind == "done":
             return True
-        if kind == "async":
-            return h.ready()
+        if kind == "future":
+            return h.done()
         import ray
 
         done, _ = ray.wait([h], timeout=0)
@@ -250,16 +266,26 @@ class _Executor:
         kind, h = handle
         if kind == "done":
             return h
-        if kind == "async":
-            return h.get()
+        if kind == "future":
+            return h.result()
         import ray
 
         return ray.get(h)
 
+    def restart(self) -> None:
+        self.close()
+        self._pool = self._new_pool()
+
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
+        if self._pool is None:
+            return
+        import multiprocessing as mp
+
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for p in set(mp.active_children()) - self._children:
+            p.terminate()
+            p.join()
+        self._pool = None
 
 
 def _completed(work: Path) -> dict[int, dict]:
@@ -329,6 +355,101 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
     swap_in(staging, out)
 
 
+def run_record(recipe: Recipe) -> dict:
+    """What a resumed run must share with the first: every resolved field but the count."""
+    fields = recipe_summary(dataclasses.replace(recipe, episodes=1, source=""))
+    fields.pop("episodes")
+    resolved = hashlib.sha256(repr(dataclasses.replace(recipe, episodes=1)).encode()).hexdigest()
+    return {"recipe": recipe.name, "digest": resolved[:16], "seed": recipe.seed,
+            "source_digest": recipe.digest, "fields": _flatten(fields)}
+
+
+def _flatten(doc: dict, prefix: str = "") -> dict:
+    flat = {}
+    for k, v in doc.items():
+        if isinstance(v, dict) and v:
+            flat.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            flat[f"{prefix}{k}"] = v
+    return flat
+
+
+def _record_difference(prev: dict, now: dict) -> str | None:
+    """None if ``now`` continues ``prev``; else which recorded fields differ, in words."""
+    if "fields" not in prev:  # a record from before fields were kept: digests only
+        same = {k: prev.get(k) for k in ("recipe", "digest", "seed")} == \
+            {k: now[k] for k in ("recipe", "digest", "seed")}
+        return None if same else (
+            f"recipe {prev.get('recipe')!r} seed {prev.get('seed')} (resolved digest "
+            f"{prev.get('digest')}), this run recipe {now['recipe']!r} seed {now['seed']} "
+            f"(resolved digest {now['digest']})")
+    diffs = [k for k in sorted(set(prev["fields"]) | set(now["fields"]))
+             if prev["fields"].get(k) != now["fields"].get(k)]
+    if diffs:
+        shown = "; ".join(
+            f"{k}: {_was(prev, k)} then, {_was(now, k)} now" for k in diffs[:4])
+        more = f" (and {len(diffs) - 4} more)" if len(diffs) > 4 else ""
+        return shown + more
+    if prev.get("source_digest") != now["source_digest"]:
+        return "the recipe's text (every resolved value is the same: a comment or layout edit?)"
+    return None
+
+
+def _was(doc: dict, key: str) -> str:
+    return json.dumps(doc["fields"].get(key, "unset"))
+
+
+def _check_resume(out: Path, work: Path, run_doc: dict) -> None:
+    """``--resume`` continues only what ``haul generate`` started with the same recipe."""
+    run_file = work / "run.json"
+    if out.exists() and not out.is_dir():
+        raise GenerateError(f"--resume: {out} is a file, not a haul dataset; nothing was touched")
+    occupied = out.is_dir() and any(out.iterdir())
+    if occupied and not (out / "meta" / "haul.json").is_file():
+        raise GenerateError(f"--resume: {out} is not a haul dataset (no meta/haul.json); "
+                            "--resume continues only a run haul generate started, so nothing "
+                            "was touched")
+    if not run_file.is_file():
+        if occupied:
+            raise GenerateError(f"--resume: {out} holds a haul dataset but not its run record "
+                                f"({run_file}), so it cannot be continued; choose another --out")
+        return  # nothing there yet: the run starts
+    try:
+        prev = json.loads(run_file.read_text())
+    except ValueError:
+        raise GenerateError(f"--resume: the run record {run_file} is damaged; delete {work} "
+                            "to start over") from None
+    diff = _record_difference(prev, run_doc)
+    if diff:
+        raise GenerateError(f"--resume: {out} was started with another recipe ({diff}); resume "
+                            "with the same recipe and --seed, or choose another --out")
+
+
+def _check_fresh(out: Path, work: Path) -> None:
+    """A new run writes only a new or empty folder; a failed run's work folder is
+    cleared when it holds nothing finished, else the user picks."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if (out / "meta" / "haul.json").is_file():
+            raise GenerateError(f"{out} already exists; pass --resume to continue it, or "
+                                "choose another --out")
+        raise GenerateError(f"{out} already exists and is not a haul dataset; choose another "
+                            "--out")
+    if work.exists():
+        if _completed(work):
+            raise GenerateError(f"an earlier run of {out} left its finished attempts in {work}; "
+                                "pass --resume to continue it, or delete that folder to start "
+                                "over")
+        log.info("clearing %s, left by an earlier run with no finished attempt", work)
+        shutil.rmtree(work)
+
+
+def _write_failed(out: Path, work: Path, exc: OSError) -> GenerateError:
+    where = f" ({exc.filename})" if exc.filename else ""
+    return GenerateError(f"writing {out} failed: {exc.strerror or exc}{where}; the episodes "
+                         f"finished so far are kept in {work}: fix that and rerun with --resume "
+                         "to continue")
+
+
 def generate(
     recipe: Recipe,
     *,
@@ -341,6 +462,7 @@ def generate(
     progress: bool = True,
     checkpoint_every: int | None = None,
 ) -> Summary:
+    from datagen.dataset.output_dir import OutputError, check_writable
     from datagen.dataset.writer import recover
 
     if episodes is not None:
@@ -352,22 +474,16 @@ def generate(
     out = Path(out).resolve()
     work = work_dir(out)
     recover(out)
+    try:
+        check_writable(out)
+    except OutputError as exc:
+        raise GenerateError(str(exc)) from None
     run_file = work / "run.json"
-    # What a resumed run must share with the first: everything but the count.
-    resolved = hashlib.sha256(repr(dataclasses.replace(recipe, episodes=1)).encode()).hexdigest()
-    run_doc = {"recipe": recipe.name, "digest": resolved[:16], "seed": recipe.seed}
+    run_doc = run_record(recipe)
     if resume:
-        if run_file.is_file():
-            prev = json.loads(run_file.read_text())
-            if {k: prev.get(k) for k in run_doc} != run_doc:
-                raise GenerateError(
-                    f"--resume: {out} was started with recipe {prev.get('recipe')!r} "
-                    f"(digest {prev.get('digest')}, seed {prev.get('seed')}); this run has "
-                    f"{recipe.name!r} (digest {recipe.digest}, seed {recipe.seed})"
-                )
-    elif out.exists() or work.exists():
-        raise GenerateError(f"{out} already exists; pass --resume to continue it, or choose "
-                            "another --out")
+        _check_resume(out, work, run_doc)
+    else:
+        _check_fresh(out, work)
     (work / "shards").mkdir(parents=True, exist_ok=True)
     run_file.write_text(json.dumps(run_doc))
     done = _completed(work) if resume else {}
@@ -401,6 +517,7 @@ def generate(
     inflight: dict[int, tuple] = {}
     next_attempt = 0
     text = recipe  # the resolved recipe travels to the workers (picklable)
+    restarts = 0
     try:
         while True:
             acc = sum(1 for r in results.values() if r["accepted"])
@@ -419,8 +536,24 @@ def generate(
             if not finished:
                 time.sleep(0.05)
                 continue
-            for a in finished:
-                info = executor.result(inflight.pop(a))
+            try:
+                infos = [(a, executor.result(inflight[a])) for a in finished]
+            except BrokenProcessPool:
+                restarts += 1
+                if restarts > MAX_POOL_RESTARTS:
+                    raise GenerateError(
+                        f"worker processes died {restarts} times (killed, or out of memory?); "
+                        f"the finished episodes are kept in {work}: rerun with --resume to "
+                        "continue") from None
+                lost = sorted(inflight)
+                log.warning("a worker process died; restarting the workers and retrying "
+                            "attempt(s) %s", lost)
+                executor.restart()
+                for a in lost:
+                    inflight[a] = executor.submit(text, recipe.name, a, str(work / "shards"))
+                continue
+            for a, info in infos:
+                inflight.pop(a)
                 results[a] = info
                 if info["accepted"]:
                     frames_new += info["frames"]
@@ -445,6 +578,8 @@ def generate(
                 publish(recipe, out, work, accepted_sorted(), target=target,
                         stats={"partial": True})
                 published = n
+    except OSError as exc:
+        raise _write_failed(out, work, exc) from None
     finally:
         executor.close()
         if bar:
@@ -454,14 +589,16 @@ def generate(
     rejected = sum(1 for r in results.values() if not r["accepted"])
     stats = {"accepted": len(final), "rejected": rejected, "reasons": dict(reasons),
              "wall_s": wall, "workers": workers, "executor": executor.kind}
-    if len(final) < target:
+    try:
         publish(recipe, out, work, final, target=target, stats=stats)
+    except OSError as exc:
+        raise _write_failed(out, work, exc) from None
+    if len(final) < target:
         raise GenerateError(
             f"only {len(final)} of {target} episodes passed the gates in {max_attempts} "
             f"attempts (rejections: {dict(reasons)}); the dataset at {out} holds those, "
             "and is marked incomplete"
         )
-    publish(recipe, out, work, final, target=target, stats=stats)
     sim_s = sum(i["duration_s"] for i in final)
     return Summary(out=str(out), accepted=len(final), rejected=rejected, reasons=dict(reasons),
                    frames=sum(i["frames"] for i in final), sim_s=sim_s, wall_s=wall,

@@ -81,7 +81,7 @@ class RandomPathConfig:
     walk_speed: tuple[float, float] = (0.3, 0.55)
     turn_angle_deg: tuple[float, float] = (30.0, 120.0)  # magnitude; the side is random
     turn_rate: tuple[float, float] = (0.3, 0.6)
-    side_distance: tuple[float, float] = (0.2, 0.6)
+    side_distance: tuple[float, float] = (0.2, 0.5)
     side_speed: tuple[float, float] = (0.15, 0.25)
     stand_seconds: tuple[float, float] = (0.5, 2.0)
     # Relative odds of each segment type after a walk.

@@ -3,6 +3,13 @@
 Every table maps onto a frozen dataclass; unknown keys are errors that name
 the key and list the allowed ones, and every value is range-checked when the
 recipe is built, not when an episode first uses it.
+
+Two keys are required, because no default could be right for every recipe:
+``object.kind`` (or ``object.mesh``), what is carried, and ``task.mode``, how
+the episode starts. Every other key left out takes the value of the default
+recipe (``datasets/scaffold_frame_carry.toml``), except ``object.mass_range``
+(left out: the nominal mass is fixed), so a short recipe means "the default,
+changed here".
 """
 
 from __future__ import annotations
@@ -53,6 +60,14 @@ class ObjectSpec:
     def __post_init__(self) -> None:
         if not self.mass > 0:
             raise RecipeError(f"object.mass must be > 0 kg, got {self.mass}")
+        if self.mesh is None:
+            from objects.catalog import get_kind
+            from objects.errors import ObjectError
+
+            try:
+                get_kind(self.kind)
+            except ObjectError as exc:
+                raise RecipeError(f"object.kind: {exc}") from None
         if self.mass_range is not None:
             _range("object.mass_range", self.mass_range, 0.0)
         for k, v in self.vary.items():
@@ -64,10 +79,10 @@ class CarrySpec:
     # Where the midpoint of the two grasp frames goes, in the robot's heading
     # frame (x forward, y left, z up from the floor), and the object's
     # orientation there (roll, pitch, yaw in degrees).
-    hands: tuple[float, float, float] = (0.34, 0.0, 0.84)
+    hands: tuple[float, float, float] = (0.40, 0.0, 0.92)
     rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    height_range: tuple[float, float] = (0.0, 0.0)  # added to hands z per episode
-    forward_range: tuple[float, float] = (0.0, 0.0)  # added to hands x per episode
+    height_range: tuple[float, float] = (-0.03, 0.03)  # added to hands z per episode
+    forward_range: tuple[float, float] = (-0.02, 0.02)  # added to hands x per episode
 
     def __post_init__(self) -> None:
         if not (0.15 <= self.hands[0] <= 0.6 and 0.5 <= self.hands[2] <= 1.3):
@@ -81,7 +96,7 @@ class CarrySpec:
 
 @dataclass(frozen=True)
 class TaskSpec:
-    mode: str = "pick-and-place"
+    mode: str = "start-grasped"  # required in a recipe file (see the module docstring)
     settle: float = 1.0  # s standing at the start
     approach_distance: float = 0.5  # m walked up to the first stand
     approach_speed: float = 0.25
@@ -123,7 +138,7 @@ class PathSpec:
 class RandomizeSpec:
     floor_friction: tuple[float, float] = (0.8, 1.2)
     start_yaw_deg: tuple[float, float] = (-180.0, 180.0)
-    speed_scale: tuple[float, float] = (1.0, 1.0)  # multiplies every path speed
+    speed_scale: tuple[float, float] = (0.9, 1.1)  # multiplies every path speed
 
     def __post_init__(self) -> None:
         _range("randomize.floor_friction", self.floor_friction, 0.05, 3.0)
@@ -228,7 +243,9 @@ class Recipe:
         if not self.name or not all(c.isalnum() or c in "-_" for c in self.name):
             raise RecipeError(f"recipe name {self.name!r} must be letters, digits, '-' or '_'")
         if self.episodes < 1:
-            raise RecipeError(f"episodes must be >= 1, got {self.episodes}")
+            raise RecipeError(f"episodes (--episodes) must be >= 1, got {self.episodes}")
+        if not 0 <= self.seed < 2**32:
+            raise RecipeError(f"seed (--seed) must be in [0, 2^32), got {self.seed}")
         if not 5.0 <= self.max_seconds <= 1200.0:
             raise RecipeError(f"max_seconds must be in [5, 1200], got {self.max_seconds}")
         if self.ik_every < 1:
@@ -315,7 +332,25 @@ def parse_recipe(text: str, *, name: str, origin: str = "<string>") -> Recipe:
             if isinstance(item, dict) and "angle_deg" in item:
                 item["angle"] = math.radians(item.pop("angle_deg"))
     recipe = _build(Recipe, raw, "")
+    _require(raw, origin)
     return dataclasses.replace(recipe, source=text)
+
+
+REQUIRED_KEYS = ("object.kind", "task.mode")
+
+
+def _require(raw: dict, origin: str) -> None:
+    """Refuse a recipe that leaves out a key with no safe default (module docstring)."""
+    obj = raw.get("object") or {}
+    task = raw.get("task") or {}
+    missing = []
+    if "kind" not in obj and "mesh" not in obj:
+        missing.append("object.kind (or object.mesh)")
+    if "mode" not in task:
+        missing.append(f"task.mode ({' or '.join(repr(m) for m in TASK_MODES)})")
+    if missing:
+        raise RecipeError(f"recipe {origin} lacks {' and '.join(missing)}; these keys are "
+                          "required, every other one defaults to the default recipe's value")
 
 
 def load_recipe(path: str | Path | None = None) -> Recipe:
@@ -324,7 +359,12 @@ def load_recipe(path: str | Path | None = None) -> Recipe:
         choices = sorted(x.name for x in RECIPES_DIR.glob("*.toml"))
         raise RecipeError(f"recipe {str(p)!r} does not exist; recipes in datasets/: "
                           f"{', '.join(choices) or 'none'}")
-    return parse_recipe(p.read_text(), name=p.stem, origin=str(p))
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise RecipeError(f"recipe {p} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
+                          f"offset {exc.start}); save it as UTF-8") from None
+    return parse_recipe(text, name=p.stem, origin=str(p))
 
 
 def recipe_summary(r: Recipe) -> dict:
