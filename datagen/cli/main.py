@@ -200,6 +200,10 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    from datagen.demos.gl import choose_gl
+
+    # Before any command imports mujoco: haul renders offscreen only.
+    choose_gl()
     try:
         return int(args.func(args))
     except stage_errors() as exc:

@@ -22,6 +22,7 @@ import logging
 import math
 import random
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -233,7 +234,9 @@ PUSH_IGNORE = ("images/*", "*.tmp", ".*", "**/.*")
 
 
 def push_files(path: str | Path) -> list[str]:
-    """The files ``push`` uploads (relative paths, sorted), after writing the card."""
+    """The dataset's files ``push`` uploads (relative paths, sorted); the card
+    (``README.md``) is written fresh for the push and sent in place of the
+    folder's own."""
     from fnmatch import fnmatch
 
     root = Path(path)
@@ -264,7 +267,7 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
 
     ``local_target`` copies the exact upload set into a folder instead (no
     network): what would be sent, card included."""
-    from datagen.dataset.card import write_card
+    from datagen.dataset.card import card_text
     from datagen.dataset.validate import validate
 
     _validate_repo_id(repo_id)
@@ -274,17 +277,22 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
         bad = [c["name"] for c in rep["checks"] if c["status"] == "fail"]
         raise DatasetError(f"{ds.root} fails validation ({', '.join(bad)}); run haul dataset "
                            "validate for details before pushing")
-    write_card(ds.root, repo_id=repo_id)
-    files = push_files(ds.root)
+    # The card names the target repository; it is written beside the upload,
+    # never into the source dataset, so a failed push leaves that unchanged.
+    card = card_text(ds.root, repo_id=repo_id)
+    files = sorted(set(push_files(ds.root)) | {"README.md"})
     version = str(ds.info.get("codebase_version", "v3.0"))
     if local_target is not None:
-        dst = Path(local_target)
+        dst = _local_target(ds.root, local_target)
         for rel in files:
             (dst / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ds.root / rel, dst / rel)
+            if rel == "README.md":
+                (dst / rel).write_text(card)
+            else:
+                shutil.copy2(ds.root / rel, dst / rel)
         return {"repo_id": repo_id, "target": str(dst), "files": files, "private": private,
                 "tag": version}
-    from huggingface_hub import HfApi, get_token
+    from huggingface_hub import CommitOperationAdd, HfApi, get_token
 
     tok = token or get_token()
     if not tok:
@@ -292,10 +300,15 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
                            f"then push {ds.root} again")
     api = HfApi(token=tok)
     try:
-        api.create_repo(repo_id=repo_id, repo_type="dataset", private=private, exist_ok=True)
-        api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(ds.root),
-                          allow_patterns=files,
-                          commit_message=f"haul dataset {ds.root.name}")
+        with tempfile.TemporaryDirectory(prefix="haul-card-") as tmp:
+            card_path = Path(tmp) / "README.md"
+            card_path.write_text(card)
+            ops = [CommitOperationAdd(path_in_repo=rel, path_or_fileobj=str(
+                card_path if rel == "README.md" else ds.root / rel)) for rel in files]
+            api.create_repo(repo_id=repo_id, repo_type="dataset", private=private,
+                            exist_ok=True)
+            api.create_commit(repo_id=repo_id, repo_type="dataset", operations=ops,
+                              commit_message=f"haul dataset {ds.root.name}")
         try:
             api.delete_tag(repo_id, tag=version, repo_type="dataset")
         except Exception:  # the tag does not exist yet
@@ -305,6 +318,19 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
         raise DatasetError(_hub_error(repo_id, exc)) from None
     return {"repo_id": repo_id, "url": f"https://huggingface.co/datasets/{repo_id}",
             "files": files, "private": private, "tag": version}
+
+
+def _local_target(root: Path, target: str | Path) -> Path:
+    """``--local-target``: a new or empty folder outside the dataset being pushed."""
+    dst = Path(target).expanduser().resolve()
+    src = root.resolve()
+    if dst == src or src in dst.parents:
+        raise DatasetError(f"--local-target {dst} is inside the dataset {src} being pushed; "
+                           "choose a folder outside it")
+    if dst in src.parents:
+        raise DatasetError(f"--local-target {dst} holds the dataset {src} being pushed; choose "
+                           "a new or empty folder")
+    return check_output(dst, kind="copy", flag="--local-target")
 
 
 def _hub_error(repo_id: str, exc: Exception) -> str:

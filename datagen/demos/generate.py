@@ -484,6 +484,10 @@ def generate(
         _check_resume(out, work, run_doc)
     else:
         _check_fresh(out, work)
+    if recipe.video is not None:
+        from datagen.demos.gl import check_gl
+
+        check_gl()
     (work / "shards").mkdir(parents=True, exist_ok=True)
     run_file.write_text(json.dumps(run_doc))
     done = _completed(work) if resume else {}

@@ -26,18 +26,20 @@ timestamp lookup stays exact, while only ``fps`` images a second are rendered.
 from __future__ import annotations
 
 import logging
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-import mujoco
-import numpy as np
-
 from datagen.demos.errors import DemoError
+from datagen.demos.gl import choose_gl
 from datagen.demos.recipe import VIDEO_CAMERAS as CAMERAS
+
+choose_gl()  # before mujoco is imported: it reads MUJOCO_GL once, then
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -209,7 +211,6 @@ class Renderer:
             raise RenderError(
                 f"video size {self.width}x{self.height} is outside 16x16 .. "
                 f"{m.vis.global_.offwidth}x{m.vis.global_.offheight}")
-        os.environ.setdefault("MUJOCO_GL", "egl")
         self.data = mujoco.MjData(m)
         self._r = mujoco.Renderer(m, height=self.height, width=self.width)
         opt = self._r.scene.flags
