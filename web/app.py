@@ -11,6 +11,7 @@ import io
 import logging
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,8 +64,13 @@ class Viewer:
 
     def __init__(self, store: EpisodeStore, *, compare: EpisodeStore | None = None,
                  host: str = "127.0.0.1", port: int = 8080, episode: int = 0,
-                 server=None) -> None:
+                 server=None, allow_origins: Sequence[str] = ()) -> None:
+        """``allow_origins``: browser origins let in besides this viewer's own
+        page (``"*"``: any); see :mod:`web.origin`. A ``server`` passed in is
+        used as it is."""
         import viser
+
+        from web.origin import guard_origins
 
         store.check_index(episode)
         self.store = store
@@ -73,6 +79,11 @@ class Viewer:
             logging.getLogger("websockets").setLevel(logging.WARNING)
             with contextlib.redirect_stdout(io.StringIO()):  # viser's banner; haul prints the URL
                 server = viser.ViserServer(host=host, port=port, verbose=False)
+            try:
+                guard_origins(server, allow=allow_origins)
+            except BaseException:
+                server.stop()
+                raise
         self.server = server
         self.requested_port = port
         self._lock = threading.RLock()

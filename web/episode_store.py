@@ -240,15 +240,16 @@ class EpisodeStore:
 
     # -- objects -------------------------------------------------------------
     def object_build_dir(self, build_hash: str | None) -> Path | None:
-        if not build_hash:
+        """The dataset's own copy of a build (``meta/objects/<hash>``), or None.
+
+        Only a plain hexadecimal name is looked up, and only inside the
+        dataset: a dataset from elsewhere cannot point the viewer at a folder
+        anywhere on disk."""
+        if not isinstance(build_hash, str) or not build_hash \
+                or not all(c in "0123456789abcdef" for c in build_hash):
             return None
         d = self.root / "meta" / "objects" / build_hash
-        if d.is_dir():
-            return d
-        src = self.summaries[0].meta.get("build_dir") if self.summaries else None
-        if src and Path(src).is_dir() and Path(src, "meta.json").is_file():
-            return Path(src)
-        return None
+        return d if d.is_dir() and not d.is_symlink() else None
 
     @cached_property
     def total_frames(self) -> int:

@@ -27,6 +27,10 @@ def register(subparsers) -> None:
     v.add_argument("--episode", type=int, default=0, help="episode shown first")
     v.add_argument("--compare", metavar="DIR2",
                    help="a second dataset of the same reference, drawn as a ghost")
+    v.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="let pages from ORIGIN (e.g. https://proxy.example) open the viewer's "
+                   "WebSocket besides its own page; '*' for any (off by default: other web "
+                   "pages in your browser could otherwise read and drive the viewer)")
     v.set_defaults(func=run)
 
 
@@ -69,7 +73,7 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
     from web.app import Viewer
 
     viewer = Viewer(store, compare=compare, host=args.host, port=args.port,
-                    episode=args.episode)
+                    episode=args.episode, allow_origins=getattr(args, "allow_origin", []))
     _stop_on_sigterm()
     try:
         elapsed = time.perf_counter() - t0
