@@ -364,9 +364,9 @@ def import_motions(path: str | Path, out: str | Path, *, fmt: str,
     from datagen.demos.generate import _versions
 
     _check_format(fmt)
+    out = check_output(out, kind="dataset")
     src = Path(path)
     files = _motion_files(src, fmt)
-    out = check_output(out, kind="dataset")
     t0 = time.perf_counter()
     # Every file is read (and refused) before anything is written.
     motions = [(f, *read_motion(f, fmt, fps=fps)) for f in files]

@@ -271,6 +271,7 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
     from datagen.dataset.validate import validate
 
     _validate_repo_id(repo_id)
+    dst = _local_target(Path(path), local_target) if local_target is not None else None
     ds = open_dataset(path, need_haul=True)
     rep = validate(ds.root)
     if not rep["ok"]:
@@ -282,8 +283,7 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
     card = card_text(ds.root, repo_id=repo_id)
     files = sorted(set(push_files(ds.root)) | {"README.md"})
     version = str(ds.info.get("codebase_version", "v3.0"))
-    if local_target is not None:
-        dst = _local_target(ds.root, local_target)
+    if dst is not None:
         for rel in files:
             (dst / rel).parent.mkdir(parents=True, exist_ok=True)
             if rel == "README.md":

@@ -474,16 +474,16 @@ def generate(
     out = Path(out).resolve()
     work = work_dir(out)
     recover(out)
-    try:
-        check_writable(out)
-    except OutputError as exc:
-        raise GenerateError(str(exc)) from None
     run_file = work / "run.json"
     run_doc = run_record(recipe)
     if resume:
         _check_resume(out, work, run_doc)
     else:
         _check_fresh(out, work)
+    try:
+        check_writable(out)
+    except OutputError as exc:
+        raise GenerateError(str(exc)) from None
     if recipe.video is not None:
         from datagen.demos.gl import check_gl
 
