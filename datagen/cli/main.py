@@ -193,6 +193,11 @@ def main(argv: list[str] | None = None) -> int:
     A bad input of any stage (its error base, or an ``OSError``) prints one
     line on stderr and exits 2. Anything else is a bug in haul: one line
     ``haul: internal error: ...`` and exit 1, or with ``-v`` the traceback."""
+    from datagen.demos.gl import choose_gl
+
+    # Before anything imports mujoco (building the parser does): haul renders
+    # offscreen only, and mujoco reads MUJOCO_GL once.
+    choose_gl()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -200,10 +205,6 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    from datagen.demos.gl import choose_gl
-
-    # Before any command imports mujoco: haul renders offscreen only.
-    choose_gl()
     try:
         return int(args.func(args))
     except stage_errors() as exc:

@@ -14,6 +14,7 @@ import ctypes.util
 import logging
 import os
 import sys
+import warnings
 
 from datagen.demos.errors import DemoError
 
@@ -46,19 +47,25 @@ def choose_gl() -> str | None:
 
 
 def check_gl() -> None:
-    """Open and free one 16x16 offscreen context, or raise :class:`GLError`."""
+    """Render one 16x16 image of an empty model, or raise :class:`GLError`."""
     choose_gl()
     import mujoco
 
     backend = os.environ.get("MUJOCO_GL", "")
     try:
-        ctx = mujoco.GLContext(16, 16)
-        ctx.make_current()
-        ctx.free()
+        # GLFW without a display only warns when its context fails; the
+        # renderer's own context is what raises.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 16, 16)
+        r.close()
     except Exception as exc:  # each platform fails in its own exception type
         first = (str(exc).splitlines() or [type(exc).__name__])[0]
-        libs = ", ".join(f"lib{lib}" for _, lib in OFFSCREEN_BACKENDS)
-        raise GLError(
-            f"cannot render offscreen with MUJOCO_GL={backend or 'unset (GLFW)'}: {first}; "
-            f"install {libs} (Debian: libegl1 or libosmesa6) or set MUJOCO_GL=egl or osmesa "
-            "before running haul") from None
+        if not backend:
+            fix = ("set MUJOCO_GL=egl (or osmesa) before mujoco is imported"
+                   if any(ctypes.util.find_library(lib) for _, lib in OFFSCREEN_BACKENDS)
+                   else "install libegl1 or libosmesa6 (Debian names), then set MUJOCO_GL")
+        else:
+            fix = "try MUJOCO_GL=osmesa" if backend == "egl" else "try MUJOCO_GL=egl"
+        raise GLError(f"cannot render offscreen with MUJOCO_GL={backend or 'unset (GLFW)'}: "
+                      f"{first}; {fix}") from None
