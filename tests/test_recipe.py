@@ -45,3 +45,28 @@ def test_segments_in_degrees(short_recipe_text):
     r = parse_recipe(short_recipe_text, name="s")
     turn = r.path.segments[1]
     assert turn.type == "turn" and turn.angle == pytest.approx(0.785398, rel=1e-5)
+
+
+def test_left_out_keys_take_the_default_recipes_values():
+    import dataclasses
+
+    full = load_recipe()
+    short = parse_recipe('[object]\nkind = "scaffold_frame"\nmass_range = [2.0, 5.0]\n'
+                         '[task]\nmode = "start-grasped"\n', name=full.name)
+    assert dataclasses.replace(short, source="") == dataclasses.replace(full, source="")
+
+
+@pytest.mark.parametrize("text, missing", [
+    ("", r"object.kind \(or object.mesh\) and task.mode"),
+    ("[object]\nkind = 'scaffold_frame'", "task.mode"),
+    ("[task]\nmode = 'pick-and-place'", "object.kind"),
+])
+def test_required_keys(text, missing):
+    with pytest.raises(RecipeError, match=f"lacks {missing}"):
+        parse_recipe(text, name="short")
+
+
+def test_unknown_object_kind_is_a_recipe_error():
+    with pytest.raises(RecipeError, match="object.kind: unknown object 'grand_piano'"):
+        parse_recipe("[object]\nkind = 'grand_piano'\n[task]\nmode = 'start-grasped'",
+                     name="bad")
