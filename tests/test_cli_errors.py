@@ -295,3 +295,7 @@ def test_video_recipe_renders_without_mujoco_gl(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     assert json.loads(res.stdout)["accepted"] == 1
     assert any((out / "videos").rglob("*.mp4"))
+
+
+def test_demo_starts_over_only_on_a_haul_dataset(capsys, tmp_path, thesis):
+    refused(capsys, ["demo", "--out", str(thesis)], tmp_path, "is not a haul dataset")

@@ -128,6 +128,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             recipe.path.random, duration=(12.0, 18.0))),
     )
     out = Path(args.out) if args.out else Path("datasets") / recipe.name
+    if out.exists() and not (out.is_dir() and (out / "meta" / "haul.json").is_file()):
+        # The demo starts over, but only ever over a dataset haul wrote.
+        raise CliError(f"{out} exists and is not a haul dataset; haul demo starts over only "
+                       "on its own dataset, so choose another --out")
     for p in (out, work_dir(out.resolve())):
         if p.exists():
             shutil.rmtree(p)
