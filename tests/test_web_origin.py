@@ -38,7 +38,7 @@ def _connect(port: int, origin: str | None):
     import viser
     from websockets.sync.client import connect
 
-    return connect(f"ws://127.0.0.1:{port}", origin=origin, open_timeout=10,
+    return connect(f"ws://127.0.0.1:{port}", origin=origin, open_timeout=10, max_size=None,
                    subprotocols=[f"viser-v{viser.__version__}"])
 
 
