@@ -429,9 +429,12 @@ def _check_fresh(out: Path, work: Path) -> None:
     """A new run writes only a new or empty folder; a failed run's work folder is
     cleared when it holds nothing finished, else the user picks."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        if (out / "meta" / "haul.json").is_file():
+        if (out / "meta" / "haul.json").is_file() and (work / "run.json").is_file():
             raise GenerateError(f"{out} already exists; pass --resume to continue it, or "
                                 "choose another --out")
+        if (out / "meta" / "haul.json").is_file():
+            raise GenerateError(f"{out} already exists (a haul dataset without a run record "
+                                "to resume); choose another --out")
         raise GenerateError(f"{out} already exists and is not a haul dataset; choose another "
                             "--out")
     if work.exists():
