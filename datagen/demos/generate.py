@@ -87,6 +87,10 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     """Plan, simulate, gate and (if accepted) write one attempt. Runs in a worker.
 
     ``recipe_text`` is a resolved ``Recipe`` or a recipe's TOML text."""
+    from datagen.demos.gl import choose_gl
+
+    # A Ray worker is a fresh process: choose before this attempt imports mujoco.
+    choose_gl()
     from datagen.dataset.writer import write_shard
     from datagen.demos import gates as gates_mod
     from datagen.demos.episode import plan_episode
