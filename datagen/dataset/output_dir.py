@@ -26,7 +26,7 @@ class OutputError(DatasetError):
 @dataclass(frozen=True)
 class OutputKind:
     what: str  # how a sentence names this output ("a haul dataset")
-    marker: str  # the file (relative to the folder) only this output writes
+    marker: str  # a file (a glob, relative to the folder) only this output writes
     # True: a folder holding the marker is rewritten in place by a rerun
     # (evaluation results, exports, object builds); False: it is only ever
     # continued with --resume (datasets and training runs).
@@ -39,17 +39,14 @@ OUTPUT_KINDS: dict[str, OutputKind] = {
     "eval": OutputKind("a haul evaluation", "results.json", rewrite=True),
     "report": OutputKind("a haul report", "table.md", rewrite=True),
     "tracking": OutputKind("a haul tracker evaluation", "tracking.json", rewrite=True),
-    "export": OutputKind("a haul motion export", "episode_000000", rewrite=True),
+    "export": OutputKind("a haul motion export", "episode_000000.*", rewrite=True),
     "build": OutputKind("a haul object build", "meta.json", rewrite=True),
     "copy": OutputKind("a copy of a dataset's upload", "meta/info.json"),
 }
 
 
 def holds_marker(path: Path, kind: OutputKind) -> bool:
-    # An export names its files by format (.npz or .csv), so its marker is a stem.
-    if kind.marker == "episode_000000":
-        return any(path.glob("episode_000000.*"))
-    return (path / kind.marker).is_file()
+    return any(p.is_file() for p in path.glob(kind.marker))
 
 
 def check_output(path: str | Path, *, kind: str, resume: bool | None = None,
