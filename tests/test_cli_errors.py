@@ -299,3 +299,23 @@ def test_video_recipe_renders_without_mujoco_gl(tmp_path):
 
 def test_demo_starts_over_only_on_a_haul_dataset(capsys, tmp_path, thesis):
     refused(capsys, ["demo", "--out", str(thesis)], tmp_path, "is not a haul dataset")
+
+
+def test_check_output_lets_a_command_rewrite_or_resume_its_own_folder(tmp_path):
+    from datagen.dataset.output_dir import OutputError, check_output
+
+    exp = tmp_path / "exp"
+    exp.mkdir()
+    (exp / "episode_000000.csv").write_text("t\n")
+    assert check_output(exp, kind="export") == exp.resolve()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "haul_run.json").write_text("{}")
+    assert check_output(run, kind="run", resume=True) == run.resolve()
+    with pytest.raises(OutputError, match="pass --resume"):
+        check_output(run, kind="run", resume=False)
+    with pytest.raises(OutputError, match="does not hold a haul motion export"):
+        check_output(run, kind="export", resume=True)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert check_output(empty, kind="dataset") == empty.resolve()
