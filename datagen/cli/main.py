@@ -128,6 +128,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             recipe.path.random, duration=(12.0, 18.0))),
     )
     out = Path(args.out) if args.out else Path("datasets") / recipe.name
+    if out.exists() and not (out.is_dir() and (out / "meta" / "haul.json").is_file()):
+        # The demo starts over, but only ever over a dataset haul wrote.
+        raise CliError(f"{out} exists and is not a haul dataset; haul demo starts over only "
+                       "on its own dataset, so choose another --out")
     for p in (out, work_dir(out.resolve())):
         if p.exists():
             shutil.rmtree(p)
@@ -188,8 +192,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one ``haul`` command. A bad input of any stage prints one line on
-    stderr and exits 2; a real bug keeps its traceback."""
+    """Run one ``haul`` command and return its exit code.
+
+    A bad input of any stage (its error base, or an ``OSError``) prints one
+    line on stderr and exits 2. Anything else is a bug in haul: one line
+    ``haul: internal error: ...`` and exit 1, or with ``-v`` the traceback."""
+    from datagen.demos.gl import choose_gl
+
+    # Before anything imports mujoco (building the parser does): haul renders
+    # offscreen only, and mujoco reads MUJOCO_GL once.
+    choose_gl()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -214,3 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("haul: interrupted\n")
         return 130
+    except Exception as exc:
+        if args.verbose:
+            raise
+        first = (str(exc).splitlines() or [""])[0][:300]
+        sys.stderr.write(f"haul: internal error: {type(exc).__name__}: {first} "
+                         "(run with -v for the traceback)\n")
+        return 1

@@ -22,9 +22,11 @@ import logging
 import math
 import random
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from datagen.dataset.output_dir import check_output
 from datagen.dataset.provenance import HAUL_FORMAT
 from datagen.dataset.reader import DatasetError, HaulDataset, open_dataset, write_jsonl
 
@@ -141,13 +143,6 @@ def _finish(src: list[HaulDataset], dst: Path, episodes: list[dict], *, source: 
     write_card(dst)
 
 
-def _prepare_out(out: Path) -> Path:
-    out = Path(out).resolve()
-    if out.exists():
-        raise DatasetError(f"{out} already exists; choose another --out")
-    return out
-
-
 def split(path: str | Path, out: str | Path, *, val_fraction: float | None = None,
           where: str | None = None, seed: int = 0) -> dict:
     """Split by episode: seeded train/validation, or a ``--where`` filter (selected/rest).
@@ -156,6 +151,7 @@ def split(path: str | Path, out: str | Path, *, val_fraction: float | None = Non
     ``out/selected`` and ``out/rest``); a part with no episodes is not written."""
     if (val_fraction is None) == (where is None):
         raise DatasetError("give exactly one of --val-fraction F or --where EXPR")
+    out = check_output(out, kind="dataset")
     ds = open_dataset(path, need_haul=True)
     n = ds.num_episodes
     if val_fraction is not None:
@@ -180,7 +176,6 @@ def split(path: str | Path, out: str | Path, *, val_fraction: float | None = Non
                                f"there: {', '.join(objs)}; masses: "
                                f"{', '.join(f'{m:g}' for m in masses)}")
         parts = {"selected": sel, "rest": [i for i in range(n) if i not in set(sel)]}
-    out = _prepare_out(Path(out))
     parts = {k: v for k, v in parts.items() if v}
     from lerobot.datasets.dataset_tools import split_dataset
 
@@ -205,6 +200,7 @@ def merge(paths: list[str | Path], out: str | Path) -> dict:
     """Merge datasets of the same schema (lerobot's aggregate), in the given order."""
     if len(paths) < 2:
         raise DatasetError(f"merge needs at least 2 datasets, got {len(paths)}")
+    out = check_output(out, kind="dataset")
     dss = [open_dataset(p, need_haul=True) for p in paths]
     ref = dss[0]
     for d in dss[1:]:
@@ -219,7 +215,6 @@ def merge(paths: list[str | Path], out: str | Path) -> dict:
             diff = sorted(set(fa) ^ set(fb)) or sorted(k for k in fa if fa[k] != fb[k])
             raise DatasetError(f"{d.root} and {ref.root} have different schemas (features "
                                f"differing: {', '.join(diff[:8])}); merge needs one schema")
-    out = _prepare_out(Path(out))
     from datagen.dataset.writer import aggregate
 
     with quiet_tools():
@@ -238,7 +233,9 @@ PUSH_IGNORE = ("images/*", "*.tmp", ".*", "**/.*")
 
 
 def push_files(path: str | Path) -> list[str]:
-    """The files ``push`` uploads (relative paths, sorted), after writing the card."""
+    """The dataset's files ``push`` uploads (relative paths, sorted); the card
+    (``README.md``) is written fresh for the push and sent in place of the
+    folder's own."""
     from fnmatch import fnmatch
 
     root = Path(path)
@@ -269,27 +266,32 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
 
     ``local_target`` copies the exact upload set into a folder instead (no
     network): what would be sent, card included."""
-    from datagen.dataset.card import write_card
+    from datagen.dataset.card import card_text
     from datagen.dataset.validate import validate
 
     _validate_repo_id(repo_id)
+    dst = _local_target(Path(path), local_target) if local_target is not None else None
     ds = open_dataset(path, need_haul=True)
     rep = validate(ds.root)
     if not rep["ok"]:
         bad = [c["name"] for c in rep["checks"] if c["status"] == "fail"]
         raise DatasetError(f"{ds.root} fails validation ({', '.join(bad)}); run haul dataset "
                            "validate for details before pushing")
-    write_card(ds.root, repo_id=repo_id)
-    files = push_files(ds.root)
+    # The card names the target repository; it is written beside the upload,
+    # never into the source dataset, so a failed push leaves that unchanged.
+    card = card_text(ds.root, repo_id=repo_id)
+    files = sorted(set(push_files(ds.root)) | {"README.md"})
     version = str(ds.info.get("codebase_version", "v3.0"))
-    if local_target is not None:
-        dst = Path(local_target)
+    if dst is not None:
         for rel in files:
             (dst / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ds.root / rel, dst / rel)
+            if rel == "README.md":
+                (dst / rel).write_text(card)
+            else:
+                shutil.copy2(ds.root / rel, dst / rel)
         return {"repo_id": repo_id, "target": str(dst), "files": files, "private": private,
                 "tag": version}
-    from huggingface_hub import HfApi, get_token
+    from huggingface_hub import CommitOperationAdd, HfApi, get_token
 
     tok = token or get_token()
     if not tok:
@@ -297,10 +299,15 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
                            f"then push {ds.root} again")
     api = HfApi(token=tok)
     try:
-        api.create_repo(repo_id=repo_id, repo_type="dataset", private=private, exist_ok=True)
-        api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(ds.root),
-                          allow_patterns=files,
-                          commit_message=f"haul dataset {ds.root.name}")
+        with tempfile.TemporaryDirectory(prefix="haul-card-") as tmp:
+            card_path = Path(tmp) / "README.md"
+            card_path.write_text(card)
+            ops = [CommitOperationAdd(path_in_repo=rel, path_or_fileobj=str(
+                card_path if rel == "README.md" else ds.root / rel)) for rel in files]
+            api.create_repo(repo_id=repo_id, repo_type="dataset", private=private,
+                            exist_ok=True)
+            api.create_commit(repo_id=repo_id, repo_type="dataset", operations=ops,
+                              commit_message=f"haul dataset {ds.root.name}")
         try:
             api.delete_tag(repo_id, tag=version, repo_type="dataset")
         except Exception:  # the tag does not exist yet
@@ -310,6 +317,19 @@ def push(path: str | Path, *, repo_id: str, private: bool = False,
         raise DatasetError(_hub_error(repo_id, exc)) from None
     return {"repo_id": repo_id, "url": f"https://huggingface.co/datasets/{repo_id}",
             "files": files, "private": private, "tag": version}
+
+
+def _local_target(root: Path, target: str | Path) -> Path:
+    """``--local-target``: a new or empty folder outside the dataset being pushed."""
+    dst = Path(target).expanduser().resolve()
+    src = root.resolve()
+    if dst == src or src in dst.parents:
+        raise DatasetError(f"--local-target {dst} is inside the dataset {src} being pushed; "
+                           "choose a folder outside it")
+    if dst in src.parents:
+        raise DatasetError(f"--local-target {dst} holds the dataset {src} being pushed; choose "
+                           "a new or empty folder")
+    return check_output(dst, kind="copy", flag="--local-target")
 
 
 def _hub_error(repo_id: str, exc: Exception) -> str:
