@@ -68,22 +68,13 @@ class Viewer:
         """``allow_origins``: browser origins let in besides this viewer's own
         page (``"*"``: any); see :mod:`web.origin`. A ``server`` passed in is
         used as it is."""
-        import viser
-
-        from web.origin import guard_origins
+        from web.server import open_server
 
         store.check_index(episode)
         self.store = store
         self.compare = compare
         if server is None:
-            logging.getLogger("websockets").setLevel(logging.WARNING)
-            with contextlib.redirect_stdout(io.StringIO()):  # viser's banner; haul prints the URL
-                server = viser.ViserServer(host=host, port=port, verbose=False)
-            try:
-                guard_origins(server, allow=allow_origins)
-            except BaseException:
-                server.stop()
-                raise
+            server = open_server(host=host, port=port, allow_origins=allow_origins)
         self.server = server
         self.requested_port = port
         self._lock = threading.RLock()
@@ -497,14 +488,9 @@ class Viewer:
 
     @property
     def url(self) -> str:
-        host = self.server.get_host()
-        if host in ("0.0.0.0", "::", ""):
-            import socket
+        from web.server import server_url
 
-            host = socket.gethostname()
-        if ":" in host:
-            host = f"[{host}]"
-        return f"http://{host}:{self.port}"
+        return server_url(self.server)
 
     def close(self) -> None:
         self._stop.set()

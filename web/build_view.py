@@ -3,10 +3,9 @@ generation — its grasp frames, its planned carry pose and the plan's figures."
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -42,9 +41,7 @@ class BuildViewer:
     """A viser server showing one build held by the standing robot."""
 
     def __init__(self, build_dir: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
-                 server=None) -> None:
-        import viser
-
+                 server=None, allow_origins: Sequence[str] = ()) -> None:
         from datagen.sim.carry_plan import standing_carry
         from objects import ObjectError, load_build
 
@@ -54,9 +51,9 @@ class BuildViewer:
             raise ViewerError(f"--object {str(build_dir)!r}: {exc}") from None
         self.carry = standing_carry(self.build)
         if server is None:
-            logging.getLogger("websockets").setLevel(logging.WARNING)
-            with contextlib.redirect_stdout(io.StringIO()):
-                server = viser.ViserServer(host=host, port=port, verbose=False)
+            from web.server import open_server
+
+            server = open_server(host=host, port=port, allow_origins=allow_origins)
         self.server = server
         try:
             self._setup()
@@ -99,8 +96,9 @@ class BuildViewer:
 
     @property
     def url(self) -> str:
-        host = self.server.get_host()
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{self.port}"
+        from web.server import server_url
+
+        return server_url(self.server)
 
     def summary(self) -> dict:
         return {"object": self.build.name, "carry_pose": self.build.carry_pose,

@@ -92,10 +92,7 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
               f"(first frame ready in {elapsed:.1f} s; Ctrl-C to stop)", flush=True)
         if args.host not in ("127.0.0.1", "localhost", "::1"):
             print(f"haul view: bound to {args.host}: reachable from other machines", flush=True)
-        while True:
-            if ready is not None and ready(viewer):
-                break
-            time.sleep(0.2)
+        _serve(viewer, ready)
     except KeyboardInterrupt:
         pass
     finally:
@@ -103,19 +100,25 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
     return 0
 
 
+def _serve(viewer, ready) -> None:
+    """Until interrupted, or until ``ready(viewer)`` (tests) returns True."""
+    while True:
+        if ready is not None and ready(viewer):
+            return
+        time.sleep(0.2)
+
+
 def _run_build_view(args: argparse.Namespace, *, ready=None) -> int:
     check_host(args.host)
     from web.build_view import BuildViewer
 
-    viewer = BuildViewer(args.object, host=args.host, port=args.port)
+    viewer = BuildViewer(args.object, host=args.host, port=args.port,
+                         allow_origins=getattr(args, "allow_origin", []))
     _stop_on_sigterm()
     try:
         print(f"haul view: {viewer.build.name} held in its carry pose at {viewer.url} "
               "(Ctrl-C to stop)", flush=True)
-        while True:
-            if ready is not None and ready(viewer):
-                break
-            time.sleep(0.2)
+        _serve(viewer, ready)
     except KeyboardInterrupt:
         pass
     finally:
