@@ -597,10 +597,12 @@ def generate(
     except OSError as exc:
         raise _write_failed(out, work, exc) from None
     if len(final) < target:
+        where = (f"the dataset at {out} holds those {len(final)}, marked incomplete"
+                 if final else f"no dataset was written (nothing at {out}); the rejected "
+                 f"attempts are listed in {work / 'rejected.jsonl'}")
         raise GenerateError(
             f"only {len(final)} of {target} episodes passed the gates in {max_attempts} "
-            f"attempts (rejections: {dict(reasons)}); the dataset at {out} holds those, "
-            "and is marked incomplete"
+            f"attempts (rejections: {dict(reasons)}); {where}"
         )
     sim_s = sum(i["duration_s"] for i in final)
     return Summary(out=str(out), accepted=len(final), rejected=rejected, reasons=dict(reasons),
