@@ -67,9 +67,10 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
     t0 = time.perf_counter()
     if not 0 <= args.port <= 65535:
         raise ViewerError(f"--port {args.port} is not a TCP port (0..65535)")
-    if (args.dir is None) == (getattr(args, "object", None) is None):
+    build_dir = getattr(args, "object", None)
+    if (args.dir is None) == (build_dir is None):
         raise ViewerError("haul view takes a dataset folder or --object BUILD_DIR (one of them)")
-    if args.object is not None:
+    if build_dir is not None:
         return _run_build_view(args, ready=ready)
     store = EpisodeStore(args.dir)
     store.check_index(args.episode)
