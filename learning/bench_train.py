@@ -5,7 +5,9 @@
   (4 physics steps each);
 - rollout: the environment's step (physics + observations + rewards +
   terminations + resets) driven by the policy's inference, as rsl-rl collects;
-- training: whole PPO iterations (rollout + update), as ``haul train base`` runs.
+- training: whole PPO iterations (rollout + update), as ``haul train base`` runs;
+- the same three for Stage 3 (``bench_carry``: the residual carrying env on the
+  locomotion prior, as ``haul train residual`` runs it).
 
 Ratios are the figures to compare across machines; absolute rates are noisy.
 """
@@ -89,7 +91,77 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
         "bare_mj_step_env_steps_per_s": bare,
         "rollout_env_steps_per_s": rollout, "train_env_steps_per_s": train,
         "rollout_vs_bare": rollout / bare, "train_vs_bare": train / bare,
+        "track_train_vs_bare": train / bare,
         "target_train_vs_bare": 0.5,
     }
 
 
+
+
+SHORT_CARRY = """
+episodes = 2
+seed = 3
+max_seconds = 40.0
+[object]
+kind = "scaffold_frame"
+mass = 3.0
+[carry]
+hands = [0.40, 0.0, 0.92]
+[task]
+mode = "start-grasped"
+settle = 0.5
+end_stand = 0.5
+[path]
+mode = "segments"
+segments = [{type = "walk", distance = 2.0, speed = 0.4}, {type = "turn", angle_deg = 45},
+            {type = "walk", distance = 1.0, speed = 0.3}]
+"""
+
+
+def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2,
+                iterations: int = 4, seconds: float = 3.0) -> dict:
+    """Stage 3 (the residual carrying env on the locomotion prior) against bare
+    ``mj_step`` on the carry scene: rollout and whole PPO iterations, as
+    ``haul train residual`` runs them. Without ``dataset`` a short two-episode
+    reference set is generated first (not timed)."""
+    from learning.carry_env import CarryEnv, env_config
+    from learning.motion import load_motions
+    from learning.ppo import PPOConfig, make_runner, update_with_threads
+    from learning.train import dataset_build
+
+    torch_threads = torch.get_num_threads()
+    with tempfile.TemporaryDirectory() as tmp:
+        if dataset is None:
+            from datagen.demos.generate import generate
+            from datagen.demos.recipe import parse_recipe
+
+            dataset = Path(tmp) / "refs"
+            generate(parse_recipe(SHORT_CARRY, name="bench_carry"), out=dataset, workers=1,
+                     progress=False)
+        motions = load_motions(dataset)
+        env = CarryEnv(motions, dataset_build(dataset), env_config(num_envs=envs,
+                                                                  threads=threads))
+        bare = bare_env_steps_per_s(env.scene.rig.model, envs, threads, seconds=seconds)
+        torch.set_num_threads(1)
+        ppo = PPOConfig()
+        with contextlib.redirect_stdout(None):
+            runner = make_runner(env, ppo, Path(tmp) / "run", zero_last_layer=True)
+            update_with_threads(runner, threads)
+            policy = runner.alg.get_policy()
+            obs = env.get_observations()
+            n = 0
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                while time.perf_counter() - t0 < seconds:
+                    obs, _, _, _ = env.step(policy(obs))
+                    n += envs
+            rollout = n / (time.perf_counter() - t0)
+            runner.learn(1)  # warm-up, as for the tracker
+            t0 = time.perf_counter()
+            runner.learn(iterations)
+            train = iterations * ppo.num_steps_per_env * envs / (time.perf_counter() - t0)
+        env.close()
+    torch.set_num_threads(torch_threads)
+    return {"carry_envs": envs, "carry_bare_mj_step_env_steps_per_s": bare,
+            "carry_rollout_env_steps_per_s": rollout, "carry_train_env_steps_per_s": train,
+            "carry_rollout_vs_bare": rollout / bare, "carry_train_vs_bare": train / bare}

@@ -194,3 +194,13 @@ def test_reset_to_refuses_a_batch_of_the_wrong_size(parts):
     with pytest.raises(ValueError, match="one motion, start and mass per world"):
         env.reset_to(np.array([0]), np.array([0]))
     env.close()
+
+
+def test_bench_carry_reports_stage3_ratios_against_bare_physics(short_dataset):
+    from learning.bench_train import bench_carry
+
+    doc = bench_carry(dataset=short_dataset, envs=4, threads=1, iterations=1, seconds=0.3)
+    assert doc["carry_bare_mj_step_env_steps_per_s"] > 0
+    assert 0 < doc["carry_rollout_vs_bare"] and 0 < doc["carry_train_vs_bare"]
+    # A PPO iteration is a rollout plus an update: never faster than rollouts alone.
+    assert doc["carry_train_env_steps_per_s"] <= doc["carry_rollout_env_steps_per_s"] * 1.5

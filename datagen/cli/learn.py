@@ -100,6 +100,8 @@ def register(sub, rig_sub) -> None:
     b.add_argument("--workers", type=int, default=2, help="datagen: worker processes")
     b.add_argument("--envs", type=int, default=64, help="train: parallel envs")
     b.add_argument("--threads", type=int, default=2, help="train: simulation threads")
+    b.add_argument("--carry-envs", type=int, default=32,
+                   help="train: parallel envs of the Stage-3 carrying env")
     b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
     b.add_argument("--profile", action="store_true",
                    help="datagen: also profile one episode and print where its time goes")
@@ -130,10 +132,11 @@ def _print_doc(doc: dict, as_json: bool) -> None:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "train":
-        from learning.bench_train import bench_train
+        from learning.bench_train import bench_carry, bench_train
 
         doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
                           envs=args.envs, threads=args.threads)
+        doc |= bench_carry(envs=args.carry_envs, threads=args.threads)
     else:
         from datagen.demos.bench import bench_datagen
 
