@@ -146,7 +146,8 @@ def test_kill_mid_run_leaves_loadable_dataset_and_resume_completes(short_recipe_
     recipe = tmp_path / "r.toml"
     recipe.write_text(short_recipe_text.replace("episodes = 2", "episodes = 3"))
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "datagen.cli", "generate", str(recipe), "--out", str(out)]
+    cmd = [sys.executable, "-m", "datagen.cli", "generate", str(recipe), "--out", str(out),
+           "--workers", "1"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     work = out.parent / f".{out.name}.haul-work" / "shards"

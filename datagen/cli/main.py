@@ -81,6 +81,14 @@ def _add_objects(sub) -> None:
     register(sub)
 
 
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity), for the default worker count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _run_generate(recipe, *, out, episodes, workers, ray, seed, resume, json_out):
     from datagen.demos.generate import GenerateError, generate
     from datagen.demos.recipe import RECIPES_DIR
@@ -155,7 +163,9 @@ def _add_generate(sub) -> None:
                    ".toml)")
     g.add_argument("--episodes", type=int, help="accepted episodes wanted (recipe's by default)")
     g.add_argument("--out", help="dataset folder (default datasets/<recipe name>)")
-    g.add_argument("--workers", type=int, default=1, help="local worker processes")
+    g.add_argument("--workers", type=int, default=usable_cores(),
+                   help="local worker processes (default: every core this process may use, "
+                   f"{usable_cores()} here)")
     g.add_argument("--ray", metavar="ADDRESS", help="run episodes as tasks on a Ray cluster")
     g.add_argument("--seed", type=int, help="override the recipe's seed")
     g.add_argument("--resume", action="store_true", help="continue a killed or shorter run")
