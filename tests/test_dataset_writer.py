@@ -63,3 +63,28 @@ def test_shard_loads_with_lerobot_and_holds_the_frames(tmp_path):
     assert float(item["observation.task_phase"]) == float(frames["phase"][7, 0])
     assert item["task"] == "carry"
     assert float(item["timestamp"]) == pytest.approx(7 / FPS)
+
+
+def test_environment_state_is_the_object_in_the_heading_frame():
+    from scipy.spatial.transform import Rotation
+
+    from datagen.dataset.writer import ENVIRONMENT_STATE, environment_state
+
+    yaw = np.radians([90.0, -30.0])
+    tilt = Rotation.from_euler("xyz", np.c_[[0.05, -0.04], [0.1, 0.02], yaw])
+    root_q = tilt.as_quat(scalar_first=True)
+    root = np.c_[[[1.0, 2.0, 0.75], [0.0, 0.0, 0.74]], root_q]
+    heading = Rotation.from_euler("z", yaw[:, None])
+    ahead = heading.apply([[0.4, 0.1, 0.0], [0.4, -0.1, 0.0]])  # 0.4 m ahead, 0.1 m aside
+    obj_rot = heading * Rotation.from_euler("x", [[0.2], [-0.2]])
+    obj = np.c_[root[:, :2] + ahead[:, :2], [0.92, 0.9], obj_rot.as_quat(scalar_first=True)]
+    vel = np.c_[heading.apply([[0.3, 0, 0]] * 2), heading.apply([[0, 0, 0.5]] * 2)]
+    es = environment_state({"root_pose": root, "object_pose": obj, "object_vel": vel,
+                            "hands_closed": np.array([1.0, 0.0])})
+    assert es.shape == (2, len(ENVIRONMENT_STATE))
+    np.testing.assert_allclose(es[:, :3], [[0.4, 0.1, 0.92], [0.4, -0.1, 0.9]], atol=1e-12)
+    want_q = Rotation.from_euler("x", [[0.2], [-0.2]]).as_quat(scalar_first=True)
+    np.testing.assert_allclose(es[:, 3:7], want_q * np.sign(want_q[:, :1]), atol=1e-12)
+    np.testing.assert_allclose(es[:, 7:10], [[0.3, 0, 0]] * 2, atol=1e-12)
+    np.testing.assert_allclose(es[:, 10:13], [[0, 0, 0.5]] * 2, atol=1e-12)
+    np.testing.assert_array_equal(es[:, 13], [1.0, 0.0])

@@ -38,6 +38,10 @@ def _pair(prefix_l: str, prefix_r: str, fields: list[str]) -> list[str]:
 
 
 # feature name -> (frames key, names, unit/meaning for the dataset card)
+ENVIRONMENT_STATE = ["object_x", "object_y", "object_z", "object_qw", "object_qx",
+                     "object_qy", "object_qz", "object_vx", "object_vy", "object_vz",
+                     "object_wx", "object_wy", "object_wz", "grip_closed"]
+
 FEATURES: dict[str, tuple[str, list[str], str]] = {
     "observation.state": ("joint_pos", _joint_names(), "joint positions (rad)"),
     "observation.velocity": ("joint_vel", _joint_names(), "joint velocities (rad/s)"),
@@ -62,6 +66,11 @@ FEATURES: dict[str, tuple[str, list[str], str]] = {
     "observation.policy_command": ("policy_command", ["vx", "vy", "yaw_rate"],
                                    "command sent to the locomotion policy after path tracking"),
     "observation.hand_state": ("hands_closed", ["closed"], "hands closed (grasp welds on)"),
+    "observation.environment_state": (
+        "environment_state", ENVIRONMENT_STATE,
+        "the object in the robot's heading frame (position from the pelvis, height from the "
+        "floor, orientation, linear and angular velocity) and the grip state: LeRobot's "
+        "non-robot state"),
     "observation.task_phase": ("phase", ["phase"], "task-script phase index (see card)"),
     "observation.com": ("combined_com", ["x", "y", "z"],
                         "combined robot + object CoM at the nominal mass (m)"),
@@ -76,6 +85,25 @@ FEATURES: dict[str, tuple[str, list[str], str]] = {
 }
 
 
+def environment_state(frames: dict[str, np.ndarray]) -> np.ndarray:
+    """(T, 14) ``ENVIRONMENT_STATE`` from the recorded world-frame root and object
+    states: what a policy that sees the robot's own frame needs of the object."""
+    from datagen.sim.rotations import heading_quat, quat_conj, quat_mul, quat_rotate
+
+    root = np.asarray(frames["root_pose"], float)
+    obj = np.asarray(frames["object_pose"], float)
+    vel = np.asarray(frames["object_vel"], float)
+    inv = quat_conj(heading_quat(root[:, 3:7]))
+    rel = obj[:, :3] - root[:, :3]
+    pos = quat_rotate(inv, rel)
+    pos[:, 2] = obj[:, 2]  # height above the floor, as the carry pose gives it
+    quat = quat_mul(inv, obj[:, 3:7])
+    quat *= np.where(quat[:, :1] < 0, -1.0, 1.0)  # one hemisphere: w >= 0
+    grip = np.asarray(frames["hands_closed"], float).reshape(len(root), 1)
+    return np.concatenate([pos, quat, quat_rotate(inv, vel[:, :3]), quat_rotate(inv, vel[:, 3:]),
+                           grip], axis=1)
+
+
 def features() -> dict[str, dict]:
     return {
         name: {"dtype": "float32", "shape": (len(names),), "names": names}
@@ -85,6 +113,8 @@ def features() -> dict[str, dict]:
 
 def frame_arrays(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     n = len(frames["timestamp"])
+    if "environment_state" not in frames:
+        frames = frames | {"environment_state": environment_state(frames)}
     out = {}
     for name, (key, names, _) in FEATURES.items():
         v = np.asarray(frames[key], dtype=np.float32).reshape(n, -1)
