@@ -750,6 +750,17 @@ def _meta(
     return _jsonable(meta)
 
 
+def _same_build(target: Path, build_hash: str) -> ObjectBuild | None:
+    """The build already at ``target`` if it is complete and has ``build_hash``."""
+    if not (target / "meta.json").is_file():
+        return None
+    try:
+        existing = load_build(target)
+    except ObjectError:
+        return None
+    return existing if existing.build_hash == build_hash else None
+
+
 def _write_build(
     target: Path,
     meta: dict[str, Any],
@@ -790,11 +801,22 @@ def _write_build(
         }
         meta["build_seconds"] = time.perf_counter() - t0
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+        same = _same_build(target, meta["build_hash"])
+        if same is not None:  # another process (a generation worker) built it meanwhile
+            shutil.rmtree(tmp, ignore_errors=True)
+            return same
         old = None
         if target.exists():
             old = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
             os.replace(target, old)
-        os.replace(tmp, target)
+        try:
+            os.replace(tmp, target)
+        except OSError:
+            same = _same_build(target, meta["build_hash"])
+            if same is None:
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+            return same
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
