@@ -51,6 +51,28 @@ def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
     return steps / dt
 
 
+def rollout_and_train_rates(env, runner, *, envs: int, seconds: float,
+                            iterations: int) -> tuple[float, float]:
+    """Env-steps/s of the policy's rollouts (``seconds`` of them) and of whole PPO
+    iterations (``iterations`` of them) on ``env``."""
+    policy = runner.alg.get_policy()
+    obs = env.get_observations()
+    n = 0
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        while time.perf_counter() - t0 < seconds:
+            obs, _, _, _ = env.step(policy(obs))
+            n += envs
+    rollout = n / (time.perf_counter() - t0)
+    # rsl-rl's learn() opens a TensorBoard writer and snapshots git state on
+    # every call; one warm-up call keeps that out of the timed iterations.
+    runner.learn(1)
+    t0 = time.perf_counter()
+    runner.learn(iterations)
+    steps = iterations * runner.cfg["num_steps_per_env"] * envs
+    return rollout, steps / (time.perf_counter() - t0)
+
+
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
                 iterations: int = 8, seconds: float = 3.0) -> dict:
     from learning.motion import load_motions, standing_motion
@@ -69,21 +91,8 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False)
         update_with_threads(runner, threads)
-        policy = runner.alg.get_policy()
-        obs = env.get_observations()
-        n = 0
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            while time.perf_counter() - t0 < seconds:
-                obs, _, _, _ = env.step(policy(obs))
-                n += envs
-        rollout = n / (time.perf_counter() - t0)
-        # rsl-rl's learn() opens a TensorBoard writer and snapshots git state on
-        # every call; one warm-up call keeps that out of the timed iterations.
-        runner.learn(1)
-        t0 = time.perf_counter()
-        runner.learn(iterations)
-        train = iterations * ppo.num_steps_per_env * envs / (time.perf_counter() - t0)
+        rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
+                                                 iterations=iterations)
     env.close()
     torch.set_num_threads(torch_threads)
     return {
@@ -147,19 +156,8 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
         with contextlib.redirect_stdout(None):
             runner = make_runner(env, ppo, Path(tmp) / "run", zero_last_layer=True)
             update_with_threads(runner, threads)
-            policy = runner.alg.get_policy()
-            obs = env.get_observations()
-            n = 0
-            t0 = time.perf_counter()
-            with torch.inference_mode():
-                while time.perf_counter() - t0 < seconds:
-                    obs, _, _, _ = env.step(policy(obs))
-                    n += envs
-            rollout = n / (time.perf_counter() - t0)
-            runner.learn(1)  # warm-up, as for the tracker
-            t0 = time.perf_counter()
-            runner.learn(iterations)
-            train = iterations * ppo.num_steps_per_env * envs / (time.perf_counter() - t0)
+            rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
+                                                     iterations=iterations)
         env.close()
     torch.set_num_threads(torch_threads)
     return {"carry_envs": envs, "carry_bare_mj_step_env_steps_per_s": bare,
