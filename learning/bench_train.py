@@ -105,28 +105,6 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     }
 
 
-
-
-SHORT_CARRY = """
-episodes = 2
-seed = 3
-max_seconds = 40.0
-[object]
-kind = "scaffold_frame"
-mass = 3.0
-[carry]
-hands = [0.40, 0.0, 0.92]
-[task]
-mode = "start-grasped"
-settle = 0.5
-end_stand = 0.5
-[path]
-mode = "segments"
-segments = [{type = "walk", distance = 2.0, speed = 0.4}, {type = "turn", angle_deg = 45},
-            {type = "walk", distance = 1.0, speed = 0.3}]
-"""
-
-
 def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2,
                 iterations: int = 4, seconds: float = 3.0) -> dict:
     """Stage 3 (the residual carrying env on the locomotion prior) against bare
@@ -141,11 +119,12 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
     torch_threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory() as tmp:
         if dataset is None:
+            from datagen.demos.bench import BENCH_RECIPE
             from datagen.demos.generate import generate
             from datagen.demos.recipe import parse_recipe
 
             dataset = Path(tmp) / "refs"
-            generate(parse_recipe(SHORT_CARRY, name="bench_carry"), out=dataset, workers=1,
+            generate(parse_recipe(BENCH_RECIPE, name="bench_carry"), out=dataset, workers=1,
                      progress=False)
         motions = load_motions(dataset)
         env = CarryEnv(motions, dataset_build(dataset), env_config(num_envs=envs,
