@@ -44,3 +44,21 @@ def test_all_attempts_rejected_names_what_exists(tmp_path):
     assert not out.exists()
     listed = re.search(r"listed in (\S+rejected\.jsonl)", msg).group(1)
     assert pathlib.Path(listed).is_file()
+
+
+SHORT = HOPELESS.replace("max_ik_error = 0.000001", "")
+
+
+def test_resume_refuses_shards_written_with_other_features(tmp_path):
+    import json
+
+    out = tmp_path / "out"
+    recipe = parse_recipe(SHORT, name="short")
+    assert generate(recipe, out=out, workers=1, progress=False).accepted == 1
+    info = next((tmp_path / ".out.haul-work" / "shards").glob("ep_*/meta/info.json"))
+    doc = json.loads(info.read_text())
+    del doc["features"]["observation.environment_state"]  # as an older haul wrote it
+    info.write_text(json.dumps(doc))
+    with pytest.raises(GenerateError, match="missing now: observation.environment_state"):
+        generate(recipe, out=out, episodes=2, workers=1, progress=False, resume=True)
+    assert json.loads((out / "meta" / "haul.json").read_text())["complete"]  # untouched

@@ -284,6 +284,28 @@ class _Executor:
         self._pool = None
 
 
+def _check_shard_schema(work: Path) -> None:
+    """Refuse to add episodes to finished ones written with other features (a run
+    begun by another haul version): lerobot cannot merge them into one dataset."""
+    from datagen.dataset.writer import FEATURES
+
+    for info in sorted((work / "shards").glob("ep_*/meta/info.json"))[:1]:
+        try:
+            have = {k for k in json.loads(info.read_text())["features"]
+                    if k.startswith("observation.")}
+        except (OSError, ValueError, KeyError):
+            return  # an unreadable shard is dropped and redone by _completed's caller
+        want = {k for k in FEATURES if k.startswith("observation.")}
+        if have != want:
+            diff = ", ".join(sorted(want - have)) or "none"
+            extra = ", ".join(sorted(have - want)) or "none"
+            raise GenerateError(
+                f"the finished attempts in {work} were written with other dataset features "
+                f"(missing now: {diff}; no longer written: {extra}), by another haul "
+                "version; they cannot be merged with new ones: generate into a new --out, "
+                "or delete that folder to start over")
+
+
 def _completed(work: Path) -> dict[int, dict]:
     """Attempts already finished in an earlier run: accepted shards and rejections."""
     done: dict[int, dict] = {}
@@ -487,6 +509,8 @@ def generate(
         from datagen.demos.gl import check_gl
 
         check_gl()
+    if resume:
+        _check_shard_schema(work)
     (work / "shards").mkdir(parents=True, exist_ok=True)
     run_file.write_text(json.dumps(run_doc))
     done = _completed(work) if resume else {}
