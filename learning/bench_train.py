@@ -70,7 +70,13 @@ def rollout_and_train_rates(env, runner, *, envs: int, seconds: float,
     t0 = time.perf_counter()
     runner.learn(iterations)
     steps = iterations * runner.cfg["num_steps_per_env"] * envs
-    return rollout, steps / (time.perf_counter() - t0)
+    train = steps / (time.perf_counter() - t0)
+    # TensorBoard's writer flushes from its own thread: close it before the
+    # caller removes the log folder under it.
+    writer = getattr(getattr(runner, "logger", None), "writer", None)
+    if writer is not None and hasattr(writer, "close"):
+        writer.close()
+    return rollout, train
 
 
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
