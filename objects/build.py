@@ -25,7 +25,7 @@ from .decompose import CoacdParams, cache_root, decompose, make_coacd_params
 from .errors import ObjectError
 from .export import write_mjcf, write_usd
 from .geometry import matrix_from_quat, quat_from_matrix
-from .grasps import carry_hands, grasp_candidates, rotation_label
+from .grasps import FALLBACK_HANDS, carry_hands, grasp_candidates, rotation_label
 from .meshes import (
     DEFAULT_MAX_FACES,
     MeshReport,
@@ -118,6 +118,12 @@ class ObjectBuild:
         plan was recorded get it from their extents)."""
         return self.meta.get("carry_pose") or _carry_pose(
             self.visual_mesh, self.grasp_frames, self.meta.get("grasp_plan"))
+
+    @property
+    def carry_hands(self) -> np.ndarray:
+        """The planned grasp midpoint in the heading frame, or the scaffold frame's
+        measured one (objects.grasps.FALLBACK_HANDS) when no plan fits."""
+        return np.asarray(self.carry_pose.get("hands") or FALLBACK_HANDS, float)
 
     @functools.cached_property
     def visual_mesh(self) -> trimesh.Trimesh:

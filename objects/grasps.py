@@ -52,6 +52,8 @@ LEVEL_TOL = 0.03
 HANDS_X = (0.30, 0.50)
 HANDS_Z = (0.80, 1.00)
 HANDS_Z_DEFAULT = 0.92
+#: The grasp midpoint's pose when no plan gives one: the scaffold frame's measured pose.
+FALLBACK_HANDS = (0.40, 0.0, HANDS_Z_DEFAULT)
 #: Nothing of the object behind this x (m) at torso height (z above LEG_TOP)...
 TORSO_FRONT = 0.20
 #: ...nor behind this x below it, where knees and feet swing forward.

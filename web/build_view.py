@@ -79,9 +79,8 @@ class BuildViewer:
             self.grasp_nodes[side] = scene.add_frame(
                 f"/grasps/{side}", position=t[:3, 3], wxyz=mat_to_quat(t[:3, :3]),
                 axes_length=0.08, axes_radius=0.004)
-        hands = np.asarray(self.build.carry_pose.get("hands") or (0.4, 0.0, 0.92), float)
         self.carry_node = scene.add_icosphere("/carry_pose", radius=0.015, color=(220, 40, 40),
-                                              position=hands)
+                                              position=self.build.carry_hands)
         gui = self.server.gui
         self.markdown = gui.add_markdown(plan_markdown(self.build.meta))
         self.hulls = gui.add_checkbox("collision hulls", initial_value=False)

@@ -105,18 +105,6 @@ def carry_object_pose(build, hands: np.ndarray, rpy_deg) -> tuple[np.ndarray, np
     return hands - quat_rotate(q, mid), q
 
 
-#: Carry pose of a build that plans none (the scaffold frame's measured one).
-DEFAULT_HANDS = (0.40, 0.0, 0.92)
-
-
-def carry_hands_for(carry, build) -> tuple[float, float, float]:
-    """The recipe's grasp-midpoint position, else the build's planned one."""
-    if carry.hands is not None:
-        return tuple(carry.hands)
-    planned = build.carry_pose.get("hands")
-    return tuple(planned) if planned else DEFAULT_HANDS
-
-
 def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, object]:
     """Sample an episode; ``build_for(params)`` returns the object build to use."""
     seed = episode_seed(recipe.seed, attempt)
@@ -128,7 +116,8 @@ def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, 
     build = build_for(params)
     mass = float(rng.uniform(*ospec.mass_range)) if ospec.mass_range else ospec.mass
     c = recipe.carry
-    hands = np.array(carry_hands_for(c, build), dtype=float)
+    # The recipe's grasp-midpoint position, else the build's planned one.
+    hands = np.array(c.hands if c.hands is not None else build.carry_hands, dtype=float)
     hands[2] += rng.uniform(*c.height_range)
     hands[0] += rng.uniform(*c.forward_range)
     carry_pos, carry_quat = carry_object_pose(build, hands, c.rpy_deg)

@@ -234,8 +234,7 @@ class StandingCarry:
 def standing_carry(build, *, hands: np.ndarray | None = None) -> StandingCarry:
     """Solve the arms onto ``build``'s grasp frames at its carry pose (or ``hands``)."""
     pose = gait_poses()[0]
-    hands = np.asarray(build.carry_pose.get("hands") or (0.40, 0.0, 0.92), float) \
-        if hands is None else np.asarray(hands, float)
+    hands = build.carry_hands if hands is None else np.asarray(hands, float)
     grasp = build.grasp_frames
     mid = (grasp["left"][0] + grasp["right"][0]) / 2
     obj_pos = hands - mid
