@@ -8,8 +8,7 @@ from dataclasses import asdict, dataclass
 import mujoco
 import numpy as np
 
-from datagen.sim import g1
-from datagen.sim.carry_arms import apply_arm_gravity_compensation, carry_arm_targets, robot_state
+from datagen.sim.carry_arms import carry_arm_targets, walk_step
 from datagen.sim.command_tracking import CommandTracker
 from datagen.sim.locomotion import LocomotionPolicy
 from datagen.sim.policy_config import LocoPolicyConfig, resolve_policy
@@ -70,17 +69,8 @@ def simulate_walk(
     fell = False
     t0 = time.perf_counter()
     for _ in range(n_ctrl):
-        state = robot_state(rig, data)
-        if closed_loop:
-            loco.set_command(tracker.command(desired, state.root_quat, state.root_lin_vel))
-        targets = loco.act(state)[0]
-        if arms == "carry":
-            targets[list(g1.ARM_JOINTS)] = carry
-        rig.set_targets(data, targets)
-        for _ in range(DECIMATION):
-            if arms == "carry":
-                apply_arm_gravity_compensation(rig, data)
-            mujoco.mj_step(rig.model, data)
+        walk_step(rig, data, loco, desired=desired, tracker=tracker if closed_loop else None,
+                  arm_targets=carry if arms == "carry" else None)
         h = float(data.qpos[rig.root_qpos_adr + 2])
         min_h = min(min_h, h)
         if h < fall_height:

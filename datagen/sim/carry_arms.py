@@ -1,5 +1,6 @@
 """The G1 under the locomotion policy with its arms held in a fixed carrying pose: the
-pose, the policy's view of the robot, and the arms' gravity feed-forward."""
+pose, the policy's view of the robot, the arms' gravity feed-forward, and one control
+step of all three."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 
 from datagen.sim import g1
 from datagen.sim.locomotion import RobotState
-from datagen.sim.rig import Rig
+from datagen.sim.rig import DECIMATION, Rig
 
 # A fixed forward carrying pose for both arms (shoulder pitch, roll, yaw,
 # elbow, wrist roll, pitch, yaw): forearms level in front of the chest, palms
@@ -37,3 +38,21 @@ def apply_arm_gravity_compensation(rig: Rig, data: mujoco.MjData) -> None:
     arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
     data.qfrc_applied[:] = 0.0
     data.qfrc_applied[arm_dofs] = data.qfrc_bias[arm_dofs]
+
+
+def walk_step(rig: Rig, data: mujoco.MjData, loco, *, desired: np.ndarray | None = None,
+              tracker=None, arm_targets: np.ndarray | None = None) -> None:
+    """One control step of the locomotion policy ``loco`` on ``rig``: its command closed
+    on ``desired`` through ``tracker`` when one is given, the arms held at
+    ``arm_targets`` (masked from the policy, gravity fed forward) when given."""
+    state = robot_state(rig, data)
+    if tracker is not None:
+        loco.set_command(tracker.command(desired, state.root_quat, state.root_lin_vel))
+    targets = loco.act(state)[0]
+    if arm_targets is not None:
+        targets[list(g1.ARM_JOINTS)] = arm_targets
+    rig.set_targets(data, targets)
+    for _ in range(DECIMATION):
+        if arm_targets is not None:
+            apply_arm_gravity_compensation(rig, data)
+        mujoco.mj_step(rig.model, data)

@@ -29,7 +29,7 @@ from datagen.sim.locomotion import LocomotionPolicy
 from datagen.sim.policy_config import resolve_policy
 from datagen.sim.recorder import Contacts
 from datagen.sim.rig import DECIMATION, RigBuilder, RigConfig
-from datagen.sim.rotations import mat_to_quat, quat_mul, yaw_quat
+from datagen.sim.rotations import heading_quat, mat_to_quat, quat_conj, quat_mul
 from datagen.sim.scene import build_scene
 
 log = logging.getLogger(__name__)
@@ -58,11 +58,7 @@ class GaitPose:
 def gait_poses() -> tuple[GaitPose, ...]:
     """Poses of the G1 under the locomotion policy, arms masked in a carrying pose,
     while it walks, turns and side-steps (deterministic: no randomisation)."""
-    from datagen.sim.carry_arms import (
-        apply_arm_gravity_compensation,
-        carry_arm_targets,
-        robot_state,
-    )
+    from datagen.sim.carry_arms import carry_arm_targets, walk_step
 
     cfg = resolve_policy("ppo")
     rig = RigBuilder(RigConfig(kp=cfg.kp, kd=cfg.kd)).compile()
@@ -76,20 +72,12 @@ def gait_poses() -> tuple[GaitPose, ...]:
     for command, seconds in GAIT:
         desired = np.asarray(command, float)[None]
         for _ in range(int(round(seconds * 50))):
-            state = robot_state(rig, data)
-            loco.set_command(tracker.command(desired, state.root_quat, state.root_lin_vel))
-            targets = loco.act(state)[0]
-            targets[list(g1.ARM_JOINTS)] = arms
-            rig.set_targets(data, targets)
-            for _ in range(DECIMATION):
-                apply_arm_gravity_compensation(rig, data)
-                mujoco.mj_step(rig.model, data)
+            walk_step(rig, data, loco, desired=desired, tracker=tracker, arm_targets=arms)
             step += 1
             if step % SAMPLE_EVERY == 0:
                 root = rig.root_pose(data)
                 q = root[3:7]
-                yaw = 2 * np.arctan2(q[3], q[0])
-                level = quat_mul(yaw_quat(-yaw), q)
+                level = quat_mul(quat_conj(heading_quat(q)), q)  # roll and pitch only
                 out.append(GaitPose(float(root[2]), level / np.linalg.norm(level),
                                     rig.joint_pos(data).copy()))
     return tuple(out)
