@@ -125,20 +125,13 @@ def _check_at(build, cand: dict[str, Any], hands: np.ndarray) -> dict[str, Any]:
     mid = (np.asarray(cand["left"], float) + np.asarray(cand["right"], float)) / 2
     targets = {side: pose_matrix(hands + np.asarray(cand[side], float) - mid,
                                  np.array([1.0, 0.0, 0.0, 0.0])) for side in ("left", "right")}
-    oq = scene.object_qpos_adr
     contacts = Contacts(scene)
     arm_adr = rig.qpos_adr[list(g1.ARM_JOINTS)]
     lim = m.jnt_range[[m.joint(g1.JOINT_NAMES[i]).id for i in g1.ARM_JOINTS]]
     depth, pe, oe, margin = 0.0, 0.0, 0.0, np.inf
     for k, pose in enumerate(gait_poses()):
-        rig.reset(data, pos=(0.0, 0.0, pose.root_height), yaw=0.0)
-        data.qpos[3:7] = pose.root_quat
-        data.qpos[rig.qpos_adr] = pose.joints
-        data.qpos[oq:oq + 3] = pos
-        data.qpos[oq + 3:oq + 7] = quat
-        ik.set_posture(data.qpos.copy())
-        for _ in range(40 if k == 0 else 8):
-            ik.solve(data.qpos, targets)
+        _pose_scene(scene, data, pose, pos, quat)
+        _solve_arms(ik, data, targets, 40 if k == 0 else 8)
         data.qpos[arm_adr] = ik.arm_q
         mujoco.mj_forward(m, data)
         depth = max(depth, contacts.read(data)[1])
@@ -154,6 +147,26 @@ def _check_at(build, cand: dict[str, Any], hands: np.ndarray) -> dict[str, Any]:
     return {"passed": passed, "max_penetration": round(depth, 5),
             "ik_position_error": round(pe, 5), "ik_orientation_error": round(oe, 4),
             "joint_limit_margin": round(float(margin), 4), "reason": reason}
+
+
+def _pose_scene(scene, data: mujoco.MjData, pose: GaitPose, obj_pos: np.ndarray,
+                obj_quat: np.ndarray) -> None:
+    """The robot in ``pose`` at the origin, facing +x, and the object at its pose."""
+    rig = scene.rig
+    rig.reset(data, pos=(0.0, 0.0, pose.root_height), yaw=0.0)
+    data.qpos[rig.root_qpos_adr + 3:rig.root_qpos_adr + 7] = pose.root_quat
+    data.qpos[rig.qpos_adr] = pose.joints
+    oq = scene.object_qpos_adr
+    data.qpos[oq:oq + 3] = obj_pos
+    data.qpos[oq + 3:oq + 7] = obj_quat
+
+
+def _solve_arms(ik: BimanualIK, data: mujoco.MjData, targets: dict[str, np.ndarray],
+                iterations: int) -> None:
+    """``iterations`` IK steps of the arms onto ``targets`` from the posed robot."""
+    ik.set_posture(data.qpos.copy())
+    for _ in range(iterations):
+        ik.solve(data.qpos, targets)
 
 
 @functools.lru_cache(maxsize=4)
@@ -228,18 +241,11 @@ def standing_carry(build, *, hands: np.ndarray | None = None) -> StandingCarry:
     obj_pos = hands - mid
     obj_quat = np.array([1.0, 0.0, 0.0, 0.0])
     scene = _scene(build)
-    rig, m = scene.rig, scene.rig.model
-    data = mujoco.MjData(m)
-    rig.reset(data, pos=(0.0, 0.0, pose.root_height), yaw=0.0)
-    data.qpos[rig.qpos_adr] = pose.joints
-    oq = scene.object_qpos_adr
-    data.qpos[oq:oq + 3] = obj_pos
-    data.qpos[oq + 3:oq + 7] = obj_quat
+    data = mujoco.MjData(scene.rig.model)
+    _pose_scene(scene, data, pose, obj_pos, obj_quat)
     targets = {s: pose_matrix(obj_pos + grasp[s][0], grasp[s][1]) for s in ("left", "right")}
-    ik = BimanualIK(rig, IKConfig(), dt=0.02)
-    ik.set_posture(data.qpos.copy())
-    for _ in range(60):
-        ik.solve(data.qpos, targets)
+    ik = BimanualIK(scene.rig, IKConfig(), dt=0.02)
+    _solve_arms(ik, data, targets, 60)
     joints = pose.joints.copy()
     joints[list(g1.ARM_JOINTS)] = ik.arm_q
     root = np.concatenate([[0.0, 0.0, pose.root_height], [1.0, 0.0, 0.0, 0.0]])
