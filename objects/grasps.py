@@ -197,21 +197,27 @@ def _costs(points: np.ndarray, com: np.ndarray, mid: np.ndarray, hands: np.ndarr
     }
 
 
-def section_points(mesh: trimesh.Trimesh, rot: np.ndarray, y: float, *,
-                   step: float = 0.01) -> np.ndarray:
-    """The cross-section outline of ``mesh`` turned by ``rot``, in the plane at lateral
-    position ``y``, as (x, z) points at most ``step`` apart (faces lying in the plane
-    are not cut). The plane is cut in the mesh's own frame: no rotated copy is made."""
-    segs = trimesh.intersections.mesh_plane(mesh, plane_normal=rot[1],
-                                            plane_origin=rot[1] * y)
+def section_outline(mesh: trimesh.Trimesh, normal: np.ndarray, y: float, *,
+                    step: float = 0.01) -> np.ndarray:
+    """The mesh's cross-section outline in the plane ``normal · p = y`` (mesh frame), as
+    3D points at most ``step`` apart (faces lying in the plane are not cut)."""
+    segs = trimesh.intersections.mesh_plane(mesh, plane_normal=normal,
+                                            plane_origin=np.asarray(normal) * y)
     if len(segs) == 0:
-        return np.zeros((0, 2))
-    a = segs[:, 0] @ rot[[0, 2]].T
-    b = segs[:, 1] @ rot[[0, 2]].T
+        return np.zeros((0, 3))
+    a, b = segs[:, 0], segs[:, 1]
     n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(int))
     t = np.concatenate([np.arange(k + 1) / k for k in n])
     i = np.repeat(np.arange(len(segs)), n + 1)
     return a[i] + (b[i] - a[i]) * t[:, None]
+
+
+def section_points(mesh: trimesh.Trimesh, rot: np.ndarray, y: float, *,
+                   step: float = 0.01) -> np.ndarray:
+    """The cross-section outline of ``mesh`` turned by ``rot``, in the plane at lateral
+    position ``y``, as (x, z) points at most ``step`` apart. The plane is cut in the
+    mesh's own frame: no rotated copy is made."""
+    return section_outline(mesh, rot[1], y, step=step) @ rot[[0, 2]].T
 
 
 def grasp_candidates(
@@ -223,6 +229,15 @@ def grasp_candidates(
     pts = np.asarray(pts, float)
     found: list[GraspCandidate] = []
     rejected: list[str] = []
+    # The four orientations that share a lateral axis cut the same sections.
+    outlines: dict[tuple[tuple[float, ...], float], np.ndarray] = {}
+
+    def section(rot: np.ndarray, y: float) -> np.ndarray:
+        key = (tuple(rot[1]), y)
+        if key not in outlines:
+            outlines[key] = section_outline(mesh, rot[1], y)
+        return outlines[key] @ rot[[0, 2]].T
+
     for rot in axis_rotations():
         p = pts @ rot.T
         c = rot @ com
@@ -239,8 +254,8 @@ def grasp_candidates(
         before = len(found)
         why = ""
         for yl, yr in stations:
-            gl = _section_grasps(section_points(mesh, rot, yl))
-            gr = _section_grasps(section_points(mesh, rot, yr))
+            gl = _section_grasps(section(rot, yl))
+            gr = _section_grasps(section(rot, yr))
             for (kl, xl), (kr, xr) in itertools.product(gl, gr):
                 if kl != kr or np.any(np.abs(xl - xr) > LEVEL_TOL):
                     continue
