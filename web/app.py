@@ -6,8 +6,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import logging
 import threading
 import time
@@ -23,6 +21,7 @@ from web.overlays import OVERLAYS, GraspOverlay, Overlay
 from web.plots import Plot, compare_plots, episode_plots
 from web.robot_mesh import RobotTrajectory, robot_trajectory
 from web.scene import ObjectNodes, RobotNodes, StaticScene
+from web.server import Served
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +58,7 @@ class _Shown:
     other_traj: RobotTrajectory | None = None
 
 
-class Viewer:
+class Viewer(Served):
     """A viser server for one dataset (and optionally a second to compare)."""
 
     def __init__(self, store: EpisodeStore, *, compare: EpisodeStore | None = None,
@@ -482,18 +481,7 @@ class Viewer:
             self._stop.wait(max(0.0, next_t - time.perf_counter()))
 
     # -- lifecycle -----------------------------------------------------------
-    @property
-    def port(self) -> int:
-        return int(self.server.get_port())
-
-    @property
-    def url(self) -> str:
-        from web.server import server_url
-
-        return server_url(self.server)
-
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
-        with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped"
-            self.server.stop()
+        self.stop_server()

@@ -12,6 +12,7 @@ import numpy as np
 
 from web.errors import ViewerError
 from web.scene import ObjectNodes, RobotNodes, StaticScene
+from web.server import Served
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,7 @@ def plan_markdown(meta: dict) -> str:
     return "\n".join(lines)
 
 
-class BuildViewer:
+class BuildViewer(Served):
     """A viser server showing one build held by the standing robot."""
 
     def __init__(self, build_dir: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
@@ -62,6 +63,7 @@ class BuildViewer:
             raise
 
     def _setup(self) -> None:
+        from datagen.sim.rotations import mat_to_quat
         from web.robot_mesh import robot_trajectory
 
         scene = self.server.scene
@@ -74,8 +76,6 @@ class BuildViewer:
         self.object.set_pose(self.carry.object_pose)
         self.grasp_nodes = {}
         for side, t in self.carry.palm_targets.items():
-            from datagen.sim.rotations import mat_to_quat
-
             self.grasp_nodes[side] = scene.add_frame(
                 f"/grasps/{side}", position=t[:3, 3], wxyz=mat_to_quat(t[:3, :3]),
                 axes_length=0.08, axes_radius=0.004)
@@ -89,20 +89,10 @@ class BuildViewer:
         def _(_event) -> None:
             self.object.show_hulls = self.hulls.value
 
-    @property
-    def port(self) -> int:
-        return int(self.server.get_port())
-
-    @property
-    def url(self) -> str:
-        from web.server import server_url
-
-        return server_url(self.server)
-
     def summary(self) -> dict:
         return {"object": self.build.name, "carry_pose": self.build.carry_pose,
                 "ik_position_error": self.carry.ik_position_error,
                 "grasps": json.loads(json.dumps(self.build.meta["grasps"]))}
 
     def close(self) -> None:
-        self.server.stop()
+        self.stop_server()

@@ -37,3 +37,22 @@ def server_url(server) -> str:
     if ":" in host:
         host = f"[{host}]"
     return f"http://{host}:{int(server.get_port())}"
+
+
+class Served:
+    """What a haul viewer has of its viser server (``self.server``): port, URL and a
+    stop that keeps viser's "Server stopped" off stdout."""
+
+    server: object
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    @property
+    def url(self) -> str:
+        return server_url(self.server)
+
+    def stop_server(self) -> None:
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server.stop()

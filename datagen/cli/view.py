@@ -83,30 +83,31 @@ def run(args: argparse.Namespace, *, ready=None) -> int:
 
     viewer = Viewer(store, compare=compare, host=args.host, port=args.port,
                     episode=args.episode, allow_origins=getattr(args, "allow_origin", []))
+    elapsed = time.perf_counter() - t0
+    lines = []
+    if args.port and viewer.port != args.port:
+        lines.append(f"port {args.port} is busy; serving on port {viewer.port} instead")
+    lines.append(f"{store.name} ({len(store)} episodes) at {viewer.url} "
+                 f"(first frame ready in {elapsed:.1f} s; Ctrl-C to stop)")
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        lines.append(f"bound to {args.host}: reachable from other machines")
+    return _serve(viewer, ready, lines)
+
+
+def _serve(viewer, ready, lines: list[str]) -> int:
+    """Print ``lines``, then serve until interrupted, or until ``ready(viewer)`` (tests)
+    returns True; the viewer is closed either way."""
     _stop_on_sigterm()
     try:
-        elapsed = time.perf_counter() - t0
-        if args.port and viewer.port != args.port:
-            print(f"haul view: port {args.port} is busy; serving on port {viewer.port} instead",
-                  flush=True)
-        print(f"haul view: {store.name} ({len(store)} episodes) at {viewer.url} "
-              f"(first frame ready in {elapsed:.1f} s; Ctrl-C to stop)", flush=True)
-        if args.host not in ("127.0.0.1", "localhost", "::1"):
-            print(f"haul view: bound to {args.host}: reachable from other machines", flush=True)
-        _serve(viewer, ready)
+        for line in lines:
+            print(f"haul view: {line}", flush=True)
+        while not (ready is not None and ready(viewer)):
+            time.sleep(0.2)
     except KeyboardInterrupt:
         pass
     finally:
         viewer.close()
     return 0
-
-
-def _serve(viewer, ready) -> None:
-    """Until interrupted, or until ``ready(viewer)`` (tests) returns True."""
-    while True:
-        if ready is not None and ready(viewer):
-            return
-        time.sleep(0.2)
 
 
 def _run_build_view(args: argparse.Namespace, *, ready=None) -> int:
@@ -115,16 +116,8 @@ def _run_build_view(args: argparse.Namespace, *, ready=None) -> int:
 
     viewer = BuildViewer(args.object, host=args.host, port=args.port,
                          allow_origins=getattr(args, "allow_origin", []))
-    _stop_on_sigterm()
-    try:
-        print(f"haul view: {viewer.build.name} held in its carry pose at {viewer.url} "
-              "(Ctrl-C to stop)", flush=True)
-        _serve(viewer, ready)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        viewer.close()
-    return 0
+    return _serve(viewer, ready,
+                  [f"{viewer.build.name} held in its carry pose at {viewer.url} (Ctrl-C to stop)"])
 
 
 def _stop_on_sigterm() -> None:
