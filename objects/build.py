@@ -25,7 +25,7 @@ from .decompose import CoacdParams, cache_root, decompose, make_coacd_params
 from .errors import ObjectError
 from .export import write_mjcf, write_usd
 from .geometry import matrix_from_quat, quat_from_matrix
-from .grasps import FALLBACK_HANDS, carry_hands, grasp_candidates, rotation_label
+from .grasps import FALLBACK_HANDS, carry_hands, grasp_candidates
 from .meshes import (
     DEFAULT_MAX_FACES,
     MeshReport,
@@ -334,10 +334,9 @@ def _plan_grasps(
     record = {
         "planner_version": GRASP_PLANNER_VERSION,
         "choice": choice,
-        "chosen": chosen.to_dict() | {"orientation": rotation_label(rot)},
+        "chosen": chosen.to_dict(),
         "runner_up": None if runner_up is None else runner_up.to_dict(),
-        "candidates": [c.to_dict() | {"orientation": rotation_label(c.rotation)}
-                       for c in cands],
+        "candidates": [c.to_dict() for c in cands],
         "rejected_orientations": rejected,
         "rig_checks": checks,
     }

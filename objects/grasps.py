@@ -92,6 +92,7 @@ class GraspCandidate:
             "left": np.round(self.left, 6).tolist(),
             "right": np.round(self.right, 6).tolist(),
             "kind": self.kind,
+            "orientation": rotation_label(self.rotation),
             "separation": round(self.separation, 6),
             "hands": np.round(self.hands, 6).tolist(),
             "costs": {k: round(v, 6) for k, v in self.costs.items()},

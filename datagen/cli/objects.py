@@ -188,7 +188,7 @@ def cmd_grasps(args: argparse.Namespace) -> int:
     """Ranked grasp pairs of a catalog kind or a mesh, with why the others failed."""
     import numpy as np
 
-    from objects.grasps import grasp_candidates, rotation_label
+    from objects.grasps import grasp_candidates
 
     source: str | Path = Path(args.object) if is_mesh_path(args.object) else args.object
     b = _build(source, rig_check=not args.no_rig_check, rotate=_parse_rotate(args.rotate),
@@ -197,8 +197,8 @@ def cmd_grasps(args: argparse.Namespace) -> int:
     plan = b.meta.get("grasp_plan")
     if plan is None:  # catalog kinds keep their designed grasps; show the alternatives
         cands, rejected = grasp_candidates(b.visual_mesh, np.asarray(b.com))
-        plan = {"choice": None, "candidates": [c.to_dict() | {"orientation": rotation_label(
-            c.rotation)} for c in cands], "rejected_orientations": rejected, "rig_checks": None}
+        plan = {"choice": None, "candidates": [c.to_dict() for c in cands],
+                "rejected_orientations": rejected, "rig_checks": None}
     checks = {c["index"]: c for c in plan.get("rig_checks") or []}
     doc = {
         "object": b.name,
