@@ -31,6 +31,7 @@ from .meshes import (
     MeshReport,
     check_not_empty,
     check_units,
+    face_slabs,
     file_to_object_transform,
     grasps_from_mapping,
     is_closed,
@@ -54,7 +55,8 @@ MESH_PARAMS = (
     ParamSpec(
         "thickness",
         0.0,
-        "shell thickness for open/flat meshes (m, 0 = none)",
+        "shell thickness for open/flat meshes (m, 0 = automatic: 1 % of the largest "
+        "extent, 5-20 mm)",
         lo=-1e-12,
         hi=0.5,
         unit="m",
@@ -376,8 +378,8 @@ def _check_hull_volume(
         hint = ("convex hulls fill hollow sections (a pipe's bore); a lower CoACD --threshold "
                 "fits tighter, or --allow-loose-hulls accepts them")
     elif params.get("thickness", 0) <= 0:
-        hint = ("pass --param thickness=T (metres) to treat an open surface as a thin shell, "
-                "or --allow-loose-hulls to accept them")
+        hint = ("the open surface was given an automatic shell; pass --param thickness=T "
+                "(metres) to set a thicker one, or --allow-loose-hulls to accept them")
     else:
         hint = "try a lower CoACD --threshold, or --allow-loose-hulls to accept them"
     if error > LOOSE_HULLS_REFUSE and not allow_loose:
@@ -437,6 +439,19 @@ def _assemble_catalog(kind: cat.Kind, params: dict[str, Any]) -> _Assembled:
     )
 
 
+#: An open surface given no thickness becomes a shell this fraction of its largest
+#: extent thick, within these bounds (m): sheet metal and moulded parts are a few
+#: millimetres thick, and thinner shells give CoACD hulls that overfill them.
+AUTO_SHELL_FRACTION = 0.01
+AUTO_SHELL_RANGE = (0.005, 0.02)
+
+
+def auto_shell_thickness(size: float) -> float:
+    """The shell thickness (m) an open surface of largest extent ``size`` gets by default."""
+    lo, hi = AUTO_SHELL_RANGE
+    return round(float(np.clip(AUTO_SHELL_FRACTION * size, lo, hi)), 4)
+
+
 def _assemble_mesh(
     path: Path,
     params: dict[str, Any],
@@ -466,19 +481,29 @@ def _assemble_mesh(
     mesh.apply_transform(_homogeneous(rotate))
     size = float(np.max(mesh.extents))
     closed = is_closed(mesh) and mesh.volume > 1e-9 * size**3
+    shell = 0.0
     if not closed:
-        if params["thickness"] <= 0:
-            what = "encloses no volume" if is_closed(mesh) else "is not watertight after repair"
-            raise ObjectError(
-                f"mesh {path.name!r} {what} (open or flat surface); pass --param thickness=T "
-                "(metres, 0 < T <= 0.5) to treat it as a thin shell"
-            )
-        mesh = thicken(mesh, params["thickness"])
-        report.repairs.append(f"thickened the open surface into a {params['thickness']:g} m shell")
-        if not (is_closed(mesh) and mesh.volume > 0):
-            raise ObjectError(
-                f"mesh {path.name!r} could not be thickened into a closed shell (non-manifold)"
-            )
+        thickness = params["thickness"]
+        what = "encloses no volume" if is_closed(mesh) else "is not watertight after repair"
+        if thickness <= 0:
+            thickness = auto_shell_thickness(size)
+            report.repairs.append(
+                f"it {what}: thickened the open surface into a {thickness:g} m shell "
+                "(automatic; --param thickness=T sets it)")
+        else:
+            report.repairs.append(f"thickened the open surface into a {thickness:g} m shell")
+        shelled = thicken(mesh, thickness)
+        if not (is_closed(shelled) and shelled.volume > 0):
+            # Edges shared by more than two faces have no one offset direction.
+            shelled = face_slabs(mesh, thickness)
+            report.repairs.append("the surface is non-manifold: each face became a slab "
+                                  f"{thickness:g} m thick instead")
+            if not (is_closed(shelled) and shelled.volume > 0):
+                raise ObjectError(
+                    f"mesh {path.name!r} {what} and could not be thickened into a closed "
+                    "solid; repair it in a mesh editor"
+                )
+        mesh, shell = shelled, thickness
     for r in report.repairs:
         log.info("repaired %s: %s", path.name, r)
     dec = decompose(mesh, coacd_params, use_cache=use_cache, progress=progress)
@@ -499,6 +524,7 @@ def _assemble_mesh(
         },
         report={
             "closed_as_loaded": closed,
+            "shell_thickness": shell,
             "faces_in": report.faces_in,
             "repairs": report.repairs,
             "units": units or "m",

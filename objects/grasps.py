@@ -15,7 +15,12 @@ hand's lateral station:
 
 with the stations centred on the centre of mass (so the load splits evenly
 between the hands), or at the object's two lateral ends when it is narrow
-enough to hold by its opposite edges.
+enough to hold by its opposite edges;
+
+- **ends**: an object too narrow for the hands to hold it from above or around
+  (a part shorter than the smallest hand separation) is squeezed between the
+  palms pressed on its two lateral end faces, the palm centres just outside
+  them at the faces' centres.
 
 Each candidate carries a geometric cost (lower is better) made of the moment
 of the load about the hands, the reach the carry pose needs to keep the
@@ -64,7 +69,13 @@ FLOOR_CLEARANCE = 0.10
 SIGHT_Z = 1.15
 SIGHT_HALF_WIDTH = 0.25
 
-KIND_COST = {"bar": 0.0, "top-edge": 0.02, "near-edge": 0.04}
+KIND_COST = {"bar": 0.0, "top-edge": 0.02, "near-edge": 0.04, "ends": 0.06}
+#: An end grasp's palm centre sits this far outside the end face (m): the hand's
+#: collision capsule radius, so the palm rests on the face.
+END_OUT = 0.035
+#: End faces whose common area (seen along the hands' axis) is narrower than this
+#: (m) in either direction give the palms nothing to press on together.
+END_FACE_MIN = 0.02
 
 
 @dataclass(frozen=True)
@@ -132,6 +143,12 @@ def _clusters(xz: np.ndarray, radius: float) -> list[np.ndarray]:
     return [xz[of_point == k] for k in range(1, count + 1) if np.sum(of_point == k) >= 3]
 
 
+def _runs(x: np.ndarray, *, gap: float) -> list[np.ndarray]:
+    """``x`` sorted and split wherever consecutive values are more than ``gap`` apart."""
+    xs = np.sort(x)
+    return np.split(xs, np.nonzero(np.diff(xs) > gap)[0] + 1) if len(xs) else []
+
+
 def _section_grasps(section: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """Palm points (x, z) a hand can wrap on one station's section."""
     out: list[tuple[str, np.ndarray]] = []
@@ -140,9 +157,12 @@ def _section_grasps(section: np.ndarray) -> list[tuple[str, np.ndarray]]:
         if np.all(hi - lo <= WRAP):
             out.append(("bar", (lo + hi) / 2))
             continue
+        # A section's top can hold several rims (a tub's near and far walls):
+        # each run of top points no wider than a wrap is one.
         top = c[c[:, 1] > hi[1] - 0.03]
-        if np.ptp(top[:, 0]) <= WRAP:
-            out.append(("top-edge", np.array([top[:, 0].mean(), hi[1] - RIM_INSET])))
+        for rim in _runs(top[:, 0], gap=0.02):
+            if np.ptp(rim) <= WRAP:
+                out.append(("top-edge", np.array([rim.mean(), hi[1] - RIM_INSET])))
         near = c[c[:, 0] < lo[0] + 0.03]
         if np.ptp(near[:, 1]) <= WRAP:
             out.append(("near-edge", np.array([lo[0] + RIM_INSET, near[:, 1].mean()])))
@@ -158,6 +178,28 @@ def _stations(y: np.ndarray, com_y: float) -> list[tuple[float, float]]:
     if HAND_SEPARATION_RANGE[0] <= ends[0] - ends[1] <= HAND_SEPARATION_RANGE[1] + 0.05:
         out.append(ends)
     return out
+
+
+def _end_grasp(p: np.ndarray, end_section) -> tuple[np.ndarray, np.ndarray] | None:
+    """Palm points (left, right) squeezing the object between its two lateral end faces,
+    or ``None`` when the separation that needs is out of range or the faces share too
+    little area to press on. ``end_section(y)`` is the (x, z) section outline at
+    lateral ``y``. The palms face each other on one line through the faces' common
+    area, so the squeeze forces oppose."""
+    lo, hi = float(p[:, 1].min()), float(p[:, 1].max())
+    sep = hi - lo + 2 * END_OUT
+    if not HAND_SEPARATION_RANGE[0] <= sep <= HAND_SEPARATION_RANGE[1]:
+        return None
+    low, high = np.full(2, -np.inf), np.full(2, np.inf)
+    for y in (hi - 0.01, lo + 0.01):
+        c = end_section(y)
+        if len(c) < 3:
+            return None
+        low, high = np.maximum(low, c.min(axis=0)), np.minimum(high, c.max(axis=0))
+    if np.any(high - low < END_FACE_MIN):
+        return None
+    x, z = (low + high) / 2
+    return np.array([x, hi + END_OUT, z]), np.array([x, lo - END_OUT, z])
 
 
 def carry_hands(points: np.ndarray, mid: np.ndarray) -> tuple[np.ndarray | None, str]:
@@ -244,16 +286,26 @@ def grasp_candidates(
         c = rot @ com
         label = rotation_label(rot)
         stations = _stations(p[:, 1], float(c[1]))
-        if not stations:
+        ends = _end_grasp(p, lambda y, rot=rot: section(rot, y))
+        if not stations and ends is None:
             width = float(np.ptp(p[:, 1]))
             rejected.append(
                 f"{label}: {width:.2f} m across the hands, too narrow for a "
-                f"{HAND_SEPARATION_RANGE[0]:.2f} m hand separation"
+                f"{HAND_SEPARATION_RANGE[0]:.2f} m hand separation and its end faces "
+                "too small or offset to squeeze"
                 if width - 0.06 < HAND_SEPARATION_RANGE[0] else
                 f"{label}: the centre of mass is too near one end for hands centred on it")
             continue
         before = len(found)
         why = ""
+        if ends is not None:
+            left, right = ends
+            mid = (left + right) / 2
+            hands, why = carry_hands(p, mid)
+            if hands is not None:
+                found.append(GraspCandidate(
+                    rotation=rot, left=left, right=right, kind="ends", hands=hands,
+                    costs=_costs(p, c, mid, hands, "ends", left[1] - right[1])))
         for yl, yr in stations:
             gl = _section_grasps(section(rot, yl))
             gr = _section_grasps(section(rot, yr))

@@ -244,6 +244,24 @@ def thicken(mesh: trimesh.Trimesh, thickness: float) -> trimesh.Trimesh:
     return out
 
 
+def face_slabs(mesh: trimesh.Trimesh, thickness: float) -> trimesh.Trimesh:
+    """A closed solid for a surface too tangled to offset as one shell (edges shared by
+    more than two faces): every face becomes a triangular slab ``thickness`` thick,
+    centred on it. The slabs overlap a little where faces meet, so the solid's volume
+    exceeds area x thickness by that much."""
+    v = np.asarray(mesh.vertices, float)
+    f = np.asarray(mesh.faces, np.int64)
+    tri = v[f]  # (F, 3, 3)
+    n = np.asarray(mesh.face_normals, float)[:, None, :] * (thickness / 2.0)
+    verts = np.concatenate([tri + n, tri - n], axis=1).reshape(-1, 3)  # 6 per face
+    # One slab's faces, outward for a counter-clockwise top triangle (0, 1, 2)
+    # over its bottom copy (3, 4, 5).
+    slab = np.array([[0, 1, 2], [3, 5, 4],
+                     [0, 3, 4], [0, 4, 1], [1, 4, 5], [1, 5, 2], [2, 5, 3], [2, 3, 0]])
+    faces = (slab[None] + 6 * np.arange(len(f))[:, None, None]).reshape(-1, 3)
+    return trimesh.Trimesh(verts, faces, process=False)
+
+
 def simplify(mesh: trimesh.Trimesh, max_faces: int, report: MeshReport) -> trimesh.Trimesh:
     """Vertex-clustering simplification until the mesh has at most ``max_faces`` faces."""
     m = mesh

@@ -10,6 +10,7 @@ from test_objects_helpers import FAST_COACD
 
 from objects import ObjectError, build_object, catalog_names
 from objects.grasps import (
+    END_OUT,
     HAND_SEPARATION_RANGE,
     LEG_FRONT,
     TORSO_FRONT,
@@ -108,6 +109,46 @@ def test_off_centre_weight_moves_the_hands_to_the_com(tmp_path):
         mid = (b.grasp_frames["left"][0] + b.grasp_frames["right"][0]) / 2
         assert abs(mid[1] - b.com[1]) < 0.01, (mid, b.com)
     assert weighted.com[1] > 0.2 and abs(plain.com[1]) < 0.01
+
+
+def test_short_part_is_squeezed_between_its_end_faces():
+    # 0.30 m long: shorter than the smallest hand separation, so only its end faces
+    # can take the palms. The ends are offset in height; the palms share a line.
+    body = trimesh.creation.box((0.10, 0.30, 0.06))
+    lug = trimesh.creation.box((0.10, 0.04, 0.05))
+    lug.apply_translation((0.0, 0.13, 0.05))
+    part = _centred(trimesh.util.concatenate([body, lug]))
+    cands, _ = grasp_candidates(part, part.center_mass)
+    best = _check(cands, None)
+    assert best.kind == "ends"
+    pts = part.vertices @ best.rotation.T
+    assert best.left[1] == pytest.approx(pts[:, 1].max() + END_OUT, abs=1e-6)
+    assert best.right[1] == pytest.approx(pts[:, 1].min() - END_OUT, abs=1e-6)
+    np.testing.assert_allclose(best.left[[0, 2]], best.right[[0, 2]], atol=1e-9)
+    assert best.separation == pytest.approx(np.ptp(pts[:, 1]) + 2 * END_OUT, abs=1e-6)
+
+
+def test_open_tub_is_held_by_its_near_rim():
+    # A 0.9 x 0.6 x 0.4 m open-topped tub with 1-cm walls: one section cuts both the
+    # near and the far rim; only the near one keeps the tub off the robot.
+    t = 0.01
+    parts = [trimesh.creation.box((0.9, 0.6, t))]
+    parts[0].apply_translation((0, 0, -0.2 + t / 2))
+    for (sx, sy), (x, y) in (((t, 0.6), (0.45 - t / 2, 0)), ((t, 0.6), (-0.45 + t / 2, 0)),
+                             ((0.9, t), (0, 0.3 - t / 2)), ((0.9, t), (0, -0.3 + t / 2))):
+        w = trimesh.creation.box((sx, sy, 0.4))
+        w.apply_translation((x, y, 0))
+        parts.append(w)
+    tub = trimesh.util.concatenate(parts)
+    cands, _ = grasp_candidates(tub, tub.center_mass)
+    upright = [g for g in cands if np.allclose(g.rotation[2], [0, 0, 1])]
+    assert upright, [g.kind for g in cands]
+    g = upright[0]
+    pts = tub.vertices @ g.rotation.T
+    assert g.kind == "top-edge"
+    assert g.left[2] == pytest.approx(pts[:, 2].max() - 0.02, abs=0.005)
+    assert g.left[0] < pts[:, 0].min() + 0.03  # the near wall, not the far one
+    assert g.hands[0] - (g.left[0] - pts[:, 0].min()) >= LEG_FRONT - 1e-6
 
 
 def test_catalog_kinds_give_level_centred_candidates():

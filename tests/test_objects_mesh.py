@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from test_objects_helpers import FAST_COACD, u_shape
 
 from objects import ObjectError, build_object, load_build
-from objects.meshes import thicken
+from objects.build import auto_shell_thickness
+from objects.meshes import face_slabs, is_closed, thicken
 
 
 @pytest.fixture(autouse=True)
@@ -130,15 +131,18 @@ def test_unreadable_binary_and_missing_file(tmp_path):
         build_object(tmp_path / "nothere.obj", mass=1.0)
 
 
-def test_flat_mesh_needs_thickness(tmp_path):
+def test_flat_mesh_becomes_a_shell(tmp_path):
     sheet = trimesh.Trimesh(
         [[0, -0.3, -0.2], [0, 0.3, -0.2], [0, 0.3, 0.2], [0, -0.3, 0.2]], [[0, 1, 2], [0, 2, 3]]
     )
     path = tmp_path / "sheet.ply"
     sheet.export(path)
-    with pytest.raises(ObjectError, match="thickness"):
-        build_object(path, mass=1.0, out_dir=tmp_path / "out")
-    assert not (tmp_path / "out").exists()
+    # No thickness given: an automatic shell, 1 % of the largest extent (6 mm here).
+    auto = build_object(path, mass=1.0, grasps=GRASPS, coacd=FAST_COACD, out_dir=tmp_path / "a")
+    t = auto_shell_thickness(0.6)
+    assert t == pytest.approx(0.006)
+    assert auto.meta["visual"]["volume"] == pytest.approx(0.6 * 0.4 * t, rel=1e-6)
+    assert any("automatic" in r for r in auto.meta["mesh"]["repairs"])
     b = build_object(
         path,
         mass=1.0,
@@ -148,7 +152,26 @@ def test_flat_mesh_needs_thickness(tmp_path):
         out_dir=tmp_path / "b",
     )
     assert b.meta["visual"]["volume"] == pytest.approx(0.6 * 0.4 * 0.01, rel=1e-6)
-    assert any("thickened" in r for r in b.meta["mesh"]["repairs"])
+
+
+def test_non_manifold_surface_becomes_face_slabs(tmp_path):
+    # Three 0.5 x 0.3 fins on one shared edge: no single offset direction exists.
+    fins = []
+    for ang in (0.0, 2.0, 4.0):
+        d = np.array([np.cos(ang), np.sin(ang), 0.0]) * 0.3
+        fins.append(trimesh.Trimesh([[0, 0, -0.25], [0, 0, 0.25], d + [0, 0, 0.25],
+                                     d + [0, 0, -0.25]], [[0, 1, 2], [0, 2, 3]]))
+    surface = trimesh.util.concatenate(fins)
+    surface.merge_vertices()
+    assert not thicken(surface, 0.01).is_watertight
+    slabs = face_slabs(surface, 0.01)
+    assert is_closed(slabs) and slabs.volume == pytest.approx(3 * 0.5 * 0.3 * 0.01, rel=1e-6)
+    path = tmp_path / "fins.obj"
+    surface.export(path)
+    b = build_object(path, mass=1.0, params={"thickness": 0.01}, grasps=GRASPS,
+                     coacd=FAST_COACD, out_dir=tmp_path / "b", allow_loose_hulls=True)
+    assert any("non-manifold" in r for r in b.meta["mesh"]["repairs"])
+    assert b.meta["visual"]["volume"] == pytest.approx(3 * 0.5 * 0.3 * 0.01, rel=1e-3)
 
 
 def test_thicken_makes_a_closed_shell():
