@@ -95,8 +95,8 @@ def register(sub, rig_sub) -> None:
     rp.add_argument("--mass", type=float, help="mass (kg) of the figure's traces "
                     "(default: each evaluation's first)")
     rp.set_defaults(func=_cmd_report)
-    b = sub.add_parser("bench", help="measure datagen or training throughput")
-    b.add_argument("what", choices=("datagen", "train"))
+    b = sub.add_parser("bench", help="measure datagen, camera-rendering or training throughput")
+    b.add_argument("what", choices=("datagen", "render", "train"))
     b.add_argument("--workers", type=int, default=2, help="datagen: worker processes")
     b.add_argument("--envs", type=int, default=64, help="train: parallel envs")
     b.add_argument("--threads", type=int, default=2, help="train: simulation threads")
@@ -137,6 +137,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
                           envs=args.envs, threads=args.threads)
         doc |= bench_carry(envs=args.carry_envs, threads=args.threads)
+    elif args.what == "render":
+        from datagen.demos.bench_render import bench_render
+
+        doc = bench_render()
     else:
         from datagen.demos.bench import bench_datagen
 
