@@ -74,3 +74,47 @@ def build_descriptor(build, *, mass: float | None = None) -> ObjectDescriptor:
         extents=build.extents, mass=m, com=build.com,
         inertia_com=np.asarray(build.inertia, float) * (m / m0),
         grasp_left=build.grasp_frames["left"][0], grasp_right=build.grasp_frames["right"][0])
+
+
+@dataclass(frozen=True)
+class StaticGripLoad:
+    """What holding an object still, level, takes of each hand, per kilogram, and the
+    heaviest mass a grip of given strength can hold that way."""
+
+    force_per_kg: float  # N/kg, the more loaded hand
+    torque_per_kg: float  # N m/kg, each hand
+    max_mass: float  # kg (inf when nothing limits it)
+    limited_by: str  # "force", "torque" or "none"
+
+    def explain(self, mass: float, *, force: float, torque: float) -> str:
+        """One sentence on why ``mass`` is beyond a grip of ``force`` N / ``torque`` N m."""
+        if mass <= self.max_mass:
+            return ""
+        if self.limited_by == "torque":
+            return (f"holding {mass:g} kg still needs {self.torque_per_kg * mass:.1f} N m at "
+                    f"each wrist, more than the grip's {torque:g} N m (at most "
+                    f"{self.max_mass:.1f} kg for this object)")
+        return (f"holding {mass:g} kg still needs {self.force_per_kg * mass:.0f} N in one "
+                f"hand, more than the grip's {force:g} N (at most {self.max_mass:.1f} kg "
+                "for this object)")
+
+
+GRAVITY = 9.81
+
+
+def static_grip_load(d: ObjectDescriptor, *, force: float, torque: float) -> StaticGripLoad:
+    """The static load of ``d`` carried level with the hands on the carry frame's y axis.
+
+    The hands stand on one lateral line, so a forward centre-of-mass offset ``com_x``
+    twists both wrists (each takes half of ``m g com_x``), while a lateral offset
+    ``com_y`` is held by an uneven share of the weight between the hands
+    (``m g (1/2 + |com_y| / separation)`` in the nearer one). A height offset makes no
+    static moment."""
+    rx, ry = abs(float(d.com[0])), abs(float(d.com[1]))
+    f_kg = GRAVITY * (0.5 + ry / max(d.hand_separation, 1e-6))
+    t_kg = GRAVITY * rx / 2
+    by_force = force / f_kg
+    by_torque = torque / t_kg if t_kg > 0 else float("inf")
+    if by_torque < by_force:
+        return StaticGripLoad(f_kg, t_kg, by_torque, "torque")
+    return StaticGripLoad(f_kg, t_kg, by_force, "force")

@@ -70,3 +70,29 @@ def test_bad_figures_are_refused():
     with pytest.raises(LearningError, match="3x3"):
         describe_object(extents=(1, 1, 1), mass=1.0, com=(0, 0, 0), inertia_com=np.eye(2),
                         grasp_left=(0, 0.2, 0), grasp_right=(0, -0.2, 0))
+
+
+def test_static_grip_load_of_a_tub_held_by_its_near_rim():
+    from learning.descriptor import static_grip_load
+
+    # Centre of mass 0.5 m ahead of the hands: each wrist holds m g 0.25.
+    d = describe_object(extents=(1, 1, 0.5), mass=3.0, com=(0.5, 0, -0.2),
+                        inertia_com=np.eye(3) * 0.1, grasp_left=(0, 0.2, 0),
+                        grasp_right=(0, -0.2, 0))
+    load = static_grip_load(d, force=100.0, torque=10.0)
+    assert load.limited_by == "torque"
+    assert load.torque_per_kg == pytest.approx(9.81 * 0.25)
+    assert load.max_mass == pytest.approx(10.0 / (9.81 * 0.25))
+    assert load.explain(3.0, force=100, torque=10) == ""
+    assert "N m at each wrist" in load.explain(5.0, force=100, torque=10)
+    # Centred below the hands: only the weight, split evenly, limits.
+    d = describe_object(extents=(1, 1, 0.5), mass=3.0, com=(0, 0, -0.3),
+                        inertia_com=np.eye(3) * 0.1, grasp_left=(0, 0.2, 0),
+                        grasp_right=(0, -0.2, 0))
+    load = static_grip_load(d, force=100.0, torque=10.0)
+    assert load.limited_by == "force" and load.max_mass == pytest.approx(100 / (9.81 * 0.5))
+    # Off to one side by a quarter of the separation: that hand takes 3/4.
+    d = describe_object(extents=(1, 1, 0.5), mass=3.0, com=(0, 0.1, 0),
+                        inertia_com=np.eye(3) * 0.1, grasp_left=(0, 0.2, 0),
+                        grasp_right=(0, -0.2, 0))
+    assert static_grip_load(d, force=100, torque=10).force_per_kg == pytest.approx(9.81 * 0.75)
