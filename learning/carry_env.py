@@ -38,6 +38,7 @@ from datagen.sim.tracking_policy import (
 from learning import carry_terms, terms
 from learning.backends import make_backend
 from learning.carry_terms import RewardConfig, TerminationLimits
+from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
 from learning.grasp import GripStrength, grip_check
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
@@ -172,6 +173,19 @@ class CarryEnvConfig:
     # policy walks 0.4-0.5 m/s on a zero command, so 0.3 left the robot metres
     # ahead of its reference; 0.8 lets the command go below zero.
     path_boost: float = TrackerGains.max_pos_boost
+    # An object-conditioned policy: the actor also sees the object's descriptor
+    # (learning.descriptor: extents, nominal mass, CoM and inertia about the grasp
+    # midpoint, hand separation). The true mass is the nominal one scaled by
+    # U(1 - mass_noise, 1 + mass_noise); it, the floor friction and the CoM shift
+    # reach the critic only.
+    object_obs: bool = False
+    mass_noise: float = 0.15
+    # The residual also corrects the locomotion prior's velocity command: three
+    # more actions, command_scale (m/s, m/s, rad/s) per unit, added after the path
+    # tracker. Carrying a load ahead, the policy walks faster than its command;
+    # joint residuals alone cannot slow its gait down.
+    command_residual: bool = False
+    command_scale: tuple[float, float, float] = (0.2, 0.1, 0.3)
 
     def __post_init__(self) -> None:
         if self.base_gait not in BASE_GAITS:
@@ -190,6 +204,14 @@ class CarryEnvConfig:
             raise ValueError(f"max_path_error must be positive (m), got {self.max_path_error}")
         if not 0 <= self.path_boost <= 2:
             raise ValueError(f"path_boost must be within 0..2 m/s, got {self.path_boost}")
+        if not 0 <= self.mass_noise < 0.5:
+            raise ValueError(f"mass_noise must be within 0..0.5, got {self.mass_noise}")
+        if self.command_residual and (self.base != "loco" or not self.residual):
+            raise ValueError("command_residual corrects the locomotion prior's command: it "
+                             "needs base='loco' and a residual policy")
+        if len(self.command_scale) != 3 or min(self.command_scale) <= 0:
+            raise ValueError(f"command_scale needs three positive scales, got "
+                             f"{self.command_scale}")
         if self.num_envs < 1 or self.threads < 1 or self.episode_s <= 0:
             raise ValueError(f"num_envs, threads and episode_s must be positive, got "
                              f"{self.num_envs}, {self.threads}, {self.episode_s}")
@@ -211,7 +233,8 @@ LAST_ACTION_OBS = slice(9 + 2 * g1.NUM_JOINTS, 9 + 3 * g1.NUM_JOINTS)
 # settings: evaluation and --resume rebuild these from the run's record.
 RECORDED_FIELDS = ("leg_scale", "arm_scale", "waist_scale", "max_object_error",
                    "max_object_rot_error", "min_pelvis_height", "weld_solref", "base_gait",
-                   "path_boost")
+                   "path_boost", "object_obs", "mass_noise", "command_residual",
+                   "command_scale")
 
 
 def recorded_overrides(env_config: dict) -> dict:
@@ -245,6 +268,8 @@ class CarryEnv:
         self.build = build
         vec_env_counters(self, cfg.num_envs, cfg.episode_s, cfg.seed, device)
         n = cfg.num_envs
+        if cfg.command_residual:
+            self.num_actions = g1.NUM_JOINTS + 3
         self.eval_mass = eval_mass
         pol = builtin_policy("ppo")
         self.rig_config = RigConfig(kp=pol.kp, kd=pol.kd)
@@ -298,7 +323,12 @@ class CarryEnv:
         self.motion_idx = np.zeros(n, dtype=int)
         self.cell_idx = np.zeros(n, dtype=int)
         self.t0 = np.zeros(n, dtype=int)
-        self.mass = np.zeros(n)
+        self.mass = np.zeros(n)  # simulated (true) kg
+        self.nominal_mass = np.zeros(n)  # what the descriptor says, kg
+        self.friction_mu = np.full(n, float(self._friction0[0, 0]))
+        self.com_shift = np.zeros((n, 3))
+        self.descriptor = np.zeros((n, len(DESCRIPTOR_NAMES)), dtype=np.float32)
+        self.command_offset = np.zeros((n, 3))
         self.last_action = np.zeros((n, g1.NUM_JOINTS))
         self.base_targets = np.zeros((n, g1.NUM_JOINTS))
         self.dropped = np.zeros(n, dtype=bool)
@@ -355,9 +385,18 @@ class CarryEnv:
         if masses is None:
             masses = (np.full(len(ids), self.eval_mass) if self.eval_mass is not None
                       else self.curriculum.sample(self.rng, len(ids)))
+        true = np.asarray(masses, dtype=float)
+        if self.cfg.object_obs and self.cfg.randomize and self.eval_mass is None:
+            true = true * self.rng.uniform(1 - self.cfg.mass_noise, 1 + self.cfg.mass_noise,
+                                           len(ids))
         for j, e in enumerate(ids):
             self.motion_idx[e], self.t0[e], self.cell_idx[e] = mi[j], st[j], cells[j]
-            self.mass[e] = masses[j]
+            self.mass[e] = true[j]
+            self.nominal_mass[e] = masses[j]
+            if self.cfg.object_obs:
+                self.descriptor[e] = build_descriptor(self.build,
+                                                      mass=max(masses[j], 1e-3)).vector()
+        self.command_offset[ids] = 0.0
         self._reset_worlds(np.asarray(ids, dtype=int))
         self.episode_length_buf[torch.as_tensor(ids)] = 0
         self.last_action[ids] = 0.0
@@ -388,8 +427,10 @@ class CarryEnv:
         if self.cfg.randomize and self.eval_mass is None:
             friction = np.repeat(self._friction0[None], k, axis=0)
             for j in range(k):  # per world: CoM shift, then floor friction
-                ipos[j] = self._base_ipos + self.rng.uniform(-1, 1, 3) * self.cfg.com_offset
+                shift = self.rng.uniform(-1, 1, 3) * self.cfg.com_offset
+                ipos[j] = self._base_ipos + shift
                 mu = self.rng.uniform(*self.cfg.friction)
+                self.com_shift[ids[j]], self.friction_mu[ids[j]] = shift, mu
                 friction[j, 0, 0] = mu
                 friction[j, 1:, 0] = self.rig.config.foot_friction * mu
             self.sim.set_model_field(ids, "geom_friction", self._friction_geoms, friction)
@@ -463,8 +504,10 @@ class CarryEnv:
         else:
             rs = RobotState(s["joint_pos"], s["joint_vel"], s["root_pose"][:, 3:7],
                             s["root_vel"][:, 3:6], s["root_vel"][:, :3])
+            offset = self.command_offset if self.cfg.command_residual else None
             self.base_targets = self.prior.targets(rs, s["root_pose"][:, :3], ref,
-                                                   self._ref(ids, LOOKAHEAD))
+                                                   self._ref(ids, LOOKAHEAD),
+                                                   command_offset=offset)
 
     def _tracker_inputs(self) -> TrackerInputs:
         s, ref = self.state, self.ref_now
@@ -501,11 +544,19 @@ class CarryEnv:
                 rop, terms.rot6d(roq), quat_rotate_inverse(hq, ref["object_vel"][:, :3]),
                 quat_rotate_inverse(hq, ref["object_vel"][:, 3:]),
             ]
+        if self.cfg.object_obs:
+            parts.append(self.descriptor)
+        if self.cfg.command_residual:
+            parts.append(self.command_offset / np.asarray(self.cfg.command_scale))
         actor = np.concatenate(parts, axis=1)
         e_p, e_r = terms.relative_object_errors(root, s["object_pose"], ref["root_pose"],
                                                 ref["object_pose"])
-        critic = np.concatenate([actor, self.mass[:, None], e_p[:, None], e_r[:, None],
-                                 self.dropped[:, None].astype(float)], axis=1)
+        privileged = [self.mass[:, None], e_p[:, None], e_r[:, None],
+                      self.dropped[:, None].astype(float)]
+        if self.cfg.object_obs:
+            privileged += [(self.mass / np.maximum(self.nominal_mass, 1e-3))[:, None],
+                           self.friction_mu[:, None], self.com_shift]
+        critic = np.concatenate([actor, *privileged], axis=1)
         if self.cfg.actor_obs == "tracker":
             # The fine-tuned tracker sees what it saw in Stage 2 (its own last
             # action included); the critic keeps the full carry state.
@@ -546,6 +597,9 @@ class CarryEnv:
             self.dropped[worlds] = True
 
     def targets_for(self, action: np.ndarray) -> np.ndarray:
+        """Joint targets for ``action`` (its first 29 numbers: the command
+        corrections, when there are any, act through the base's next step)."""
+        action = action[:, :g1.NUM_JOINTS]
         if self.cfg.residual:
             return self.base_targets + self.scale * action
         if self.cfg.actor_obs == "tracker":
@@ -556,6 +610,9 @@ class CarryEnv:
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -10, 10)
         prev = self.last_action.copy()
         self.physics(self.targets_for(a))
+        if self.cfg.command_residual:
+            self.command_offset = a[:, g1.NUM_JOINTS:] * np.asarray(self.cfg.command_scale)
+            a = a[:, :g1.NUM_JOINTS]
         self.last_action = a
         self.episode_length_buf += 1
         self._observe_state()

@@ -66,14 +66,19 @@ class LocoPrior:
             prev[j] = actions[m][max(t - 1, 0)]
         self.reset_into(ids, phase, standing, prev, ref_root_pose)
 
-    def targets(self, state: RobotState, root_pos: np.ndarray, ref: dict, ahead: dict
-                ) -> np.ndarray:
+    def targets(self, state: RobotState, root_pos: np.ndarray, ref: dict, ahead: dict, *,
+                command_offset: np.ndarray | None = None) -> np.ndarray:
         """Joint targets (N, 29). ``ref``/``ahead``: reference frames now and
-        LOOKAHEAD steps ahead (``root_pose``, ``command``, ``action``)."""
+        LOOKAHEAD steps ahead (``root_pose``, ``command``, ``action``).
+        ``command_offset`` (N, 3): added to the velocity command (forward m/s,
+        lateral m/s, yaw rad/s) after the path tracker, before the policy's
+        ranges clip it."""
         ref_xy_yaw = np.concatenate([ref["root_pose"][:, :2],
                                      yaw_of(ref["root_pose"][:, 3:7])[:, None]], axis=1)
         cmd = self.tracker.command(ahead["command"], state.root_quat, state.root_lin_vel,
                                    root_pos=root_pos, ref_pose=ref_xy_yaw)
+        if command_offset is not None:
+            cmd = cmd + command_offset
         self.loco.set_command(cmd)
         targets = self.loco.act(state)
         targets[:, ARMS] = ref["action"][:, ARMS]

@@ -229,6 +229,8 @@ class FixedSettings:
     waist_scale: float | None = None
     arm_scale: float | None = None
     path_boost: float | None = None  # the locomotion prior's path-correction bound (m/s)
+    object_obs: bool | None = None  # the actor sees the object descriptor
+    command_residual: bool | None = None  # the residual also corrects the velocity command
 
     def asked(self) -> dict[str, float]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
@@ -252,7 +254,7 @@ class TrainConfig:
     """One ``haul train residual|scratch|finetune`` call."""
 
     kind: str
-    dataset: Path
+    dataset: Path | tuple[Path, ...]  # one, or several (of one object or of several)
     out: Path
     iterations: int = 100
     envs: int = 32
@@ -266,6 +268,51 @@ class TrainConfig:
     threads: int = 2
     fixed: FixedSettings = field(default_factory=FixedSettings)
     kept: KeptSettings = field(default_factory=KeptSettings)
+    only_object: str | None = None  # train on the datasets of this object only
+
+    @property
+    def datasets(self) -> list[Path]:
+        d = self.dataset
+        return [Path(x) for x in d] if isinstance(d, list | tuple) else [Path(d)]
+
+
+@dataclass
+class ObjectReferences:
+    """One object's training references: its build, motions and where they came from."""
+
+    name: str
+    build: object
+    motions: list
+    datasets: list[Path]
+    train_episodes: dict[str, list[int]]
+    held_out: dict[str, list[int]]
+
+
+def object_references(datasets: list[Path], *, only: str | None = None
+                      ) -> list[ObjectReferences]:
+    """The training references grouped by object (in the datasets' order), or of
+    object ``only``; each dataset's last two episodes are held out."""
+    groups: dict[str, ObjectReferences] = {}
+    for ds in datasets:
+        build = dataset_build(ds)
+        name = build.name
+        if only is not None and name != only:
+            continue
+        train_eps, held = split_episodes(ds)
+        g = groups.setdefault(name, ObjectReferences(name, build, [], [], {}, {}))
+        if Path(g.build.dir).name != Path(build.dir).name:
+            raise TrainError(f"{ds} holds another build of {name} ({Path(build.dir).name}) "
+                             f"than {g.datasets[0]} ({Path(g.build.dir).name}); one object, "
+                             "one build")
+        g.motions += load_motions(ds, episodes=train_eps)
+        g.datasets.append(ds)
+        key = str(Path(ds).resolve())
+        g.train_episodes[key], g.held_out[key] = train_eps, held
+    if not groups:
+        names = sorted({dataset_build(ds).name for ds in datasets})
+        raise TrainError(f"--object {only}: no dataset holds it; the datasets hold "
+                         f"{', '.join(names)}")
+    return list(groups.values())
 
 
 def previous_record(cfg: TrainConfig) -> RunRecord:
@@ -370,13 +417,26 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     """Train (or continue) one Stage-3 run; returns its final record."""
     out = Path(cfg.out)
     prev = previous_record(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    train_eps, held = split_episodes(cfg.dataset)
-    motions = load_motions(cfg.dataset, episodes=train_eps)
-    build = dataset_build(cfg.dataset)
+    refs = object_references(cfg.datasets, only=cfg.only_object)
     base = run_base(cfg, prev)
     env_cfg = carry_config(cfg, prev, base)
-    env = CarryEnv(motions, build, env_cfg)
+    if len(refs) > 1 and not env_cfg.object_obs:
+        raise TrainError(f"the datasets hold {len(refs)} objects ({', '.join(r.name for r in refs)})"
+                         ": one policy over several objects needs --object-obs, or pick one "
+                         "with --object")
+    out.mkdir(parents=True, exist_ok=True)
+    if len(refs) > 1:
+        from learning.multi_carry import MultiCarryEnv
+
+        env = MultiCarryEnv([(r.name, r.motions, r.build) for r in refs], env_cfg)
+    else:
+        env = CarryEnv(refs[0].motions, refs[0].build, env_cfg)
+    one = len(cfg.datasets) == 1
+    first = refs[0]
+    key = str(first.datasets[0].resolve())
+    train_eps = first.train_episodes[key] if one else {
+        k: v for r in refs for k, v in r.train_episodes.items()}
+    held = first.held_out[key] if one else {k: v for r in refs for k, v in r.held_out.items()}
     ppo = ppo or PPOConfig(seed=cfg.seed)
     tuned = env_cfg.actor_obs == "tracker"
     warmup = FINETUNE_CRITIC_WARMUP if tuned else 0
@@ -393,11 +453,16 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     steps_per_it = ppo.num_steps_per_env * cfg.envs
     # Env-steps already spent, at whatever env count they were spent with.
     prev_steps = int(start.env_steps or start.iterations * steps_per_it)
-    record = RunRecord(kind=cfg.kind, base=base, dataset=str(Path(cfg.dataset).resolve()),
+    record = RunRecord(kind=cfg.kind, base=base, dataset=str(first.datasets[0].resolve()),
                        train_episodes=train_eps, held_out_episodes=held,
-                       object_build=str(build.dir), env_config=dataclasses.asdict(env_cfg),
+                       object_build=str(first.build.dir), env_config=dataclasses.asdict(env_cfg),
                        ppo=dataclasses.asdict(ppo), critic_warmup_iterations=warmup,
                        schedule_changes=start.changes)
+    if len(refs) > 1 or len(cfg.datasets) > 1:
+        record.extra["objects"] = [
+            {"name": r.name, "object_build": str(r.build.dir),
+             "datasets": [str(d.resolve()) for d in r.datasets], "motions": len(r.motions)}
+            for r in refs]
     t0 = time.perf_counter()
     done = 0
     while done < cfg.iterations:

@@ -60,3 +60,27 @@ def short_dataset(tmp_path_factory) -> Path:
     recipe = parse_recipe(SHORT_CARRY, name="short")
     generate(recipe, out=out, workers=1, progress=False)
     return out
+
+
+def _three_episodes(tmp_path_factory, name: str, text: str) -> Path:
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
+
+    out = tmp_path_factory.mktemp("gen3") / name
+    generate(parse_recipe(text.replace("episodes = 2", "episodes = 3"), name=name), out=out,
+             workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def frame_dataset3(tmp_path_factory) -> Path:
+    """Three short scaffold-frame episodes: training holds out the last two."""
+    return _three_episodes(tmp_path_factory, "short", SHORT_CARRY)
+
+
+@pytest.fixture(scope="session")
+def tube_dataset3(tmp_path_factory) -> Path:
+    """Three short scaffold-tube episodes at the build's planned carry pose."""
+    text = (SHORT_CARRY.replace('kind = "scaffold_frame"', 'kind = "scaffold_tube"')
+            .replace("hands = [0.40, 0.0, 0.92]\n", "").replace("mass = 3.0", "mass = 1.5"))
+    return _three_episodes(tmp_path_factory, "tube", text)

@@ -445,14 +445,9 @@ def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts,
     np.testing.assert_allclose(std_b, std_a, rtol=1e-6)
 
 
-def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_path):
-    # Training holds out the last 2 episodes for evaluation, so give it 3.
-    from datagen.demos.generate import generate
-    from datagen.demos.recipe import parse_recipe
-
-    ds = tmp_path / "ds3"
-    generate(parse_recipe(short_recipe_text.replace("episodes = 2", "episodes = 3"),
-                          name="short"), out=ds, progress=False)
+def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path):
+    # Training holds out the last 2 episodes for evaluation, so it has 3.
+    ds = frame_dataset3
     run = tmp_path / "run"
     base = [sys.executable, "-m", "datagen.cli", "train", "residual", "--dataset", str(ds),
             "--envs", "4", "--iterations", "2", "--out", str(run)]
@@ -547,16 +542,12 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(short_recipe_text, tmp_p
     assert r.returncode != 0 and "not evaluated at 4" in r.stderr
 
 
-def test_tiny_tracker_finetune_trains_and_evaluates(short_recipe_text, tmp_path):
+def test_tiny_tracker_finetune_trains_and_evaluates(frame_dataset3, tmp_path):
     """haul train finetune on a tracker base fine-tunes the tracker's own network
     (163 observations, 512-256-128), critic warm-up first, and haul eval runs it."""
-    from datagen.demos.generate import generate
-    from datagen.demos.recipe import parse_recipe
     from learning.train import FINETUNE_CRITIC_WARMUP, FINETUNE_LR
 
-    ds = tmp_path / "ds3"
-    generate(parse_recipe(short_recipe_text.replace("episodes = 2", "episodes = 3"),
-                          name="short"), out=ds, progress=False)
+    ds = frame_dataset3
     run = tmp_path / "ft"
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "train", "finetune", "--dataset",
                         str(ds), "--base", str(TRACKER), "--envs", "4", "--iterations", "2",

@@ -20,7 +20,17 @@ def register(sub, rig_sub) -> None:
     t = sub.add_parser("train", help="train base|residual|scratch|finetune policies")
     t.add_argument("kind", choices=TRAIN_KINDS)
     t.add_argument("--dataset", required=True, action="append",
-                   help="haul dataset of reference motions (base: may be repeated)")
+                   help="haul dataset of reference motions (may be repeated: several "
+                   "objects train one object-conditioned policy, with --object-obs)")
+    t.add_argument("--object-obs", action="store_true", default=None,
+                   help="residual/scratch: the actor sees the object descriptor (extents, "
+                   "nominal mass, CoM and inertia about the grasp midpoint, hand "
+                   "separation); true mass, friction and CoM shift go to the critic only")
+    t.add_argument("--command-residual", action="store_true", default=None,
+                   help="residual on the locomotion prior: also correct its velocity "
+                   "command (three more actions)")
+    t.add_argument("--object", dest="only_object", metavar="KIND",
+                   help="train on the datasets of this object only")
     t.add_argument("--base",
                    help="frozen base: loco (the locomotion prior, the default) or a Stage-2 "
                    "tracker (policy.onnx or its run folder); a resumed run keeps its own")
@@ -163,8 +173,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return _train_base(args, out)
     if args.device != "cpu":
         raise CliError("Stage-3 training runs on the CPU backend only for now; use --device cpu")
-    if len(args.dataset) != 1:
-        raise CliError(f"haul train {args.kind} takes one --dataset, got {len(args.dataset)}")
     from learning.train import TrainError, train
 
     try:
@@ -182,12 +190,15 @@ def train_config(args: argparse.Namespace, out: Path):
     from learning.train import FixedSettings, KeptSettings, TrainConfig
 
     return TrainConfig(
-        kind=args.kind, dataset=Path(args.dataset[0]), out=out, iterations=args.iterations,
+        kind=args.kind, dataset=tuple(Path(d) for d in args.dataset), out=out,
+        iterations=args.iterations, only_object=args.only_object,
         envs=args.envs or 32, mass_target=args.mass_target, base=args.base,
         resume=args.resume, init_from=Path(args.init_from) if args.init_from else None,
         seed=args.seed, threads=args.threads,
         fixed=FixedSettings(leg_scale=args.leg_scale, waist_scale=args.waist_scale,
-                            arm_scale=args.arm_scale, path_boost=args.path_boost),
+                            arm_scale=args.arm_scale, path_boost=args.path_boost,
+                            object_obs=args.object_obs,
+                            command_residual=args.command_residual),
         kept=KeptSettings(mass_replay=args.mass_replay,
                           curriculum_failure=args.curriculum_failure,
                           episode_s=args.episode_s, grip_penalty=args.grip_penalty,
@@ -246,9 +257,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.rollouts:
         check_output(args.rollouts, kind="dataset", flag="--rollouts")
     try:
+        from learning.evaluate_objects import group_by_object
         from learning.train import resolve_base
 
-        res = evaluate(cp, dataset=[Path(d) for d in args.dataset], masses=masses,
+        datasets = [Path(d) for d in args.dataset]
+        if len(group_by_object(datasets)) > 1:
+            return _eval_objects(args, cp, datasets, masses, out)
+        res = evaluate(cp, dataset=datasets, masses=masses,
                        episodes=args.episodes, batch=args.batch,
                        max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
                        rollouts=Path(args.rollouts) if args.rollouts else None)
@@ -261,6 +276,32 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(table([res]))
         print()
         print(ends_table([res]))
+        print(f"results in {out}")
+    return 0
+
+
+def _eval_objects(args: argparse.Namespace, cp: Path | None, datasets: list[Path],
+                  masses: list[float], out: Path) -> int:
+    """``haul eval`` over several objects' references: a table per object and a summary."""
+    from learning.evaluate_objects import (
+        evaluate_objects,
+        object_tables,
+        save_objects,
+        strip_objects,
+    )
+    from learning.train import resolve_base
+
+    if args.rollouts:
+        raise CliError("--rollouts saves trials against one object's references; got "
+                       "datasets of several objects")
+    doc = evaluate_objects(cp, datasets=datasets, masses=masses, episodes=args.episodes,
+                           batch=args.batch, max_s=args.seconds,
+                           base=resolve_base(args.base) if cp is None else None)
+    save_objects(doc, out)
+    if args.json:
+        emit_json(strip_objects(doc))
+    else:
+        print(object_tables(doc))
         print(f"results in {out}")
     return 0
 

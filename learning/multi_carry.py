@@ -1,0 +1,105 @@
+"""One rsl-rl VecEnv over several objects: a ``CarryEnv`` per object, side by side.
+
+Each object's worlds run in their own env (their own scene: the object's hulls,
+grasp welds and references), and this env stacks their observations, rewards and
+dones in a fixed order, so one object-conditioned policy trains on all of them at
+once. The mass curriculum is shared: it raises every object's range together,
+judged on the episodes of all of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from learning.carry_env import CarryEnv, CarryEnvConfig, MassCurriculum
+from learning.errors import LearningError
+
+
+def split_envs(total: int, parts: int) -> list[int]:
+    """``total`` worlds shared as evenly as possible among ``parts`` objects."""
+    if parts < 1 or total < parts:
+        raise LearningError(f"{total} envs cannot be shared among {parts} objects: pass "
+                            f"--envs {max(parts, 1)} or more")
+    base, extra = divmod(total, parts)
+    return [base + (1 if i < extra else 0) for i in range(parts)]
+
+
+class MultiCarryEnv:
+    """``CarryEnv``s of different objects behind one VecEnv interface."""
+
+    def __init__(self, objects: list[tuple[str, list, object]], cfg: CarryEnvConfig, *,
+                 device: str = "cpu") -> None:
+        """``objects``: (name, motions, build) per object; ``cfg.num_envs`` worlds are
+        shared among them."""
+        if not cfg.object_obs:
+            raise LearningError("one policy over several objects must see which object it "
+                                "holds: train it with the object descriptor (object_obs)")
+        counts = split_envs(cfg.num_envs, len(objects))
+        self.cfg = cfg
+        self.names = [name for name, _, _ in objects]
+        self.curriculum = MassCurriculum(cfg.curriculum)
+        self.envs: list[CarryEnv] = []
+        for i, ((_, motions, build), n) in enumerate(zip(objects, counts, strict=True)):
+            sub_cfg = dataclasses.replace(cfg, num_envs=n, seed=cfg.seed + 1000 * i)
+            sub = CarryEnv(motions, build, sub_cfg, device=device)
+            sub.curriculum = self.curriculum
+            self.envs.append(sub)
+        self.bounds = np.cumsum([0, *counts])
+        first = self.envs[0]
+        self.device = first.device
+        self.num_envs = int(self.bounds[-1])
+        self.num_actions = first.num_actions
+        self.max_episode_length = first.max_episode_length
+        self.obs = self._stack([e.get_observations() for e in self.envs])
+
+    @property
+    def episode_length_buf(self) -> torch.Tensor:
+        return torch.cat([e.episode_length_buf for e in self.envs])
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value: torch.Tensor) -> None:
+        for e, lo, hi in zip(self.envs, self.bounds[:-1], self.bounds[1:], strict=True):
+            e.episode_length_buf = value[lo:hi].clone()
+
+    @property
+    def ended_episodes(self) -> list[dict]:
+        return [ep | {"object": name} for name, e in zip(self.names, self.envs, strict=True)
+                for ep in e.ended_episodes]
+
+    def object_of_world(self) -> list[str]:
+        """Each world's object name, in the stacked order."""
+        return [name for name, lo, hi in zip(self.names, self.bounds[:-1], self.bounds[1:],
+                                             strict=True) for _ in range(hi - lo)]
+
+    @staticmethod
+    def _stack(obs: list[TensorDict]) -> TensorDict:
+        return TensorDict({k: torch.cat([o[k] for o in obs]) for k in obs[0].keys()},
+                          batch_size=[sum(o.batch_size[0] for o in obs)])
+
+    def get_observations(self) -> TensorDict:
+        return self.obs
+
+    def step(self, actions: torch.Tensor):
+        outs = [e.step(actions[lo:hi]) for e, lo, hi
+                in zip(self.envs, self.bounds[:-1], self.bounds[1:], strict=True)]
+        self.obs = self._stack([o[0] for o in outs])
+        reward = torch.cat([o[1] for o in outs])
+        done = torch.cat([o[2] for o in outs])
+        time_outs = torch.cat([o[3]["time_outs"] for o in outs])
+        log: dict[str, float] = {}
+        for name, o in zip(self.names, outs, strict=True):
+            for k, v in o[3]["log"].items():
+                log.setdefault(k, 0.0)
+                log[k] += v / len(outs)
+                if k == "/carry/failure_rate":
+                    log[f"/carry/failure_rate/{name}"] = v
+        return self.obs, reward, done, {"time_outs": time_outs, "log": log}
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+

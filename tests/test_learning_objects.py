@@ -1,0 +1,121 @@
+"""The object-conditioned carrying policy: descriptor and privileged observations, the
+command residual, and a tiny run over two objects that trains, resumes and evaluates."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
+
+ROOT = Path(__file__).resolve().parent.parent
+ND = len(DESCRIPTOR_NAMES)
+
+
+@pytest.fixture(scope="module")
+def parts(short_dataset):
+    from learning.motion import load_motions
+    from learning.train import dataset_build
+
+    return load_motions(short_dataset), dataset_build(short_dataset)
+
+
+def test_descriptor_reaches_the_actor_and_the_randomisation_only_the_critic(parts):
+    from learning.carry_env import CarryEnv, env_config
+
+    motions, build = parts
+    plain = CarryEnv(motions, build, env_config(num_envs=2, threads=1, randomize=False),
+                     eval_mass=2.0)
+    env = CarryEnv(motions, build, env_config(num_envs=4, threads=1, object_obs=True, seed=3))
+    obs = env.get_observations()
+    assert obs["actor"].shape[1] == plain.get_observations()["actor"].shape[1] + ND
+    for e in range(env.num_envs):
+        np.testing.assert_allclose(
+            obs["actor"][e, -ND:].numpy(),
+            build_descriptor(build, mass=max(env.nominal_mass[e], 1e-3)).vector(), rtol=1e-6)
+    # True mass within the noise of the nominal, varying between worlds.
+    ratios = []
+    for _ in range(5):
+        env.reset_all()
+        ratios += list(env.mass / env.nominal_mass)
+    assert 0.85 <= min(ratios) and max(ratios) <= 1.15 and np.ptp(ratios) > 0.01
+    # What only the simulation knows changes the critic's view, never the actor's.
+    before = env._observe()
+    env.mass *= 1.1
+    env.friction_mu += 0.2
+    env.com_shift += 0.01
+    after = env._observe()
+    torch.testing.assert_close(before["actor"], after["actor"])
+    diff = (after["critic"] - before["critic"]).abs().sum(dim=0)
+    assert torch.all(diff[-5:] > 0) and diff[:before["actor"].shape[1]].sum() == 0
+
+
+def test_command_residual_moves_the_locomotion_command(parts):
+    from learning.carry_env import CarryEnv, env_config
+
+    motions, build = parts
+    cfg = env_config(num_envs=2, threads=1, randomize=False, command_residual=True)
+    a = CarryEnv(motions, build, cfg, eval_mass=1.0)
+    b = CarryEnv(motions, build, cfg, eval_mass=1.0)
+    assert a.num_actions == 32
+    starts = np.array([100, 100])
+    a.reset_to(np.zeros(2, int), starts)
+    b.reset_to(np.zeros(2, int), starts)
+    push = torch.zeros(2, 32)
+    push[:, 29] = -1.0  # one unit slower: command_scale[0] m/s
+    a.step(torch.zeros(2, 32))
+    b.step(push)
+    np.testing.assert_allclose(b.command_offset[:, 0], -cfg.command_scale[0])
+    delta = b.prior.loco.command - a.prior.loco.command
+    assert np.all(delta[:, 0] < -0.05), delta  # the policy's own command went down
+    # The actor sees the correction it holds, in action units.
+    assert np.allclose(b.get_observations()["actor"][:, -3].numpy(), -1.0)
+
+
+def _cli(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "datagen.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_tiny_multi_object_run_trains_resumes_and_evaluates(frame_dataset3, tube_dataset3,
+                                                            tmp_path):
+    from learning.train import TrainConfig, TrainError, object_references, train
+
+    both = (frame_dataset3, tube_dataset3)
+    with pytest.raises(TrainError, match="--object-obs"):
+        train(TrainConfig(kind="residual", dataset=both, out=tmp_path / "blind", envs=4))
+    assert not (tmp_path / "blind").exists()
+    only = object_references(list(both), only="scaffold_tube")
+    assert [r.name for r in only] == ["scaffold_tube"] and len(only[0].motions) == 1
+    with pytest.raises(TrainError, match="scaffold_frame, scaffold_tube"):
+        object_references(list(both), only="ladder")
+    data = ["--dataset", str(frame_dataset3), "--dataset", str(tube_dataset3)]
+    run = tmp_path / "run"
+    r = _cli("train", "residual", *data, "--object-obs", "--command-residual", "--envs", "4",
+             "--iterations", "1", "--threads", "1", "--out", str(run))
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = _cli("train", "residual", *data, "--iterations", "1", "--envs", "4", "--threads", "1",
+             "--out", str(run), "--resume")
+    assert r.returncode == 0, r.stderr[-3000:]
+    rec = json.loads((run / "haul_run.json").read_text())
+    assert rec["iterations"] == 2 and rec["env_config"]["object_obs"] is True
+    assert rec["env_config"]["command_residual"] is True
+    assert [o["name"] for o in rec["objects"]] == ["scaffold_frame", "scaffold_tube"]
+    out = tmp_path / "eval"
+    r = _cli("eval", str(run / "model_2.pt"), *data, "--masses", "1", "--episodes", "2",
+             "--seconds", "2", "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads(r.stdout)
+    assert list(doc["objects"]) == ["scaffold_frame", "scaffold_tube"]
+    rates = [doc["objects"][o]["masses"]["1.0"]["success_rate"] for o in doc["objects"]]
+    assert doc["summary"]["masses"]["1.0"]["success_rate"] == pytest.approx(np.mean(rates))
+    assert doc["summary"]["masses"]["1.0"]["trials"] == 2 * 2
+    md = (out / "table.md").read_text()
+    assert "### scaffold_frame" in md and "### scaffold_tube" in md and "all 2 objects" in md
+    assert (out / "figure_scaffold_tube.png").is_file()
