@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The object-conditioned carrying policy over the whole catalog, on this CPU.
+# References: 6 accepted episodes of each kind's recipe (seed 0; training holds out
+# the last two of each), made once. Training runs in the background and resumes
+# where it stopped: run this script again after an interruption.
+#   bash scripts/train_catalog.sh [ITERATIONS]   (default 6000)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+KINDS=(scaffold_frame cross_brace walk_board scaffold_tube ladder pipe_with_fitting plywood_sheet)
+RUN=runs/catalog
+data=()
+for k in "${KINDS[@]}"; do
+  ds="datasets/refs_$k"
+  if [ ! -f "$ds/meta/haul.json" ]; then
+    more=(); [ -d "datasets/.refs_$k.haul-work" ] && more=(--resume)
+    uv run haul generate "datasets/${k}_carry.toml" --episodes 6 --seed 0 --out "$ds" "${more[@]}"
+  fi
+  data+=(--dataset "$ds")
+done
+resume=()
+[ -f "$RUN/haul_run.json" ] && resume=(--resume)
+exec uv run haul train residual "${data[@]}" --object-obs --command-residual \
+  --envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8 \
+  --grip-penalty 1 --anchor-pos-weight 0.5 --curriculum-failure 0.5 --max-path-error 1.0 \
+  --iterations "${1:-6000}" --out "$RUN" "${resume[@]}"
