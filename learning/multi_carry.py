@@ -90,13 +90,16 @@ class MultiCarryEnv:
         reward = torch.cat([o[1] for o in outs])
         done = torch.cat([o[2] for o in outs])
         time_outs = torch.cat([o[3]["time_outs"] for o in outs])
+        # Each figure averaged over the objects that report it (the rates appear once
+        # an object has ended an episode), and each object's failure rate on its own.
+        seen: dict[str, list[float]] = {}
         log: dict[str, float] = {}
         for name, o in zip(self.names, outs, strict=True):
             for k, v in o[3]["log"].items():
-                log.setdefault(k, 0.0)
-                log[k] += v / len(outs)
+                seen.setdefault(k, []).append(v)
                 if k == "/carry/failure_rate":
                     log[f"/carry/failure_rate/{name}"] = v
+        log.update({k: float(np.mean(v)) for k, v in seen.items()})
         return self.obs, reward, done, {"time_outs": time_outs, "log": log}
 
     def close(self) -> None:
