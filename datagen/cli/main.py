@@ -8,6 +8,7 @@ for importing a trainer or a web server.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
@@ -94,9 +95,17 @@ def _run_generate(recipe, *, out, episodes, workers, ray, seed, resume, json_out
     from datagen.demos.recipe import RECIPES_DIR
 
     out_dir = Path(out) if out else RECIPES_DIR / recipe.name
+    if workers is None and not ray:
+        workers = usable_cores()
+    # With --json, stdout holds the one JSON document: whatever a library
+    # prints there meanwhile (Ray's driver prints its cluster's worker-death
+    # notices to stdout) goes to stderr.
+    quiet = contextlib.redirect_stdout(sys.stderr) if json_out else contextlib.nullcontext()
     try:
-        summary = generate(recipe, out=out_dir, episodes=episodes, workers=workers,
-                           ray_address=ray, seed=seed, resume=resume, progress=not json_out)
+        with quiet:
+            summary = generate(recipe, out=out_dir, episodes=episodes, workers=workers,
+                               ray_address=ray, seed=seed, resume=resume,
+                               progress=not json_out)
     except GenerateError as exc:
         raise CliError(str(exc)) from exc
     return summary
@@ -163,9 +172,10 @@ def _add_generate(sub) -> None:
                    ".toml)")
     g.add_argument("--episodes", type=int, help="accepted episodes wanted (recipe's by default)")
     g.add_argument("--out", help="dataset folder (default datasets/<recipe name>)")
-    g.add_argument("--workers", type=int, default=usable_cores(),
-                   help="local worker processes (default: every core this process may use, "
-                   f"{usable_cores()} here)")
+    g.add_argument("--workers", type=int,
+                   help="worker processes, or with --ray attempts in flight (default: every "
+                   f"core this process may use, {usable_cores()} here; with --ray every CPU "
+                   "of the cluster)")
     g.add_argument("--ray", metavar="ADDRESS", help="run episodes as tasks on a Ray cluster")
     g.add_argument("--seed", type=int, help="override the recipe's seed")
     g.add_argument("--resume", action="store_true", help="continue a killed or shorter run")

@@ -148,6 +148,9 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     }
     if not fails:
         shard = Path(shard_root) / _shard_name(attempt)
+        if shard.is_dir() and not (shard / "haul_episode.json").is_file():
+            # Left by a try of this attempt killed between its two writes.
+            shutil.rmtree(shard)
         videos = extra = None
         if recipe.video is not None:
             from datagen.demos.render import render_for_recipe
@@ -211,11 +214,12 @@ class _Executor:
     flight with ``BrokenProcessPool``; :meth:`restart` replaces the workers so
     those attempts can be submitted again."""
 
-    def __init__(self, workers: int, ray_address: str | None) -> None:
-        self.kind = "ray" if ray_address else ("pool" if workers > 1 else "serial")
-        self.workers = workers
+    def __init__(self, workers: int | None, ray_address: str | None) -> None:
+        self.kind = "ray" if ray_address else ("pool" if (workers or 1) > 1 else "serial")
+        self.workers = workers or 1
         self._pool = None
         self._children: set = set()
+        self._owns_ray = False
         if self.kind == "pool":
             self._pool = self._new_pool()
         elif self.kind == "ray":
@@ -224,9 +228,20 @@ class _Executor:
             os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
             import ray
 
-            if not ray.is_initialized():
-                ray.init(address=ray_address, log_to_driver=False, include_dashboard=False)
-            self._remote = ray.remote(run_attempt)
+            self._owns_ray = not ray.is_initialized()
+            if self._owns_ray:
+                try:
+                    ray.init(address=ray_address, log_to_driver=False, include_dashboard=False)
+                except ConnectionError as exc:
+                    raise GenerateError(f"--ray {ray_address}: no Ray cluster answered there "
+                                        f"({exc}); start one with `ray start --head` and pass "
+                                        "its address (host:6379), or 'local'") from None
+            if workers is None:
+                # As many attempts in flight as the cluster has CPUs, one a task.
+                self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            # A worker process that dies (killed, a lost node) costs only its
+            # attempt: Ray runs the task again, up to this many times.
+            self._remote = ray.remote(max_retries=3)(run_attempt)
 
     def _new_pool(self):
         import multiprocessing as mp
@@ -273,6 +288,11 @@ class _Executor:
         self._pool = self._new_pool()
 
     def close(self) -> None:
+        if self.kind == "ray" and self._owns_ray:
+            import ray
+
+            # Ends the driver's threads, which print the cluster's messages.
+            ray.shutdown()
         if self._pool is None:
             return
         import multiprocessing as mp
@@ -476,7 +496,7 @@ def generate(
     *,
     out: Path,
     episodes: int | None = None,
-    workers: int = 1,
+    workers: int | None = 1,
     ray_address: str | None = None,
     seed: int | None = None,
     resume: bool = False,
@@ -490,7 +510,7 @@ def generate(
         recipe = dataclasses.replace(recipe, episodes=int(episodes))
     if seed is not None:
         recipe = dataclasses.replace(recipe, seed=int(seed))
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise GenerateError(f"--workers must be >= 1, got {workers}")
     out = Path(out).resolve()
     work = work_dir(out)
@@ -511,14 +531,21 @@ def generate(
         check_gl()
     if resume:
         _check_shard_schema(work)
-    (work / "shards").mkdir(parents=True, exist_ok=True)
-    run_file.write_text(json.dumps(run_doc))
+    t0 = time.perf_counter()
+    # Connected before anything is written: a cluster that does not answer
+    # leaves no work folder behind.
+    executor = _Executor(workers, ray_address)
+    workers = executor.workers
+    try:
+        (work / "shards").mkdir(parents=True, exist_ok=True)
+        run_file.write_text(json.dumps(run_doc))
+    except OSError:
+        executor.close()
+        raise
     done = _completed(work) if resume else {}
     target = recipe.episodes
     max_attempts = int(np.ceil(target * recipe.max_attempts_factor)) + 2
     checkpoint_every = checkpoint_every or max(1, target // 10)
-    t0 = time.perf_counter()
-    executor = _Executor(workers, ray_address)
     reasons: Counter = Counter()
     results: dict[int, dict] = dict(done)
     for info in done.values():
