@@ -41,7 +41,6 @@ from datagen.sim.scene import (
     close_hands,
     open_hands,
     stand_for,
-    weld_errors,
 )
 
 log = logging.getLogger(__name__)
@@ -505,7 +504,6 @@ class EpisodeRunner:
         for i, s in enumerate(SIDES):
             rec.targets[k, 7 * i:7 * i + 3] = targets[s][:3, 3]
             rec.targets[k, 7 * i + 3:7 * i + 7] = mat_to_quat(targets[s][:3, :3])
-        rec.weld[k] = weld_errors(scene, d) if state.hands_closed else (0.0, 0.0)
 
     @staticmethod
     def _step(sim: _EpisodeSim, joint_targets: np.ndarray) -> int:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datagen.sim.rotations import quat_rotate_inverse, wrap_angle, yaw_of, yaw_quat
+from datagen.sim.rotations import wrap_angle, yaw_of
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,17 @@ class CommandTracker:
         first = ~self.initialized
         self.heading_ref[first] = yaw[first]
         self.initialized[:] = True
-        v_head = quat_rotate_inverse(yaw_quat(yaw), root_lin_vel_world)[:, :2]
+        # World xy into the heading frame: a planar rotation by -yaw (what
+        # rotating by the inverse yaw quaternion does, without its 3-D work).
+        c, s = np.cos(yaw), np.sin(yaw)
+
+        def to_heading(v: np.ndarray) -> np.ndarray:
+            out = np.empty((len(v), 2))
+            out[:, 0] = c * v[:, 0] + s * v[:, 1]
+            out[:, 1] = c * v[:, 1] - s * v[:, 0]
+            return out
+
+        v_head = to_heading(np.asarray(root_lin_vel_world, float))
         alpha = self.dt / max(g.filter_s, self.dt)
         self.v_filt += alpha * (v_head - self.v_filt)
         moving = np.linalg.norm(desired[:, :2], axis=1) > 1e-3
@@ -95,10 +105,10 @@ class CommandTracker:
             # fast ones, so the bias is not a constant gain).
             ref_pose = np.broadcast_to(np.asarray(ref_pose, float), (self.num_envs, 3))
             self.heading_ref = ref_pose[:, 2].copy()
-            e_world = np.zeros((self.num_envs, 3))
+            e_world = np.zeros((self.num_envs, 2))
             if root_pos is not None:
-                e_world[:, :2] = ref_pose[:, :2] - np.asarray(root_pos)[:, :2]
-            e_head = quat_rotate_inverse(yaw_quat(yaw), e_world)[:, :2]
+                e_world[:] = ref_pose[:, :2] - np.asarray(root_pos)[:, :2]
+            e_head = to_heading(e_world)
             self.boost = np.clip(self.boost + g.ki_pos * e_head * self.dt,
                                  -g.max_pos_boost, g.max_pos_boost)
             small = np.linalg.norm(e_head, axis=1) < g.stand_deadband

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import mink
 import mujoco
 import numpy as np
+import qpsolvers
 
 from datagen.sim import g1
 from datagen.sim.rig import Rig
@@ -65,6 +66,7 @@ class BimanualIK:
         self.arm_qpos = rig.qpos_adr[list(g1.ARM_JOINTS)]
         frozen = [i for i in range(m.nv) if i not in arm_dofs]
         self.constraints = [mink.DofFreezingTask(m, dof_indices=frozen)]
+        self._arm_dofs = np.array(sorted(arm_dofs))
         self.tasks = {
             side: mink.FrameTask(
                 frame_name=site, frame_type="site",
@@ -85,6 +87,8 @@ class BimanualIK:
                 collision_detection_distance=self.cfg.min_collision_distance + 0.05,
             ))
         self.arm_q = g1.DEFAULT_JOINT_POS[list(g1.ARM_JOINTS)].copy()
+        self._palm_sites = {side: m.site(site).id
+                            for side, site in zip(("left", "right"), g1.PALM_SITES, strict=True)}
         self._posture_q = None
         self.infeasible_steps = 0
         lim = [j for j in range(m.njnt) if m.jnt_limited[j] and m.jnt_type[j] in (2, 3)]
@@ -117,22 +121,40 @@ class BimanualIK:
         tasks = [*self.tasks.values(), self.posture]
         for _ in range(iterations or self.cfg.iterations):
             try:
-                vel = mink.solve_ik(
-                    self.configuration, tasks, self.dt, self.cfg.solver,
-                    damping=self.cfg.damping, limits=self.limits, constraints=self.constraints,
-                )
+                vel = self._solve_arms(tasks, self.limits)
             except mink.NoSolutionFound:
                 # Infeasible limits (an arm already inside the avoidance margin):
                 # solve with the joint limits alone for this step.
                 self.infeasible_steps += 1
-                vel = mink.solve_ik(
-                    self.configuration, tasks, self.dt, self.cfg.solver,
-                    damping=self.cfg.damping, limits=self.limits[:2],
-                    constraints=self.constraints,
-                )
+                vel = self._solve_arms(tasks, self.limits[:2])
             self.configuration.integrate_inplace(vel, self.dt)
         self.arm_q = self.configuration.q[self.arm_qpos].copy()
         return self.arm_q.copy()
+
+    def _solve_arms(self, tasks: list, limits: list) -> np.ndarray:
+        """mink's differential IK step with every non-arm dof frozen, solved in
+        the arm dofs alone.
+
+        The same quadratic program as ``mink.solve_ik`` with ``self.constraints``
+        (the freezing equalities pin the other dofs' step to zero), reduced to
+        the 14 unknowns that can move: a 14-variable QP instead of a
+        41-variable one with 27 equalities, the same solution."""
+        problem = mink.build_ik(self.configuration, tasks, self.dt,
+                                damping=self.cfg.damping, limits=limits)
+        a = self._arm_dofs
+        G = h = None
+        if problem.G is not None:
+            G = problem.G[:, a]
+            # Rows on frozen dofs only (their joint limits) constrain nothing now.
+            rows = np.any(G != 0.0, axis=1)
+            G, h = G[rows], problem.h[rows]
+        reduced = qpsolvers.Problem(problem.P[np.ix_(a, a)], problem.q[a], G, h)
+        result = qpsolvers.solve_problem(reduced, solver=self.cfg.solver)
+        if not result.found:
+            raise mink.NoSolutionFound(self.cfg.solver)
+        vel = np.zeros(self.configuration.model.nv)
+        vel[a] = result.x / self.dt
+        return vel
 
     def palm_poses(self) -> dict[str, np.ndarray]:
         """Palm-site world poses of the IK's own configuration (4x4)."""
@@ -143,12 +165,14 @@ class BimanualIK:
 
     def errors(self, targets: dict[str, np.ndarray]) -> tuple[float, float]:
         """(max position error m, max orientation error rad) of the IK solution."""
-        poses = self.palm_poses()
+        # The configuration's own kinematics are current after each solve
+        # (mink updates them as it integrates): read the sites' poses there.
+        data = self.configuration.data
         pe, oe = 0.0, 0.0
         for side, T in targets.items():
-            P = poses[side]
-            pe = max(pe, float(np.linalg.norm(P[:3, 3] - T[:3, 3])))
-            R = P[:3, :3].T @ T[:3, :3]
+            sid = self._palm_sites[side]
+            pe = max(pe, float(np.linalg.norm(data.site_xpos[sid] - T[:3, 3])))
+            R = data.site_xmat[sid].reshape(3, 3).T @ T[:3, :3]
             oe = max(oe, float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
         return pe, oe
 

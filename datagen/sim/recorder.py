@@ -12,7 +12,7 @@ import numpy as np
 from datagen.sim import g1, stability
 from datagen.sim.rig import CONTROL_DT
 from datagen.sim.rotations import mat_to_quat, quat_rotate
-from datagen.sim.scene import Scene
+from datagen.sim.scene import Scene, weld_pose_errors
 
 
 def site_pose(data: mujoco.MjData, sid: int) -> tuple[np.ndarray, np.ndarray]:
@@ -40,23 +40,24 @@ class Contacts:
         self.foot_of = np.full(m.ngeom, -1)
         for i, fb in enumerate(scene.rig.foot_ids):
             self.foot_of[body == fb] = i
+        self._ground = self.is_floor | self.is_stand
 
     def read(self, data: mujoco.MjData) -> tuple[np.ndarray, float, bool]:
         """(foot contact flags (2,), deepest object-robot penetration m, object on floor)."""
         feet = np.zeros(2, dtype=bool)
-        pen = 0.0
-        obj_floor = False
-        for i in range(data.ncon):
-            c = data.contact[i]
-            g1_, g2_ = c.geom1, c.geom2
-            for a, b in ((g1_, g2_), (g2_, g1_)):
-                if self.foot_of[a] >= 0 and (self.is_floor[b] or self.is_stand[b]):
-                    feet[self.foot_of[a]] = True
-                if self.is_object[a]:
-                    if self.is_robot_body[b]:
-                        pen = max(pen, -float(c.dist))
-                    elif self.is_floor[b]:
-                        obj_floor = True
+        if data.ncon == 0:
+            return feet, 0.0, False
+        # Every contact at once, in both orders (a contact names its geoms
+        # in either order): one pass of array work instead of a Python loop.
+        pair = data.contact.geom
+        a = np.concatenate([pair[:, 0], pair[:, 1]])
+        b = np.concatenate([pair[:, 1], pair[:, 0]])
+        foot = self.foot_of[a]
+        feet[foot[(foot >= 0) & self._ground[b]]] = True
+        obj = self.is_object[a]
+        hit = obj & self.is_robot_body[b]
+        pen = max(0.0, float(-np.min(np.tile(data.contact.dist, 2)[hit]))) if hit.any() else 0.0
+        obj_floor = bool(np.any(obj & self.is_floor[b]))
         return feet, pen, obj_floor
 
 
@@ -93,7 +94,10 @@ class EpisodeRecorder:
         self.robot_com_vel = z((T, 3))
         self.penetration = z(T)
         self.object_floor = z(T, dtype=bool)
-        self.weld = z((T, 2))
+        # Weld error inputs; the errors themselves are computed in bulk by finish.
+        self.wrist_pose = z((T, 2, 7))
+        self.weld_rel = z((T, 2, 7))
+        self.weld_active = z((T, 2), dtype=bool)
         self.ik_error = z(T)
         self.ref_pose = z((T, 3))
 
@@ -123,6 +127,10 @@ class EpisodeRecorder:
             p, q = site_pose(d, sid)
             self.hand_poses[k, 7 * i:7 * i + 3] = p
             self.hand_poses[k, 7 * i + 3:7 * i + 7] = q
+        self.wrist_pose[k, :, :3] = d.xpos[rig.hand_ids]
+        self.wrist_pose[k, :, 3:] = d.xquat[rig.hand_ids]
+        self.weld_rel[k] = m.eq_data[scene.weld_ids, 3:10]
+        self.weld_active[k] = d.eq_active[scene.weld_ids]
         for i, fid in enumerate(rig.foot_ids):
             self.foot_poses[k, 7 * i:7 * i + 3] = d.xpos[fid]
             self.foot_poses[k, 7 * i + 3:7 * i + 7] = d.xquat[fid]
@@ -148,6 +156,8 @@ class EpisodeRecorder:
         n = self.n
         out = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         out["timestamp"] = np.arange(n) * CONTROL_DT
+        out["weld"] = weld_pose_errors(self.wrist_pose, self.weld_rel, self.object_pose,
+                                       self.weld_active)
         # Stability with the object's nominal (not simulated) mass.
         com_local = np.broadcast_to(build.com, (n, 3))
         oq = self.object_pose[:, 3:]

@@ -181,16 +181,29 @@ def open_hands(scene: Scene, data: mujoco.MjData) -> None:
 
 def weld_errors(scene: Scene, data: mujoco.MjData) -> tuple[float, float]:
     """Worst (position m, angle rad) deviation of the object from its weld poses."""
-    m = scene.rig.model
-    po, qo = data.xpos[scene.object_body], data.xquat[scene.object_body]
-    pe, ae = 0.0, 0.0
-    for eq, hand in zip(scene.weld_ids, scene.rig.hand_ids, strict=True):
-        if not data.eq_active[eq]:
-            continue
-        ph, qh = data.xpos[hand], data.xquat[hand]
-        want_p = ph + quat_rotate(qh, m.eq_data[eq, 3:6])
-        want_q = quat_mul(qh, m.eq_data[eq, 6:10])
-        pe = max(pe, float(np.linalg.norm(po - want_p)))
-        dot = abs(float(np.dot(want_q, qo)))
-        ae = max(ae, 2 * float(np.arccos(min(1.0, dot))))
-    return pe, ae
+    m, hands = scene.rig.model, scene.rig.hand_ids
+    wrist = np.concatenate([data.xpos[hands], data.xquat[hands]], axis=1)
+    obj = np.concatenate([data.xpos[scene.object_body], data.xquat[scene.object_body]])
+    pe, ae = weld_pose_errors(wrist, m.eq_data[scene.weld_ids, 3:10], obj,
+                              data.eq_active[scene.weld_ids].astype(bool))
+    return float(pe), float(ae)
+
+
+def weld_pose_errors(wrist_pose: np.ndarray, weld_rel: np.ndarray, object_pose: np.ndarray,
+                     active: np.ndarray) -> np.ndarray:
+    """Worst (position m, angle rad) deviation of the object from the poses its
+    active welds hold it at, over any leading (frame) axes.
+
+    ``wrist_pose`` (..., 2, 7) the wrists' world poses, ``weld_rel`` (..., 2, 7)
+    each weld's object pose in its wrist's frame (``eq_data[3:10]``),
+    ``object_pose`` (..., 7), ``active`` (..., 2); frames without an active weld
+    give (0, 0)."""
+    hq = wrist_pose[..., 3:]
+    want_p = wrist_pose[..., :3] + quat_rotate(hq, weld_rel[..., :3])
+    want_q = quat_mul(hq, weld_rel[..., 3:])
+    pe = np.linalg.norm(object_pose[..., None, :3] - want_p, axis=-1)
+    dot = np.abs(np.sum(want_q * object_pose[..., None, 3:], axis=-1))
+    ae = 2 * np.arccos(np.minimum(1.0, dot))
+    out = np.stack([np.where(active, pe, 0.0).max(axis=-1),
+                    np.where(active, ae, 0.0).max(axis=-1)], axis=-1)
+    return out
