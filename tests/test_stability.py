@@ -49,3 +49,49 @@ def test_critical_mass_for_a_static_lever():
     expect = 0.1 * M / 0.4  # = 8.75 kg
     assert m[0] == pytest.approx(expect, abs=0.06)
     assert m[1] == 1.0
+
+
+def _random_feet(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(n, 2, 3)) * 0.1
+    pos[:, 1, 1] += 0.2
+    q = rng.normal(size=(n, 2, 4))
+    q[..., 0] += 3
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    contacts = rng.random((n, 2)) > 0.3
+    return rng, st.foot_corners(pos, q), contacts
+
+
+def test_all_frame_margins_match_one_frame_at_a_time():
+    rng, corners, contacts = _random_feet(300)
+    polys = [st.support_polygon(corners[i], contacts[i]) for i in range(300)]
+    polys[5] = polys[5][:2]  # a degenerate polygon takes the one-frame path
+    pts = rng.normal(size=(300, 2)) * 0.15
+    one = np.array([st.signed_margin(p, poly) for p, poly in zip(pts, polys, strict=True)])
+    both = st.margins(pts, polys)
+    np.testing.assert_array_equal(both, one)
+    assert (one > 0).any() and (one < 0).any()
+
+
+def test_critical_mass_matches_a_frame_by_frame_search():
+    rng, corners, _ = _random_feet(400, seed=1)
+    polys = [st.support_polygon(c, np.array([True, True])) for c in corners]
+    rc = rng.normal(size=(400, 3)) * 0.03 + [0.0, 0.1, 0.7]
+    rv = rng.normal(size=(400, 3)) * 0.05
+    oc = rng.normal(size=(400, 3)) * 0.1 + [0.4, 0.1, 0.9]
+    ov = rng.normal(size=(400, 3)) * 0.2
+    masses = np.arange(0.0, 30.05, 0.1)
+    best, used = float("inf"), 0
+    for i, poly in enumerate(polys):
+        c = st.combined_com(35.0, rc[i], masses, oc[i])
+        cv = st.combined_com(35.0, rv[i], masses, ov[i])
+        m = st.signed_margins(st.capture_point(c, cv), poly)
+        if not m[0] >= 0:
+            continue
+        used += 1
+        if (m < 0).any():
+            best = min(best, float(masses[np.nonzero(m < 0)[0][0]]))
+    got = st.critical_mass(robot_mass=35.0, robot_com=rc, robot_com_vel=rv, object_com=oc,
+                           object_com_vel=ov, polygons=polys)
+    assert 0 < used < 400 and np.isfinite(best)
+    assert got == (best, used / 400)

@@ -41,25 +41,28 @@ def foot_corners(foot_pos: np.ndarray, foot_quat: np.ndarray) -> np.ndarray:
 
 def _hull(points: np.ndarray) -> np.ndarray:
     """Convex hull (counter-clockwise) of 2-D points, monotone chain."""
-    pts = np.unique(np.round(points, 9), axis=0)
+    pts = np.round(points, 9)
+    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]  # by x, then y
+    pts = pts[np.r_[True, np.any(pts[1:] != pts[:-1], axis=1)]]  # without repeats
     if len(pts) <= 2:
         return pts
-    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
 
     def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
+    # A handful of points a frame: plain floats beat numpy scalars here.
+    rows = pts.tolist()
     lower: list = []
-    for p in pts:
+    for p in rows:
         while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
             lower.pop()
         lower.append(p)
     upper: list = []
-    for p in pts[::-1]:
+    for p in rows[::-1]:
         while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
             upper.pop()
         upper.append(p)
-    return np.asarray(lower[:-1] + upper[:-1])
+    return np.asarray(lower[:-1] + upper[:-1], dtype=float)
 
 
 def support_polygon(corners: np.ndarray, contacts: np.ndarray) -> np.ndarray:
@@ -96,8 +99,58 @@ def signed_margin(point: np.ndarray, polygon: np.ndarray) -> float:
     return float(signed_margins(np.asarray(point)[None], polygon)[0])
 
 
+def _padded_edges(points: np.ndarray, polygons: list[np.ndarray]):
+    """Each frame's polygon edges, padded to one count, against its points (F, M, 2):
+    (vertices a (F, 1, E, 2), edges ab (F, 1, E, 2), a→point (F, M, E, 2), the
+    frames whose polygon has fewer than 3 vertices).
+
+    A polygon is padded by repeating its last vertex: that adds zero-length
+    edges, which change neither the nearest boundary point nor the inside test."""
+    F = len(polygons)
+    E = max((len(p) for p in polygons), default=1)
+    a = np.zeros((F, max(E, 1), 2))
+    small = []
+    for i, poly in enumerate(polygons):
+        if len(poly) < 3:
+            small.append(i)
+            continue
+        a[i, :len(poly)] = poly
+        a[i, len(poly):] = poly[-1]
+    ab = (np.roll(a, -1, axis=1) - a)[:, None]
+    ap = points[:, :, None, :] - a[:, None]
+    return a[:, None], ab, ap, small
+
+
+def frame_margins(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
+    """``signed_margins`` of each frame's points (F, M, 2) to that frame's polygon,
+    all frames at once: (F, M)."""
+    a, ab, ap, small = _padded_edges(points, polygons)
+    t = np.clip(np.sum(ap * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0, 1)
+    closest = a + t[..., None] * ab
+    d = np.linalg.norm(points[:, :, None, :] - closest, axis=-1).min(axis=2)
+    cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]
+    out = np.where(np.all(cross >= 0, axis=2), d, -d)
+    for i in small:
+        out[i] = signed_margins(points[i], polygons[i])
+    return out
+
+
+def frame_outside(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
+    """Whether each frame's points (F, M, 2) have a negative ``signed_margins`` to
+    that frame's polygon: (F, M). Only the inside test, no distances (a point
+    outside is strictly right of an edge, so its distance is positive)."""
+    _, ab, ap, small = _padded_edges(points, polygons)
+    out = ~np.all(ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0] >= 0, axis=2)
+    for i in small:
+        out[i] = signed_margins(points[i], polygons[i]) < 0
+    return out
+
+
 def margins(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
-    return np.array([signed_margin(p, poly) for p, poly in zip(points, polygons, strict=True)])
+    """Signed margin of each frame's point (F, 2) to that frame's polygon."""
+    if len(points) != len(polygons):
+        raise ValueError(f"{len(points)} points but {len(polygons)} polygons")
+    return frame_margins(np.asarray(points, dtype=float)[:, None, :], polygons)[:, 0]
 
 
 def critical_mass(
@@ -122,14 +175,15 @@ def critical_mass(
     masses = np.arange(0.0, max_mass + step / 2, step)
     best = float("inf")
     used = 0
-    for i, poly in enumerate(polygons):
-        c = combined_com(robot_mass, robot_com[i], masses, object_com[i])
-        cv = combined_com(robot_mass, robot_com_vel[i], masses, object_com_vel[i])
-        m = signed_margins(capture_point(c, cv), poly)
-        if not m[0] >= 0:
-            continue
-        used += 1
-        out = np.nonzero(m < 0)[0]
-        if len(out):
-            best = min(best, float(masses[out[0]]))
+    chunk = 256  # frames at a time: (chunk, masses, edges, 2) work arrays stay small
+    for s in range(0, len(polygons), chunk):
+        sl = slice(s, s + chunk)
+        c = combined_com(robot_mass, robot_com[sl, None], masses, object_com[sl, None])
+        cv = combined_com(robot_mass, robot_com_vel[sl, None], masses, object_com_vel[sl, None])
+        outside = frame_outside(capture_point(c, cv), polygons[sl])  # (frames, masses)
+        ok = ~outside[:, 0]  # balanced without the object
+        used += int(ok.sum())
+        tips = ok & np.any(outside, axis=1)
+        if tips.any():
+            best = min(best, float(masses[np.argmax(outside[tips], axis=1)].min()))
     return best, used / max(len(polygons), 1)
