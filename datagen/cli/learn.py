@@ -98,6 +98,8 @@ def register(sub, rig_sub) -> None:
     b = sub.add_parser("bench", help="measure datagen or training throughput")
     b.add_argument("what", choices=("datagen", "train"))
     b.add_argument("--workers", type=int, default=2, help="datagen: worker processes")
+    b.add_argument("--episodes", type=int, default=4,
+                   help="datagen: default-recipe episodes generated per worker count")
     b.add_argument("--envs", type=int, default=64, help="train: parallel envs")
     b.add_argument("--threads", type=int, default=2, help="train: simulation threads")
     b.add_argument("--carry-envs", type=int, default=32,
@@ -140,7 +142,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     else:
         from datagen.demos.bench import bench_datagen
 
-        doc = bench_datagen(workers=args.workers, profile=args.profile)
+        doc = bench_datagen(workers=args.workers, episodes=args.episodes,
+                            profile=args.profile)
     _print_doc(doc, args.json)
     return 0
 

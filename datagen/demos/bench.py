@@ -35,11 +35,14 @@ speed_scale = [1.0, 1.0]
 """
 
 
-def bench_datagen(*, workers: int = 2, episodes: int = 6, profile: bool = False) -> dict:
+def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False) -> dict:
+    """Stage-1 figures: one bench episode's loop against bare physics (and
+    against its own physics steps), the writer, and ``haul generate`` of
+    ``episodes`` default-recipe episodes on one worker and on ``workers``."""
     from datagen.dataset.writer import write_shard
     from datagen.demos.episode import EpisodeRunner, plan_episode
     from datagen.demos.generate import generate
-    from datagen.demos.recipe import parse_recipe
+    from datagen.demos.recipe import load_recipe, parse_recipe
     from datagen.sim.scene import build_scene
     from objects import build_object
 
@@ -71,26 +74,45 @@ def bench_datagen(*, workers: int = 2, episodes: int = 6, profile: bool = False)
         t0 = time.perf_counter()
         write_shard(Path(tmp) / "s", repo_id="haul/bench", frames=res.frames, task=ep.task)
         write_s = time.perf_counter() - t0
-        recipe = dataclasses.replace(recipe, episodes=episodes)
-        walls = {}
-        for w in (1, workers):
-            t0 = time.perf_counter()
-            generate(recipe, out=Path(tmp) / f"w{w}", workers=w, progress=False)
-            walls[w] = time.perf_counter() - t0
+        # Episodes of the default recipe's length (60-90 s paths).
+        default = dataclasses.replace(load_recipe(None), episodes=episodes, seed=11)
+        runs = {w: generate(default, out=Path(tmp) / f"w{w}", workers=w, progress=False)
+                for w in (1, workers)}
+    steady = {w: s.wall_s - (s.startup_s or 0.0) for w, s in runs.items()}
+    cpu = {w: [e["cpu_s"] for e in s.episodes] for w, s in runs.items()}
     doc = {
         "bare_mj_step_per_s": bare,
         "loop_physics_steps_per_s": loop,
         "loop_cost_vs_bare": bare / loop,
+        "episode_physics_steps_per_s": res.physics_steps / res.physics_wall_s,
+        "loop_cost_vs_own_physics": res.wall_s / res.physics_wall_s,
         "frames_per_s_one_core": frames / res.wall_s,
         "real_time_factor_one_worker": res.sim_s / res.wall_s,
         "writer_frames_per_s": frames / write_s,
         "episode_frames": frames,
-        f"generate_wall_s_{1}_worker": walls[1],
-        f"generate_wall_s_{workers}_workers": walls[workers],
-        f"speedup_{workers}_workers": walls[1] / walls[workers],
         "generate_episodes": episodes,
-        "note": "generate walls include each run's worker start-up (imports, ~10 s a "
-                "process) and the final aggregation",
+        "generate_sim_s": runs[1].sim_s,
+        "generate_wall_s_1_worker": runs[1].wall_s,
+        f"generate_wall_s_{workers}_workers": runs[workers].wall_s,
+        "startup_s_1_worker": runs[1].startup_s,
+        f"startup_s_{workers}_workers": runs[workers].startup_s,
+        f"speedup_{workers}_workers": steady[1] / steady[workers],
+        f"speedup_{workers}_workers_with_startup": runs[1].wall_s / runs[workers].wall_s,
+        # Equal CPU seconds an episode on 1 and N workers: no parallel overhead in
+        # the code; a core share per worker under 1 is what the machine gave.
+        "cpu_s_per_episode_1_worker": sum(cpu[1]) / len(cpu[1]),
+        f"cpu_s_per_episode_{workers}_workers": sum(cpu[workers]) / len(cpu[workers]),
+        "core_share_per_worker_1_worker": sum(cpu[1]) / steady[1],
+        f"core_share_per_worker_{workers}_workers": sum(cpu[workers])
+        / (steady[workers] * workers),
+        "generate_real_time_factor_1_worker": runs[1].sim_s / runs[1].wall_s,
+        f"generate_real_time_factor_{workers}_workers": runs[workers].sim_s
+        / runs[workers].wall_s,
+        "note": "bare: mj_step of the bench scene standing; own physics: the loop's own "
+                "mj_step calls (walking, welded). generate: default-recipe episodes; "
+                "speedup excludes each run's start-up (until its first worker began its "
+                "first attempt: process start, imports, runner, object build), reported "
+                "as startup_s; walls include checkpoints, not the final aggregation",
     }
     if breakdown is not None:
         doc["profile_episode_shares"] = breakdown

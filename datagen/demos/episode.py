@@ -202,6 +202,7 @@ class EpisodeResult:
     wall_s: float
     sim_s: float
     physics_steps: int
+    physics_wall_s: float = 0.0  # of wall_s, in mj_step
 
 
 def _T(p, q) -> np.ndarray:
@@ -272,6 +273,7 @@ class EpisodeRunner:
         state = PhaseState(hands_closed=ep.mode == "start-grasped")
         progress = phase_progress(ep.phase)
         physics_steps = 0
+        physics_wall = 0.0
         ik_err_max = 0.0
         for k in range(ep.steps):
             ph = int(ep.phase[k])
@@ -289,7 +291,9 @@ class EpisodeRunner:
             else:
                 rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
             self._record(sim, rec, k, ph, state, targets, joint_targets)
+            t_phys = time.perf_counter()
             physics_steps += self._step(sim, joint_targets)
+            physics_wall += time.perf_counter() - t_phys
             rec.torque[k] = rig.joint_torques(d)
             if not np.isfinite(d.qpos).all():
                 rec.truncate(k + 1)
@@ -298,7 +302,7 @@ class EpisodeRunner:
         figures = {"ik_error_max_carry": float(ik_err_max)}
         wall = time.perf_counter() - t_wall
         return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
-                             physics_steps)
+                             physics_steps, physics_wall)
 
     # -- the episode's start ----------------------------------------------------
     def _start(self, ep: EpisodePlan, build) -> _EpisodeSim:

@@ -103,7 +103,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
 
     state = _worker_state(recipe_text, recipe_name)
     recipe: Recipe = state["recipe"]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     ep, build = plan_episode(recipe, attempt, lambda p: _build_for(state, p))
     res = state["runner"].run(ep, build)
     place = ep.rest_poses[1][0] if len(ep.rest_poses) > 1 else None
@@ -161,6 +161,9 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
                     videos=videos, extra_features=extra)
         (shard / "haul_episode.json").write_text(json.dumps(info, default=float))
     info["wall_s"] = time.perf_counter() - t0
+    # This process's CPU time on the attempt: against wall_s, the share of a
+    # core the worker got (a busy or shared machine shows here, not in the code).
+    info["cpu_s"] = time.process_time() - cpu0
     return info
 
 
@@ -181,6 +184,8 @@ class Summary:
     sim_s: float
     wall_s: float
     workers: int
+    # Seconds until the first worker began its first attempt (None: nothing ran).
+    startup_s: float | None = None
     episodes: list[dict] = field(default_factory=list)
 
     @property
@@ -283,6 +288,16 @@ class _Executor:
 
         return ray.get(h)
 
+    def cancel(self, handles: list) -> None:
+        """Stop attempts no longer needed (a finished pool's workers are ended by close)."""
+        for kind, h in handles:
+            if kind == "future":
+                h.cancel()
+            elif kind == "ray":
+                import ray
+
+                ray.cancel(h, force=True)
+
     def restart(self) -> None:
         self.close()
         self._pool = self._new_pool()
@@ -366,7 +381,8 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
     meta = staging / "meta"
     episodes = []
     for idx, info in enumerate(infos):
-        e = {k: v for k, v in info.items() if k not in ("accepted", "reasons", "wall_s")}
+        e = {k: v for k, v in info.items()
+             if k not in ("accepted", "reasons", "wall_s", "cpu_s")}
         e["episode_index"] = idx
         episodes.append(e)
     write_jsonl(meta / "haul_episodes.jsonl", episodes)
@@ -572,6 +588,7 @@ def generate(
     next_attempt = 0
     text = recipe  # the resolved recipe travels to the workers (picklable)
     restarts = 0
+    startup: float | None = None
     try:
         while True:
             acc = sum(1 for r in results.values() if r["accepted"])
@@ -609,6 +626,10 @@ def generate(
             for a, info in infos:
                 inflight.pop(a)
                 results[a] = info
+                if startup is None:
+                    # Until the first worker began its first attempt: process
+                    # start, imports, the runner and the object build.
+                    startup = max(0.0, time.perf_counter() - t0 - info["wall_s"])
                 if info["accepted"]:
                     frames_new += info["frames"]
                 else:
@@ -625,7 +646,11 @@ def generate(
                     bar.set_postfix(rejected=rej, fps=f"{frames_new / max(el, 1e-9):.0f}")
                     bar.refresh()
             n = n_accepted_prefix()
-            if n >= target and not inflight:
+            if n >= target:
+                # Attempts still in flight were spares against rejections:
+                # the dataset is complete without them, so stop them.
+                executor.cancel(list(inflight.values()))
+                inflight.clear()
                 break
             if n - published >= checkpoint_every and n < target:
                 # Keep a loadable dataset of the complete episodes so far.
@@ -642,7 +667,8 @@ def generate(
     wall = time.perf_counter() - t0
     rejected = sum(1 for r in results.values() if not r["accepted"])
     stats = {"accepted": len(final), "rejected": rejected, "reasons": dict(reasons),
-             "wall_s": wall, "workers": workers, "executor": executor.kind}
+             "wall_s": wall, "startup_s": startup, "workers": workers,
+             "executor": executor.kind}
     try:
         publish(recipe, out, work, final, target=target, stats=stats)
     except OSError as exc:
@@ -658,4 +684,4 @@ def generate(
     sim_s = sum(i["duration_s"] for i in final)
     return Summary(out=str(out), accepted=len(final), rejected=rejected, reasons=dict(reasons),
                    frames=sum(i["frames"] for i in final), sim_s=sim_s, wall_s=wall,
-                   workers=workers, episodes=final)
+                   workers=workers, startup_s=startup, episodes=final)
