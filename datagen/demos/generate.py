@@ -103,7 +103,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
 
     state = _worker_state(recipe_text, recipe_name)
     recipe: Recipe = state["recipe"]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     ep, build = plan_episode(recipe, attempt, lambda p: _build_for(state, p))
     res = state["runner"].run(ep, build)
     place = ep.rest_poses[1][0] if len(ep.rest_poses) > 1 else None
@@ -148,6 +148,9 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     }
     if not fails:
         shard = Path(shard_root) / _shard_name(attempt)
+        if shard.is_dir() and not (shard / "haul_episode.json").is_file():
+            # Left by a try of this attempt killed between its two writes.
+            shutil.rmtree(shard)
         videos = extra = None
         if recipe.video is not None:
             from datagen.demos.render import render_for_recipe
@@ -158,6 +161,9 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
                     videos=videos, extra_features=extra)
         (shard / "haul_episode.json").write_text(json.dumps(info, default=float))
     info["wall_s"] = time.perf_counter() - t0
+    # This process's CPU time on the attempt: against wall_s, the share of a
+    # core the worker got (a busy or shared machine shows here, not in the code).
+    info["cpu_s"] = time.process_time() - cpu0
     return info
 
 
@@ -178,6 +184,8 @@ class Summary:
     sim_s: float
     wall_s: float
     workers: int
+    # Seconds until the first worker began its first attempt (None: nothing ran).
+    startup_s: float | None = None
     episodes: list[dict] = field(default_factory=list)
 
     @property
@@ -211,11 +219,12 @@ class _Executor:
     flight with ``BrokenProcessPool``; :meth:`restart` replaces the workers so
     those attempts can be submitted again."""
 
-    def __init__(self, workers: int, ray_address: str | None) -> None:
-        self.kind = "ray" if ray_address else ("pool" if workers > 1 else "serial")
-        self.workers = workers
+    def __init__(self, workers: int | None, ray_address: str | None) -> None:
+        self.kind = "ray" if ray_address else ("pool" if (workers or 1) > 1 else "serial")
+        self.workers = workers or 1
         self._pool = None
         self._children: set = set()
+        self._owns_ray = False
         if self.kind == "pool":
             self._pool = self._new_pool()
         elif self.kind == "ray":
@@ -224,9 +233,20 @@ class _Executor:
             os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
             import ray
 
-            if not ray.is_initialized():
-                ray.init(address=ray_address, log_to_driver=False, include_dashboard=False)
-            self._remote = ray.remote(run_attempt)
+            self._owns_ray = not ray.is_initialized()
+            if self._owns_ray:
+                try:
+                    ray.init(address=ray_address, log_to_driver=False, include_dashboard=False)
+                except ConnectionError as exc:
+                    raise GenerateError(f"--ray {ray_address}: no Ray cluster answered there "
+                                        f"({exc}); start one with `ray start --head` and pass "
+                                        "its address (host:6379), or 'local'") from None
+            if workers is None:
+                # As many attempts in flight as the cluster has CPUs, one a task.
+                self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            # A worker process that dies (killed, a lost node) costs only its
+            # attempt: Ray runs the task again, up to this many times.
+            self._remote = ray.remote(max_retries=3)(run_attempt)
 
     def _new_pool(self):
         import multiprocessing as mp
@@ -268,11 +288,26 @@ class _Executor:
 
         return ray.get(h)
 
+    def cancel(self, handles: list) -> None:
+        """Stop attempts no longer needed (a finished pool's workers are ended by close)."""
+        for kind, h in handles:
+            if kind == "future":
+                h.cancel()
+            elif kind == "ray":
+                import ray
+
+                ray.cancel(h, force=True)
+
     def restart(self) -> None:
         self.close()
         self._pool = self._new_pool()
 
     def close(self) -> None:
+        if self.kind == "ray" and self._owns_ray:
+            import ray
+
+            # Ends the driver's threads, which print the cluster's messages.
+            ray.shutdown()
         if self._pool is None:
             return
         import multiprocessing as mp
@@ -346,7 +381,8 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
     meta = staging / "meta"
     episodes = []
     for idx, info in enumerate(infos):
-        e = {k: v for k, v in info.items() if k not in ("accepted", "reasons", "wall_s")}
+        e = {k: v for k, v in info.items()
+             if k not in ("accepted", "reasons", "wall_s", "cpu_s")}
         e["episode_index"] = idx
         episodes.append(e)
     write_jsonl(meta / "haul_episodes.jsonl", episodes)
@@ -476,7 +512,7 @@ def generate(
     *,
     out: Path,
     episodes: int | None = None,
-    workers: int = 1,
+    workers: int | None = 1,
     ray_address: str | None = None,
     seed: int | None = None,
     resume: bool = False,
@@ -490,7 +526,7 @@ def generate(
         recipe = dataclasses.replace(recipe, episodes=int(episodes))
     if seed is not None:
         recipe = dataclasses.replace(recipe, seed=int(seed))
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise GenerateError(f"--workers must be >= 1, got {workers}")
     out = Path(out).resolve()
     work = work_dir(out)
@@ -511,14 +547,21 @@ def generate(
         check_gl()
     if resume:
         _check_shard_schema(work)
-    (work / "shards").mkdir(parents=True, exist_ok=True)
-    run_file.write_text(json.dumps(run_doc))
+    t0 = time.perf_counter()
+    # Connected before anything is written: a cluster that does not answer
+    # leaves no work folder behind.
+    executor = _Executor(workers, ray_address)
+    workers = executor.workers
+    try:
+        (work / "shards").mkdir(parents=True, exist_ok=True)
+        run_file.write_text(json.dumps(run_doc))
+    except OSError:
+        executor.close()
+        raise
     done = _completed(work) if resume else {}
     target = recipe.episodes
     max_attempts = int(np.ceil(target * recipe.max_attempts_factor)) + 2
     checkpoint_every = checkpoint_every or max(1, target // 10)
-    t0 = time.perf_counter()
-    executor = _Executor(workers, ray_address)
     reasons: Counter = Counter()
     results: dict[int, dict] = dict(done)
     for info in done.values():
@@ -545,6 +588,7 @@ def generate(
     next_attempt = 0
     text = recipe  # the resolved recipe travels to the workers (picklable)
     restarts = 0
+    startup: float | None = None
     try:
         while True:
             acc = sum(1 for r in results.values() if r["accepted"])
@@ -582,6 +626,10 @@ def generate(
             for a, info in infos:
                 inflight.pop(a)
                 results[a] = info
+                if startup is None:
+                    # Until the first worker began its first attempt: process
+                    # start, imports, the runner and the object build.
+                    startup = max(0.0, time.perf_counter() - t0 - info["wall_s"])
                 if info["accepted"]:
                     frames_new += info["frames"]
                 else:
@@ -598,7 +646,11 @@ def generate(
                     bar.set_postfix(rejected=rej, fps=f"{frames_new / max(el, 1e-9):.0f}")
                     bar.refresh()
             n = n_accepted_prefix()
-            if n >= target and not inflight:
+            if n >= target:
+                # Attempts still in flight were spares against rejections:
+                # the dataset is complete without them, so stop them.
+                executor.cancel(list(inflight.values()))
+                inflight.clear()
                 break
             if n - published >= checkpoint_every and n < target:
                 # Keep a loadable dataset of the complete episodes so far.
@@ -615,7 +667,8 @@ def generate(
     wall = time.perf_counter() - t0
     rejected = sum(1 for r in results.values() if not r["accepted"])
     stats = {"accepted": len(final), "rejected": rejected, "reasons": dict(reasons),
-             "wall_s": wall, "workers": workers, "executor": executor.kind}
+             "wall_s": wall, "startup_s": startup, "workers": workers,
+             "executor": executor.kind}
     try:
         publish(recipe, out, work, final, target=target, stats=stats)
     except OSError as exc:
@@ -631,4 +684,4 @@ def generate(
     sim_s = sum(i["duration_s"] for i in final)
     return Summary(out=str(out), accepted=len(final), rejected=rejected, reasons=dict(reasons),
                    frames=sum(i["frames"] for i in final), sim_s=sim_s, wall_s=wall,
-                   workers=workers, episodes=final)
+                   workers=workers, startup_s=startup, episodes=final)
