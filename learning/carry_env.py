@@ -237,10 +237,15 @@ class CarryEnv:
 
     def __init__(self, motions: list[Motion], build, cfg: CarryEnvConfig, *,
                  device: str = "cpu", eval_mass: float | None = None,
-                 gait_tracks: list | None = None) -> None:
+                 gait_tracks: list | None = None, record_wrench: bool = False) -> None:
         """``gait_tracks``: the motions' ``LocoPrior.phase_track``s when already
-        replayed (an evaluation's later batches), else replayed here."""
+        replayed (an evaluation's later batches), else replayed here.
+        ``record_wrench``: keep ``wrench_mean``, each hand's force and torque on
+        the object (world frame, torque about its grasp site) averaged over the
+        physics steps of the last control step."""
         self.cfg = cfg
+        self.record_wrench = record_wrench
+        self.wrench_mean: np.ndarray | None = None
         self.motions = motions
         self.build = build
         vec_env_counters(self, cfg.num_envs, cfg.episode_s, cfg.seed, device)
@@ -528,9 +533,21 @@ class CarryEnv:
         # an artifact of the reset, not of the policy.
         checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
         self.grip_load[:] = 0.0
-        for _ in range(DECIMATION // GRIP_CHECK_SUBSTEPS):
-            self.sim.step(ctrl, GRIP_CHECK_SUBSTEPS)
-            self._check_grip(checked)
+        if not self.record_wrench:
+            for _ in range(DECIMATION // GRIP_CHECK_SUBSTEPS):
+                self.sim.step(ctrl, GRIP_CHECK_SUBSTEPS)
+                self._check_grip(checked)
+            return
+        # One physics step at a time: the weld forces of every step, averaged,
+        # are what changed the object's momentum over the control step.
+        sc = self.scene
+        self.wrench_mean = np.zeros((self.num_envs, len(sc.weld_ids), 6))
+        for i in range(DECIMATION):
+            self.sim.step(ctrl, 1)
+            self.wrench_mean += self.sim.weld_wrenches(sc.weld_ids, sc.grasp_site_ids,
+                                                       vectors=True) / DECIMATION
+            if (i + 1) % GRIP_CHECK_SUBSTEPS == 0:
+                self._check_grip(checked)
 
     def _check_grip(self, checked: np.ndarray) -> None:
         """Release the hands whose wrench has exceeded the grip (``grip_check``)."""
@@ -555,7 +572,9 @@ class CarryEnv:
     def step(self, actions: torch.Tensor):
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -10, 10)
         prev = self.last_action.copy()
-        self.physics(self.targets_for(a))
+        # Kept for recorders: the joint targets this step sent to the actuators.
+        self.applied_targets = self.targets_for(a)
+        self.physics(self.applied_targets)
         self.last_action = a
         self.episode_length_buf += 1
         self._observe_state()

@@ -98,7 +98,9 @@ def checkpoint_budget(checkpoint: Path, meta: RunRecord) -> tuple[int, int]:
     return its, steps
 
 
-class _Policy:
+class CheckpointPolicy:
+    """A carrying checkpoint's mean action for a ``CarryEnv`` (None: the base alone)."""
+
     def __init__(self, checkpoint: Path | None, env: CarryEnv, meta: RunRecord) -> None:
         """``meta``: the checkpoint's run record."""
         self.actor = None
@@ -156,7 +158,7 @@ class _Trials:
 class _Shared:
     """Built by an evaluation's first batch, used by the rest: the loaded
     policy and the references' replayed gait phases."""
-    policy: _Policy | None = None
+    policy: CheckpointPolicy | None = None
     gait_tracks: list | None = None
 
 
@@ -171,7 +173,7 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
     shared.gait_tracks = env.gait_tracks
     obs = env.reset_to(np.array([m for m, _ in trials]), np.array([s for _, s in trials]))
     if shared.policy is None:
-        shared.policy = _Policy(checkpoint, env, meta)
+        shared.policy = CheckpointPolicy(checkpoint, env, meta)
     policy = shared.policy
     alive = np.ones(n, dtype=bool)
     length = np.zeros(n)
@@ -219,6 +221,21 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
     return _Trials(length, completed, ends, sums, counts, max_anchor, rpy, frames)
 
 
+def trial_config(meta: RunRecord | None, *, mass: float, max_s: float,
+                 base: str = "loco") -> CarryEnvConfig:
+    """The env a checkpoint's trials run in: its recorded action scales and
+    limits, no randomization, at ``mass``. ``meta`` None: the base alone (a
+    residual env fed zero residuals) on ``base``."""
+    from learning.train import kind_config
+
+    recorded = recorded_overrides(meta.env_config) if meta is not None else {}
+    base = meta.env_config.get("base", "loco") if meta is not None else base
+    return kind_config(meta.kind if meta is not None else "residual",
+                       CarryEnvConfig(num_envs=1, randomize=False, episode_s=max_s, base=base,
+                                      curriculum=CurriculumConfig(target_mass=max(mass, 0.1)),
+                                      **recorded))
+
+
 def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: list[float],
              episodes: int = 4, run_meta: RunRecord | None = None, max_s: float = 120.0,
              base: str | None = None, rollouts: Path | None = None,
@@ -229,7 +246,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     base. ``rollouts``: also save every trial as a haul dataset there.
     ``batch``: trials simulated at once (None: all); the worlds of a batch share
     one model per thread, and a batch of 8 takes about 0.45 GB."""
-    from learning.train import TrainError, kind_config
+    from learning.train import TrainError
 
     datasets = [Path(d) for d in dataset] if isinstance(dataset, list | tuple) else [Path(dataset)]
     if rollouts is not None and len(datasets) > 1:
@@ -240,7 +257,6 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     base = (meta.env_config.get("base", "loco") if checkpoint else base) or "loco"
     motions, source, held, build = held_out_references(datasets)
     trials = trial_starts([mo.length for mo in motions], episodes)
-    recorded = recorded_overrides(meta.env_config) if checkpoint else {}
     results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
                      "kind": meta.kind, "masses": {},
                      "held_out_episodes": held,
@@ -262,12 +278,7 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     size = batch or len(trials)
     shared = _Shared()
     for mass in masses:
-        # The base alone runs as a residual env fed zero residuals.
-        cfg = kind_config(meta.kind if checkpoint else "residual",
-                          CarryEnvConfig(num_envs=1, randomize=False,
-                                         episode_s=max_s, base=base,
-                                         curriculum=CurriculumConfig(target_mass=max(mass, 0.1)),
-                                         **recorded))
+        cfg = trial_config(meta if checkpoint else None, mass=mass, max_s=max_s, base=base)
         parts = [_run_trials(trials[i:i + size], motions=motions, build=build, cfg=cfg,
                              mass=mass, checkpoint=checkpoint, meta=meta, max_s=max_s,
                              record=rollouts is not None, shared=shared)

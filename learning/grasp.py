@@ -27,7 +27,6 @@ hands welded to one rigid object): residual exploration at std 0.3 released
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import mujoco
@@ -57,15 +56,15 @@ def _free_dof(model: mujoco.MjModel, body: int) -> int:
     return int(model.jnt_dofadr[model.body_jntadr[body]])
 
 
-def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
-                  about: np.ndarray | None = None) -> np.ndarray:
-    """(k, 2): force N and torque N·m each weld in ``eq_ids`` applies to its second
-    body, a free body, the torque taken about the world points ``about`` (k, 3)
-    (default: that body's origin). Zero for inactive welds.
+def weld_wrench_vectors(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
+                        about: np.ndarray | None = None) -> np.ndarray:
+    """(k, 6): force (N, world) and torque (N·m, world) each weld in ``eq_ids``
+    applies to its second body, a free body, the torque taken about the world
+    points ``about`` (k, 3) (default: that body's origin). Zero for inactive welds.
 
     Runs twice a control step for every env, so it reads the equality rows
     (MuJoCo puts them first) and the object's six Jacobian columns only."""
-    out = np.zeros((len(eq_ids), 2))
+    out = np.zeros((len(eq_ids), 6))
     ne, nv = data.ne, model.nv
     if ne == 0:
         return out
@@ -87,15 +86,18 @@ def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray
             q = np.zeros(nv)
             mujoco.mj_mulJacTVec(model, data, q, full)
             w = q[dof:dof + 6]
-        fx, fy, fz = w[:3]
-        tx, ty, tz = data.xmat[body].reshape(3, 3) @ w[3:6]  # local -> world
+        out[i, :3] = w[:3]
+        out[i, 3:] = data.xmat[body].reshape(3, 3) @ w[3:6]  # local -> world
         if about is not None:
-            rx, ry, rz = data.xpos[body] - about[i]
-            tx += ry * fz - rz * fy
-            ty += rz * fx - rx * fz
-            tz += rx * fy - ry * fx
-        out[i] = math.sqrt(fx * fx + fy * fy + fz * fz), math.sqrt(tx * tx + ty * ty + tz * tz)
+            out[i, 3:] += np.cross(data.xpos[body] - about[i], w[:3])
     return out
+
+
+def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
+                  about: np.ndarray | None = None) -> np.ndarray:
+    """(k, 2): the magnitudes of ``weld_wrench_vectors`` (force N, torque N·m)."""
+    w = weld_wrench_vectors(model, data, eq_ids, about)
+    return np.stack([np.linalg.norm(w[:, :3], axis=1), np.linalg.norm(w[:, 3:], axis=1)], axis=1)
 
 
 def grip_check(wrench: np.ndarray, active: np.ndarray, over: np.ndarray,

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from learning.errors import LearningError
-from learning.grasp import weld_wrenches
+from learning.grasp import weld_wrench_vectors, weld_wrenches
 
 log = logging.getLogger(__name__)
 
@@ -93,10 +93,12 @@ class SimBackend(Protocol):
     def eq_active(self, eq_ids: np.ndarray) -> np.ndarray:
         """(n, len(eq_ids)) bool: which of these constraints are on in each world."""
 
-    def weld_wrenches(self, eq_ids: np.ndarray, about_sites: np.ndarray) -> np.ndarray:
+    def weld_wrenches(self, eq_ids: np.ndarray, about_sites: np.ndarray, *,
+                      vectors: bool = False) -> np.ndarray:
         """(n, len(eq_ids), 2): force (N) and torque (N·m) each weld applies to its
         second body, a free body, the torque taken about site ``about_sites[i]``
-        (zero for welds that are off), after the last physics step."""
+        (zero for welds that are off), after the last physics step; with
+        ``vectors``, (n, len(eq_ids), 6): the force and torque vectors, world frame."""
 
     def step(self, ctrl: np.ndarray, substeps: int) -> None:
         """Hold ``ctrl`` (n, nu) for ``substeps`` physics steps in every world."""
@@ -219,14 +221,15 @@ class NativeBackend:
         eq_ids = np.asarray(eq_ids, dtype=int)
         return np.stack([d.eq_active[eq_ids] for d in self.datas]).astype(bool)
 
-    def weld_wrenches(self, eq_ids, about_sites) -> np.ndarray:
+    def weld_wrenches(self, eq_ids, about_sites, *, vectors: bool = False) -> np.ndarray:
         eq_ids, sites = np.asarray(eq_ids, dtype=int), np.asarray(about_sites, dtype=int)
-        out = np.zeros((self.num_envs, len(eq_ids), 2))
+        out = np.zeros((self.num_envs, len(eq_ids), 6 if vectors else 2))
+        of = weld_wrench_vectors if vectors else weld_wrenches
 
         def fill(ids: np.ndarray) -> None:
             for e in ids:
                 d = self.datas[e]
-                out[e] = weld_wrenches(self.model_of(e), d, eq_ids, d.site_xpos[sites])
+                out[e] = of(self.model_of(e), d, eq_ids, d.site_xpos[sites])
         self._run(fill)
         return out
 

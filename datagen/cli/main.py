@@ -89,14 +89,16 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _run_generate(recipe, *, out, episodes, workers, ray, seed, resume, json_out):
+def _run_generate(recipe, *, out, episodes, workers, ray, seed, resume, json_out,
+                  policy=None):
     from datagen.demos.generate import GenerateError, generate
     from datagen.demos.recipe import RECIPES_DIR
 
     out_dir = Path(out) if out else RECIPES_DIR / recipe.name
     try:
         summary = generate(recipe, out=out_dir, episodes=episodes, workers=workers,
-                           ray_address=ray, seed=seed, resume=resume, progress=not json_out)
+                           ray_address=ray, seed=seed, resume=resume, progress=not json_out,
+                           policy=policy)
     except GenerateError as exc:
         raise CliError(str(exc)) from exc
     return summary
@@ -109,9 +111,16 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         recipe = load_recipe(args.recipe)
     except RecipeError as exc:
         raise CliError(str(exc)) from exc
+    policy = None
+    if args.policy:
+        # The one place generate reaches learning: heavy-payload demonstrations.
+        from learning.heavy_demos import HeavyRunner, load_carrying_policy
+
+        policy = load_carrying_policy(args.policy)
+        HeavyRunner.check_recipe(recipe)
     summary = _run_generate(recipe, out=args.out, episodes=args.episodes, workers=args.workers,
                             ray=args.ray, seed=args.seed, resume=args.resume,
-                            json_out=args.json)
+                            json_out=args.json, policy=policy)
     if args.json:
         emit_json(summary.to_dict())
     else:
@@ -169,6 +178,10 @@ def _add_generate(sub) -> None:
     g.add_argument("--ray", metavar="ADDRESS", help="run episodes as tasks on a Ray cluster")
     g.add_argument("--seed", type=int, help="override the recipe's seed")
     g.add_argument("--resume", action="store_true", help="continue a killed or shorter run")
+    g.add_argument("--policy", metavar="CHECKPOINT",
+                   help="heavy-payload demonstrations: this carrying policy (a Stage-3 "
+                   "model_<N>.pt) carries the object at its sampled mass along each "
+                   "Stage-1 reference, and the simulated trajectory is recorded")
     g.add_argument("--json", action="store_true", help="print the summary as JSON")
     g.set_defaults(func=_cmd_generate)
     d = sub.add_parser("demo", help="the default recipe end to end, small (about a minute)")

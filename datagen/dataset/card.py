@@ -45,7 +45,7 @@ def _fmt(x, nd: int = 3) -> str:
 
 def card_text(root: Path, *, repo_id: str | None = None) -> str:
     from datagen.dataset.validate import dataset_info
-    from datagen.dataset.writer import FEATURES
+    from datagen.dataset.writer import FEATURES, feature_table, is_heavy
 
     ds = open_dataset(root)
     doc = dataset_info(root)
@@ -112,7 +112,7 @@ def card_text(root: Path, *, repo_id: str | None = None) -> str:
               "One frame per control step. Quaternions are (w, x, y, z); positions in metres, "
               "world frame unless stated.", "",
               "| feature | shape | meaning |", "|---|---|---|"]
-    for name, (_, names, meaning) in FEATURES.items():
+    for name, (_, names, meaning) in feature_table(heavy=is_heavy(ds.features)).items():
         lines.append(f"| `{name}` | {len(names)} | {meaning} |")
     for k, v in doc["videos"].items():
         lines.append(f"| `{k}` | {v['shape']} | rendered camera stream ({v['codec']}) |")

@@ -8,6 +8,7 @@ corrupt file is one failed check saying which file and what is wrong.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections import defaultdict
@@ -31,6 +32,11 @@ JOINT_LIMIT_TOL = 0.05  # rad: MuJoCo's joint limits are soft constraints
 ACTION_TOL = 1e-3  # rad beyond the actuator control range
 GRASP_POS_TOL = 0.08  # m drift of the object relative to a palm while held
 GRASP_ANGLE_TOL = 0.3  # rad
+# Heavy demonstrations carry the object at its mass in compliant welds (hand
+# compliance, 50 ms): the load turns it in the palms, measured up to 0.48 rad
+# (p95 0.40) at 4.8 kg on a completed carry, where the grip's strength, not
+# this bound, decides whether the hand holds.
+GRASP_ANGLE_TOL_HEAVY = 0.6  # rad
 TIMESTAMP_TOL = 1e-4  # s, as lerobot's default tolerance
 MAX_REPORTED = 5  # failures listed per check
 CRITICAL_MASS_CAP_KG = 30.0
@@ -97,6 +103,10 @@ def dataset_info(path: str | Path) -> dict:
         "tasks": tasks,
         "objects": objects,
         "masses_kg": _stats([e.get("nominal_mass") for e in he]),
+        # Heavy demonstrations simulate the object at its mass, carried by a policy.
+        "simulated_masses_kg": _stats([e.get("simulated_mass") for e in he]),
+        "policies": list({json.dumps(e["policy"], sort_keys=True): e["policy"] for e in he
+                          if isinstance(e.get("policy"), dict)}.values()),
         "gates": gates,
         "recipe": {k: ds.haul.get("recipe", {}).get(k) for k in ("name", "digest")}
         if ds.haul.get("recipe") else None,
@@ -130,6 +140,14 @@ def info_text(doc: dict) -> str:
     m = doc["masses_kg"]
     lines.append(f"  nominal masses: {_fmt(m['min'], ' kg', 2)} .. {_fmt(m['max'], ' kg', 2)} "
                  f"(mean {_fmt(m['mean'], ' kg', 2)})")
+    sm = doc.get("simulated_masses_kg") or {}
+    if doc.get("policies"):
+        lines.append(f"  simulated masses: {_fmt(sm.get('min'), ' kg', 2)} .. "
+                     f"{_fmt(sm.get('max'), ' kg', 2)} (mean {_fmt(sm.get('mean'), ' kg', 2)}), "
+                     "carried by:")
+        for pol in doc["policies"]:
+            lines.append(f"    {pol.get('checkpoint')} (sha256 {str(pol.get('sha256'))[:16]}, "
+                         f"{pol.get('kind')}, {pol.get('iterations')} iterations)")
     lines.append("  objects:")
     for name, o in doc["objects"].items():
         if o["never_critical"]:
@@ -196,7 +214,7 @@ CHECKS: dict[str, str] = {
                      "effort limit / stiffness, as mjlab's G1 actuators)",
     "grasp_consistency": "while the hands are closed the object's pose relative to each palm "
                          f"stays within {GRASP_POS_TOL} m / {GRASP_ANGLE_TOL} rad of its pose "
-                         "at the grasp",
+                         f"at the grasp ({GRASP_ANGLE_TOL_HEAVY} rad in heavy demonstrations)",
     "episode_index": "episode indices agree between data, LeRobot metadata and haul metadata",
     "videos": "every episode's video exists, decodes, and has one frame per data frame",
 }
@@ -282,11 +300,11 @@ def _episode_frame(ds: HaulDataset, row: int) -> tuple[int, int]:
 
 
 def _check_schema(ds: HaulDataset, check: Check, data_ok: bool) -> None:
-    from datagen.dataset.writer import FEATURES
+    from datagen.dataset.writer import feature_table, is_heavy
 
     feats = ds.features
     if ds.haul:
-        for name, (_, names, _) in FEATURES.items():
+        for name, (_, names, _) in feature_table(heavy=is_heavy(feats)).items():
             f = feats.get(name)
             if f is None:
                 check.fail(f"feature {name!r} is missing from meta/info.json")
@@ -429,6 +447,7 @@ def _check_actions(ds: HaulDataset, check: Check) -> None:
 
 
 def _check_grasps(ds: HaulDataset, check: Check) -> None:
+    from datagen.dataset.writer import is_heavy
     from datagen.sim.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_rotate
 
     need = ("observation.hand_state", "observation.object_pose", "observation.hand_poses")
@@ -439,6 +458,7 @@ def _check_grasps(ds: HaulDataset, check: Check) -> None:
     if not closed.any():
         check.note = "no frames with the hands closed"
         return
+    angle_tol = GRASP_ANGLE_TOL_HEAVY if is_heavy(ds.features) else GRASP_ANGLE_TOL
     op = ds.column("observation.object_pose").astype(float)
     hp = ds.column("observation.hand_poses").astype(float)
     for ep, sl in ds.episode_slices().items():
@@ -456,7 +476,7 @@ def _check_grasps(ds: HaulDataset, check: Check) -> None:
             for s, e in zip(starts, ends, strict=True):
                 dp = np.linalg.norm(rel_p[s:e] - rel_p[s], axis=1)
                 da = quat_angle(quat_mul(quat_conj(rel_q[s]), rel_q[s:e]))
-                bad = np.flatnonzero((dp > GRASP_POS_TOL) | (da > GRASP_ANGLE_TOL))
+                bad = np.flatnonzero((dp > GRASP_POS_TOL) | (da > angle_tol))
                 if len(bad):
                     k = int(bad[0])
                     check.fail(f"object moved {dp[k]:.3f} m / {da[k]:.3f} rad relative to the "

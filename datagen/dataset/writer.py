@@ -85,6 +85,38 @@ FEATURES: dict[str, tuple[str, list[str], str]] = {
 }
 
 
+WRENCH = ["fx", "fy", "fz", "tx", "ty", "tz"]
+
+# Heavy-payload demonstrations (``haul generate --policy``, ``haul carry``) add
+# the grip's loads and the massless reference the carrying policy followed.
+HEAVY_FEATURES: dict[str, tuple[str, list[str], str]] = {
+    "observation.wrist_wrench": (
+        "wrist_wrench", _pair("left", "right", WRENCH),
+        "each hand's force (N) and torque (N·m) on the object through the grip, world frame, "
+        "torque about that hand's grasp point on the object; the mean over the control step "
+        "that follows the frame (heavy demos)"),
+    "observation.reference_root_pose": ("ref_root_pose", POSE,
+                                        "the massless reference's pelvis pose, world (heavy demos)"),
+    "observation.reference_state": ("ref_joint_pos", _joint_names(),
+                                    "the massless reference's joint positions (rad, heavy demos)"),
+    "observation.reference_object_pose": ("ref_object_pose", POSE,
+                                          "the massless reference's object pose, world "
+                                          "(heavy demos)"),
+    "observation.reference_action": ("ref_action", _joint_names(),
+                                     "the massless reference's joint targets (rad, heavy demos)"),
+}
+
+
+def feature_table(*, heavy: bool) -> dict[str, tuple[str, list[str], str]]:
+    """``FEATURES``, and with ``heavy`` the ``HEAVY_FEATURES`` too."""
+    return FEATURES | HEAVY_FEATURES if heavy else FEATURES
+
+
+def is_heavy(names) -> bool:
+    """Whether a dataset's (or frames') feature names are a heavy demonstration's."""
+    return "observation.wrist_wrench" in names or "wrist_wrench" in names
+
+
 def environment_state(frames: dict[str, np.ndarray]) -> np.ndarray:
     """(T, 14) ``ENVIRONMENT_STATE`` from the recorded world-frame root and object
     states: what a policy that sees the robot's own frame needs of the object."""
@@ -104,19 +136,21 @@ def environment_state(frames: dict[str, np.ndarray]) -> np.ndarray:
                            grip], axis=1)
 
 
-def features() -> dict[str, dict]:
+def features(*, heavy: bool = False) -> dict[str, dict]:
     return {
         name: {"dtype": "float32", "shape": (len(names),), "names": names}
-        for name, (_, names, _) in FEATURES.items()
+        for name, (_, names, _) in feature_table(heavy=heavy).items()
     }
 
 
 def frame_arrays(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The feature arrays of recorded ``frames``; a heavy demonstration's
+    (frames with ``wrist_wrench``) have the ``HEAVY_FEATURES`` as well."""
     n = len(frames["timestamp"])
     if "environment_state" not in frames:
         frames = frames | {"environment_state": environment_state(frames)}
     out = {}
-    for name, (key, names, _) in FEATURES.items():
+    for name, (key, names, _) in feature_table(heavy=is_heavy(frames)).items():
         v = np.asarray(frames[key], dtype=np.float32).reshape(n, -1)
         if v.shape[1] != len(names):
             raise ValueError(f"{name}: {v.shape[1]} values per frame, expected {len(names)}")
@@ -142,7 +176,7 @@ def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray],
     tmp = shard_dir.with_name(shard_dir.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
-    feats = features()
+    feats = features(heavy=is_heavy(frames))
     if extra_features:
         feats.update(extra_features)
     arrays = frame_arrays(frames)

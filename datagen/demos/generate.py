@@ -53,17 +53,18 @@ def _shard_name(attempt: int) -> str:
 _WORKER: dict = {}
 
 
-def _worker_state(recipe: Recipe | str, recipe_name: str):
+def _worker_state(recipe: Recipe | str, recipe_name: str, policy=None):
     # Workers get the resolved Recipe (with --seed/--episodes and any other
     # overrides applied), not its TOML text; text is still accepted.
     if isinstance(recipe, str):
         recipe = parse_recipe(recipe, name=recipe_name)
-    key = repr(recipe)
+    key = repr((recipe, policy))
     if _WORKER.get("key") != key:
         from datagen.demos.episode import EpisodeRunner
 
         _WORKER.clear()
-        _WORKER.update(key=key, recipe=recipe, runner=EpisodeRunner(recipe), builds={})
+        runner = EpisodeRunner(recipe) if policy is None else policy.runner(recipe)
+        _WORKER.update(key=key, recipe=recipe, runner=runner, builds={})
     return _WORKER
 
 
@@ -88,10 +89,13 @@ def _build_for(state: dict, params: dict):
 
 
 def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
-                shard_root: str) -> dict:
+                shard_root: str, policy=None) -> dict:
     """Plan, simulate, gate and (if accepted) write one attempt. Runs in a worker.
 
-    ``recipe_text`` is a resolved ``Recipe`` or a recipe's TOML text."""
+    ``recipe_text`` is a resolved ``Recipe`` or a recipe's TOML text. ``policy``:
+    a carrying policy (``learning.heavy_demos.CarryingPolicy``) whose runner
+    carries the object at its mass along the Stage-1 reference; its ``judge``
+    adds the heavy episode's gates and record fields."""
     from datagen.demos.gl import choose_gl
 
     # A Ray worker is a fresh process: choose before this attempt imports mujoco.
@@ -101,7 +105,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     from datagen.demos.episode import plan_episode
     from datagen.sim import stability
 
-    state = _worker_state(recipe_text, recipe_name)
+    state = _worker_state(recipe_text, recipe_name, policy)
     recipe: Recipe = state["recipe"]
     t0 = time.perf_counter()
     ep, build = plan_episode(recipe, attempt, lambda p: _build_for(state, p))
@@ -109,6 +113,9 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     place = ep.rest_poses[1][0] if len(ep.rest_poses) > 1 else None
     gate_list = gates_mod.evaluate(res, recipe.gates,
                                    effort_limit=state["runner"].effort_limit, place_pose=place)
+    heavy: dict = {}
+    if policy is not None:
+        gate_list, heavy = state["runner"].judge(res, build, gate_list)
     fails = gates_mod.failures(gate_list)
     f = res.frames
     crit, used = stability.critical_mass(
@@ -145,6 +152,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         "critical_mass_frames_used": used,
         "sim_wall_s": res.wall_s,
         "physics_steps": res.physics_steps,
+        **heavy,
     }
     if not fails:
         shard = Path(shard_root) / _shard_name(attempt)
@@ -284,10 +292,10 @@ class _Executor:
         self._pool = None
 
 
-def _check_shard_schema(work: Path) -> None:
+def _check_shard_schema(work: Path, *, heavy: bool = False) -> None:
     """Refuse to add episodes to finished ones written with other features (a run
     begun by another haul version): lerobot cannot merge them into one dataset."""
-    from datagen.dataset.writer import FEATURES
+    from datagen.dataset.writer import feature_table
 
     for info in sorted((work / "shards").glob("ep_*/meta/info.json"))[:1]:
         try:
@@ -295,7 +303,7 @@ def _check_shard_schema(work: Path) -> None:
                     if k.startswith("observation.")}
         except (OSError, ValueError, KeyError):
             return  # an unreadable shard is dropped and redone by _completed's caller
-        want = {k for k in FEATURES if k.startswith("observation.")}
+        want = {k for k in feature_table(heavy=heavy) if k.startswith("observation.")}
         if have != want:
             diff = ", ".join(sorted(want - have)) or "none"
             extra = ", ".join(sorted(have - want)) or "none"
@@ -334,7 +342,7 @@ def _completed(work: Path) -> dict[int, dict]:
 
 
 def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target: int,
-            stats: dict) -> None:
+            stats: dict, policy: dict | None = None) -> None:
     """Aggregate the accepted shards into ``out`` with haul's metadata, atomically."""
     from datagen.dataset.reader import write_jsonl
     from datagen.dataset.writer import aggregate, swap_in, write_json
@@ -359,6 +367,7 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
         "complete": len(infos) >= target,
         "versions": package_versions(),
         "generation": stats,
+        **({"kind": "heavy-demonstrations", "policy": policy} if policy else {}),
     })
     (staging / "recipe.toml").write_text(recipe.source)
     # The object builds travel with the dataset (meshes, hulls, MJCF, USD), so
@@ -373,10 +382,13 @@ def publish(recipe: Recipe, out: Path, work: Path, infos: list[dict], *, target:
     swap_in(staging, out)
 
 
-def run_record(recipe: Recipe) -> dict:
-    """What a resumed run must share with the first: every resolved field but the count."""
+def run_record(recipe: Recipe, policy: dict | None = None) -> dict:
+    """What a resumed run must share with the first: every resolved field but the
+    count, and the carrying policy (by its file's hash) of a heavy run."""
     fields = recipe_summary(dataclasses.replace(recipe, episodes=1, source=""))
     fields.pop("episodes")
+    if policy:
+        fields["policy_sha256"] = policy["sha256"]
     resolved = hashlib.sha256(repr(dataclasses.replace(recipe, episodes=1)).encode()).hexdigest()
     return {"recipe": recipe.name, "digest": resolved[:16], "seed": recipe.seed,
             "source_digest": recipe.digest, "fields": _flatten(fields)}
@@ -482,7 +494,12 @@ def generate(
     resume: bool = False,
     progress: bool = True,
     checkpoint_every: int | None = None,
+    policy=None,
 ) -> Summary:
+    """``policy``: a carrying policy (``learning.heavy_demos.load_carrying_policy``)
+    for heavy-payload demonstrations: each episode's object is carried at its
+    sampled mass along the Stage-1 reference, and the simulated trajectory is
+    what is recorded."""
     from datagen.dataset.output_dir import OutputError, check_writable
     from datagen.dataset.writer import recover
 
@@ -496,7 +513,8 @@ def generate(
     work = work_dir(out)
     recover(out)
     run_file = work / "run.json"
-    run_doc = run_record(recipe)
+    policy_doc = policy.record() if policy is not None else None
+    run_doc = run_record(recipe, policy_doc)
     if resume:
         _check_resume(out, work, run_doc)
     else:
@@ -510,7 +528,7 @@ def generate(
 
         check_gl()
     if resume:
-        _check_shard_schema(work)
+        _check_shard_schema(work, heavy=policy is not None)
     (work / "shards").mkdir(parents=True, exist_ok=True)
     run_file.write_text(json.dumps(run_doc))
     done = _completed(work) if resume else {}
@@ -553,7 +571,7 @@ def generate(
                    and next_attempt < max_attempts):
                 if next_attempt not in results:
                     inflight[next_attempt] = executor.submit(
-                        text, recipe.name, next_attempt, str(work / "shards"))
+                        text, recipe.name, next_attempt, str(work / "shards"), policy)
                 next_attempt += 1
                 acc = sum(1 for r in results.values() if r["accepted"])
                 need_more = acc + len(inflight) < target + (workers - 1)
@@ -577,7 +595,8 @@ def generate(
                             "attempt(s) %s", lost)
                 executor.restart()
                 for a in lost:
-                    inflight[a] = executor.submit(text, recipe.name, a, str(work / "shards"))
+                    inflight[a] = executor.submit(text, recipe.name, a, str(work / "shards"),
+                                                  policy)
                 continue
             for a, info in infos:
                 inflight.pop(a)
@@ -603,7 +622,7 @@ def generate(
             if n - published >= checkpoint_every and n < target:
                 # Keep a loadable dataset of the complete episodes so far.
                 publish(recipe, out, work, accepted_sorted(), target=target,
-                        stats={"partial": True})
+                        stats={"partial": True}, policy=policy_doc)
                 published = n
     except OSError as exc:
         raise _write_failed(out, work, exc) from None
@@ -617,7 +636,7 @@ def generate(
     stats = {"accepted": len(final), "rejected": rejected, "reasons": dict(reasons),
              "wall_s": wall, "workers": workers, "executor": executor.kind}
     try:
-        publish(recipe, out, work, final, target=target, stats=stats)
+        publish(recipe, out, work, final, target=target, stats=stats, policy=policy_doc)
     except OSError as exc:
         raise _write_failed(out, work, exc) from None
     if len(final) < target:

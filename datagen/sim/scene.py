@@ -179,9 +179,11 @@ def open_hands(scene: Scene, data: mujoco.MjData) -> None:
     data.eq_active[scene.weld_ids] = 0
 
 
-def weld_errors(scene: Scene, data: mujoco.MjData) -> tuple[float, float]:
-    """Worst (position m, angle rad) deviation of the object from its weld poses."""
-    m = scene.rig.model
+def weld_errors(scene: Scene, data: mujoco.MjData, *,
+                model: mujoco.MjModel | None = None) -> tuple[float, float]:
+    """Worst (position m, angle rad) deviation of the object from its weld poses
+    (held in ``model``'s equality data, the scene's own by default)."""
+    m = model if model is not None else scene.rig.model
     po, qo = data.xpos[scene.object_body], data.xquat[scene.object_body]
     pe, ae = 0.0, 0.0
     for eq, hand in zip(scene.weld_ids, scene.rig.hand_ids, strict=True):
