@@ -18,6 +18,7 @@ import dataclasses
 import hashlib
 import logging
 import math
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -142,7 +143,8 @@ def load_carrying_policy(checkpoint: str | Path) -> CarryingPolicy:
                              f"policy; {hint}")
     try:
         rec = RunRecord.of_checkpoint(path)
-    except (RunRecordError, OSError, RuntimeError, ValueError, KeyError, EOFError) as exc:
+    except (RunRecordError, OSError, RuntimeError, ValueError, KeyError, EOFError,
+            pickle.UnpicklingError) as exc:
         first = (str(exc).splitlines() or [""])[0][:120]
         raise HeavyDemoError(f"{path} is not a haul training checkpoint ({first}); "
                              f"{hint}") from None
@@ -363,7 +365,7 @@ class HeavyRunner:
         self.policy = policy
         self.stage1 = EpisodeRunner(recipe)
         self.effort_limit = self.stage1.effort_limit
-        self._last: CarryRun | None = None
+        self.last_run: CarryRun | None = None  # the carry of the last ``run``
 
     @staticmethod
     def check_recipe(recipe: Recipe) -> None:
@@ -382,7 +384,7 @@ class HeavyRunner:
         self.policy.check_mass(ep.nominal_mass)
         ref = self.stage1.run(ep, build)
         run = carry_along(self.policy, ref.frames, build, mass=ep.nominal_mass)
-        self._last = run
+        self.last_run = run
         return EpisodeResult(ep, run.frames, dict(ref.figures), ref.wall_s + run.wall_s,
                              run.carried_s, ref.physics_steps + run.physics_steps)
 
@@ -390,8 +392,8 @@ class HeavyRunner:
               ) -> tuple[list[GateResult], dict]:
         """The gates of the last run: its own (``heavy_gates``) and the recipe's
         ``gates`` but the WAIVED_GATES; and what its episode record adds."""
-        own, figures = heavy_gates(self._last, build)
+        own, figures = heavy_gates(self.last_run, build)
         figures["waived_gates"] = {g.name: g.value for g in gates if g.name in WAIVED_GATES}
         kept = [g for g in gates if g.name not in WAIVED_GATES]
-        return own + kept, {"simulated_mass": self._last.mass, "policy": self.policy.record(),
+        return own + kept, {"simulated_mass": self.last_run.mass, "policy": self.policy.record(),
                             "heavy": figures}

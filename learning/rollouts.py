@@ -57,8 +57,35 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
                           policy: str) -> Path:
     """A haul dataset at ``out`` of ``(frames, info)`` rollouts, written like a
     generated one (one shard per episode, aggregated, swapped in atomically)."""
+    from datagen.dataset.reader import open_dataset
+
+    ref_meta = {int(e["episode_index"]): e
+                for e in open_dataset(reference, need_haul=True).haul_episodes}
+    rows = []
+    for frames, info in episodes:
+        src = dict(ref_meta.get(int(info["reference_episode"]), {}))
+        src.update(info)
+        src["simulated_mass"] = info["mass"]
+        rows.append((frames, src, f"policy rollout: {info.get('kind', 'policy')}"))
+    src_objects = Path(reference) / "meta" / "objects"
+    objects = {d.name: d for d in src_objects.iterdir()} if src_objects.is_dir() else {}
+    recipe = Path(reference) / "recipe.toml"
+    return write_episodes(out, repo_id=f"{REPO_PREFIX}/rollouts", episodes=rows, haul={
+        "kind": "policy-rollouts", "policy": policy,
+        "reference_dataset": str(Path(reference).resolve())},
+        objects=objects, recipe=recipe if recipe.is_file() else None)
+
+
+def write_episodes(out: Path, *, repo_id: str, episodes: list[tuple[dict, dict, str]],
+                   haul: dict, objects: dict[str, Path], recipe: Path | str | None = None
+                   ) -> Path:
+    """A haul dataset at ``out`` of ``(frames, haul_episodes row, task)``
+    episodes (one shard each, aggregated, swapped in atomically), with
+    ``haul`` in its ``meta/haul.json``, the object build folders ``objects``
+    in ``meta/objects`` under their names (build hashes) and ``recipe`` (a
+    file, or its text) beside it."""
     from datagen.dataset.card import write_card
-    from datagen.dataset.reader import open_dataset, write_jsonl
+    from datagen.dataset.reader import write_jsonl
     from datagen.dataset.writer import aggregate, swap_in, write_json, write_shard
 
     out = Path(out)
@@ -66,36 +93,28 @@ def write_rollout_dataset(out: Path, *, reference: Path, episodes: list[tuple[di
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    ref_meta = {int(e["episode_index"]): e
-                for e in open_dataset(reference, need_haul=True).haul_episodes}
-    repo = f"{REPO_PREFIX}/rollouts"
     shards, rows = [], []
-    for i, (frames, info) in enumerate(episodes):
+    for i, (frames, info, task) in enumerate(episodes):
         shard = work / f"ep{i:05d}"
-        write_shard(shard, repo_id=repo, frames=frames,
-                    task=f"policy rollout: {info.get('kind', 'policy')}")
+        write_shard(shard, repo_id=repo_id, frames=frames, task=task)
         shards.append(shard)
-        src = dict(ref_meta.get(int(info["reference_episode"]), {}))
-        src.update(info)
-        src["episode_index"] = i
-        src["frames"] = int(len(frames["timestamp"]))
-        src["duration_s"] = float(src["frames"]) / 50.0
-        src["simulated_mass"] = info["mass"]
-        rows.append(src)
-    staging = aggregate(shards, out, repo_id=repo)
+        row = dict(info)
+        row["episode_index"] = i
+        row["frames"] = int(len(frames["timestamp"]))
+        row["duration_s"] = float(row["frames"]) / 50.0
+        rows.append(row)
+    staging = aggregate(shards, out, repo_id=repo_id)
     meta = staging / "meta"
     write_jsonl(meta / "haul_episodes.jsonl", rows)
-    write_json(meta / "haul.json", {
-        "format": HAUL_FORMAT, "kind": "policy-rollouts", "policy": policy,
-        "reference_dataset": str(Path(reference).resolve()), "versions": package_versions(),
-        "complete": True,
-    })
-    src_objects = Path(reference) / "meta" / "objects"
-    if src_objects.is_dir():
-        shutil.copytree(src_objects, meta / "objects")
-    recipe = Path(reference) / "recipe.toml"
-    if recipe.is_file():
+    write_json(meta / "haul.json", {"format": HAUL_FORMAT, **haul,
+                                    "versions": package_versions(), "complete": True})
+    for name, src in objects.items():
+        if Path(src).is_dir():
+            shutil.copytree(src, meta / "objects" / name)
+    if isinstance(recipe, Path):
         shutil.copy(recipe, staging / "recipe.toml")
+    elif recipe:
+        (staging / "recipe.toml").write_text(recipe)
     write_card(staging)
     swap_in(staging, out)
     shutil.rmtree(work, ignore_errors=True)

@@ -135,9 +135,11 @@ def test_set_frame_out_of_range(viewer):
 def test_overlays_toggle(viewer):
     viewer.load_episode(0)
     viewer.set_frame(200)
-    assert set(viewer.overlays) == {"grasp", "contacts", "balance", "trace", "saturation"}
+    assert set(viewer.overlays) == {"grasp", "contacts", "balance", "trace", "saturation",
+                                    "wrench"}
     for name, ov in viewer.overlays.items():
-        assert ov.available, name
+        # Stage-1 demonstrations have no wrist loads to draw.
+        assert ov.available == (name != "wrench"), name
         viewer.set_overlay(name, False)
         assert not ov.root.visible
         viewer.set_overlay(name, True)
@@ -178,6 +180,36 @@ def test_saturation_highlights_joints_near_their_limit(viewer):
     sat = viewer.overlays["saturation"]
     assert "left_wrist_pitch_joint" in sat.saturated
     assert sat.balls.batched_scales[j] > 0
+    viewer.load_episode(0)
+
+
+def test_wrist_loads_are_drawn_and_plotted(viewer):
+    from web.episode_store import Episode
+    from web.overlays import FORCE_SCALE
+
+    ep = viewer.store.load(0)
+    n = ep.n_frames
+    wrench = np.zeros((n, 12))
+    wrench[:, 2] = wrench[:, 8] = 9.81  # each hand holds 1 kg of a 2-kg object
+    wrench[:, 3] = 1.5  # left torque about x
+    fake = Episode(0, ep.fps, {**ep.arrays, "observation.wrist_wrench": wrench},
+                   {**ep.meta, "simulated_mass": 2.0})
+    viewer.show_episode(fake)
+    viewer.set_overlay("wrench", True)
+    viewer.set_frame(10)
+    ov = viewer.overlays["wrench"]
+    assert ov.available
+    palms = ep.get("observation.hand_poses")[10].reshape(2, 7)[:, :3]
+    force = np.asarray(ov.force.points)
+    # Per hand: the shaft from the palm to the tip, then two head strokes.
+    np.testing.assert_allclose(force[0], [palms[0], palms[0] + [0, 0, 9.81 * FORCE_SCALE]],
+                               atol=1e-5)
+    np.testing.assert_allclose(force[3, 1] - force[3, 0], [0, 0, 9.81 * FORCE_SCALE], atol=1e-5)
+    assert np.linalg.norm(np.asarray(ov.torque.points)[3, 1] - palms[1]) < 1e-5
+    plot = next(p for p in viewer.plots if p.spec.key == "wrist_wrench")
+    vals = {s.label: s.values for s in plot.spec.series}
+    assert vals["both hands' vertical force (N)"][10] == pytest.approx(2 * 9.81)
+    assert vals["object weight (N)"][10] == pytest.approx(2 * 9.81)
     viewer.load_episode(0)
 
 

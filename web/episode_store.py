@@ -37,6 +37,7 @@ OPTIONAL = (
     "observation.anchor_pose",
     "observation.hand_state",
     "observation.task_phase",
+    "observation.wrist_wrench",
     "action",
 )
 

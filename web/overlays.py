@@ -280,5 +280,53 @@ class SaturationOverlay(Overlay):
         self.balls.batched_colors = cols.astype(np.uint8)
 
 
+FORCE_SCALE = 0.01  # m of arrow per N: the hands' share of a 5 kg frame is about 25 cm
+TORQUE_SCALE = 0.05  # m of arrow per N·m
+ARROW_HEAD = 0.25  # head length as a share of the arrow
+
+
+def arrows(origins: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Line segments (3 per arrow, (3k, 2, 3)) drawing ``vectors`` from
+    ``origins`` with a two-stroke head in the plane of the arrow and world z."""
+    out = []
+    for o, v in zip(origins, vectors, strict=True):
+        tip = o + v
+        length = float(np.linalg.norm(v))
+        side = np.cross(v, [0.0, 0.0, 1.0])
+        if np.linalg.norm(side) < 1e-9 * max(length, 1e-9):
+            side = np.cross(v, [1.0, 0.0, 0.0])
+        side = side / max(np.linalg.norm(side), 1e-12) * ARROW_HEAD * length * 0.5
+        back = tip - ARROW_HEAD * v
+        out += [(o, tip), (tip, back + side), (tip, back - side)]
+    return np.asarray(out, dtype=np.float32).reshape(-1, 2, 3)
+
+
+class WrenchOverlay(Overlay):
+    """Heavy demonstrations: each hand's force on the object (red, 1 cm per N)
+    and torque (blue, 5 cm per N·m) as arrows from the palm."""
+
+    name = "wrench"
+    label = "wrist loads (force, torque)"
+
+    def __init__(self, scene) -> None:
+        super().__init__(scene)
+        p = f"/overlays/{self.name}"
+        self.force = scene.add_line_segments(f"{p}/force", np.zeros((6, 2, 3)),
+                                             colors=(230, 40, 40), line_width=4.0)
+        self.torque = scene.add_line_segments(f"{p}/torque", np.zeros((6, 2, 3)),
+                                              colors=(40, 90, 230), line_width=2.5)
+
+    @property
+    def available(self) -> bool:
+        return (self.ep is not None and self.ep.get("observation.wrist_wrench") is not None
+                and self.ep.get("observation.hand_poses") is not None)
+
+    def _update(self, k: int) -> None:
+        w = self.ep.get("observation.wrist_wrench")[k].reshape(2, 6)
+        palms = self.ep.get("observation.hand_poses")[k].reshape(2, 7)[:, :3]
+        self.force.points = arrows(palms, FORCE_SCALE * w[:, :3])
+        self.torque.points = arrows(palms, TORQUE_SCALE * w[:, 3:])
+
+
 OVERLAYS: tuple[type[Overlay], ...] = (GraspOverlay, ContactOverlay, BalanceOverlay,
-                                       TraceOverlay, SaturationOverlay)
+                                       TraceOverlay, SaturationOverlay, WrenchOverlay)

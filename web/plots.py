@@ -110,6 +110,9 @@ def episode_plots(ep: Episode, *, joint: int = 0) -> list[PlotSpec]:
         out.append(PlotSpec("joint_torque", f"torque of {name} against its limit", "N·m",
                             [Series("torque", tau), Series("+limit", np.full(len(tau), lim)),
                              Series("-limit", np.full(len(tau), -lim))]))
+    w = ep.get("observation.wrist_wrench")
+    if w is not None:
+        out.append(wrench_plot(ep, w))
     tilt = torso_tilt_deg(ep)
     gate_series = [Series("pelvis height (cm)", 100 * ep.root_pose[:, 2])]
     if tilt is not None:
@@ -118,6 +121,21 @@ def episode_plots(ep: Episode, *, joint: int = 0) -> list[PlotSpec]:
         gate_series.append(Series("mean palm error (cm)", pe.mean(axis=1)))
     out.append(PlotSpec("gates", "signals behind the quality gates", "", gate_series))
     return out
+
+
+def wrench_plot(ep: Episode, wrench: np.ndarray) -> PlotSpec:
+    """Each hand's force and torque magnitude, with the object's weight."""
+    w = wrench.reshape(-1, 2, 6)
+    series = [Series(f"{s} force (N)", np.linalg.norm(w[:, i, :3], axis=1))
+              for i, s in enumerate(("left", "right"))]
+    series += [Series(f"{s} torque (N·m)", np.linalg.norm(w[:, i, 3:], axis=1))
+               for i, s in enumerate(("left", "right"))]
+    series.append(Series("both hands' vertical force (N)", w[:, :, 2].sum(axis=1)))
+    mass = (ep.meta or {}).get("simulated_mass")
+    if mass:
+        series.append(Series("object weight (N)", np.full(len(w), 9.81 * float(mass))))
+    return PlotSpec("wrist_wrench", "wrist loads: each hand's force and torque on the object",
+                    "", series)
 
 
 def compare_plots(ep: Episode, other: Episode) -> list[PlotSpec]:

@@ -211,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     from datagen.cli.learn import register as _reg_learn
 
     _reg_learn(sub, rig_sub)
+    from datagen.cli.carry import register as _reg_carry
+
+    _reg_carry(sub)
     return parser
 
 

@@ -1,0 +1,290 @@
+"""``haul carry``: carry an object at its mass through goal waypoints, and say
+whether each was reached.
+
+From a standing start at the origin (facing +x), the waypoints become a path of
+Stage-1 segments (turn to face the goal and walk to it, a side-step for a short
+sideways move, a final turn to a given heading, a short stand at each goal) at
+the recipe's speeds; Stage 1 makes its massless reference, and the carrying
+policy carries the object at its mass along it (``learning.heavy_demos``). A
+waypoint is reached when the pelvis came within the tolerance of it, in
+position and heading, while the reference stood there; the last one when the
+robot ends within it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from datagen.demos.path import Segment
+from datagen.demos.recipe import Recipe, load_recipe
+from datagen.sim.rig import CONTROL_DT
+from datagen.sim.rotations import wrap_angle, yaw_of
+from learning.heavy_demos import CarryingPolicy, HeavyDemoError, HeavyRunner, heavy_gates
+
+DWELL_S = 1.0  # s the reference stands at each goal before going on
+SIDE_STEP_MAX_M = 0.5  # longest sideways move made as a side-step (the recipe's side_distance)
+MIN_MOVE_M = 0.05
+MIN_TURN_RAD = math.radians(2.0)
+# Shots after the first that move the last goal by the miss (``carry_to``).
+CORRECTIONS = 2
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    x: float
+    y: float
+    yaw: float | None = None  # rad; None: any heading the path arrives with
+
+    def to_dict(self) -> dict:
+        return {"x": self.x, "y": self.y,
+                "yaw_deg": None if self.yaw is None else math.degrees(self.yaw)}
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    position: float = 0.3  # m
+    heading_deg: float = 15.0
+
+    def __post_init__(self) -> None:
+        if not (self.position > 0 and 0 < self.heading_deg <= 180):
+            raise HeavyDemoError(f"the tolerance needs a positive distance (m) and a heading in "
+                                 f"(0, 180] degrees, got {self.position}, {self.heading_deg}")
+
+
+def parse_waypoint(text: str) -> Waypoint:
+    """``X,Y`` or ``X,Y,YAW_DEG`` (metres, degrees)."""
+    parts = text.split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+        raise HeavyDemoError(f"--to {text!r}: give X,Y or X,Y,YAW_DEG in metres and degrees, "
+                             "e.g. --to 3,1.5,90")
+    return Waypoint(vals[0], vals[1], math.radians(vals[2]) if len(vals) == 3 else None)
+
+
+def parse_tolerance(text: str) -> Tolerance:
+    """``M`` or ``M,DEG``."""
+    try:
+        vals = [float(p) for p in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (1, 2):
+        raise HeavyDemoError(f"--tolerance {text!r}: give METRES or METRES,DEGREES, e.g. 0.3,15")
+    return Tolerance(*vals)
+
+
+@dataclass(frozen=True)
+class Speeds:
+    walk: float  # m/s
+    side: float  # m/s
+    turn: float  # rad/s
+
+
+def recipe_speeds(recipe: Recipe) -> Speeds:
+    """The middle of the recipe's random-path speed ranges: what the carrying
+    policies were trained on."""
+    r = recipe.path.random
+    return Speeds(walk=float(np.mean(r.walk_speed)), side=float(np.mean(r.side_speed)),
+                  turn=float(np.mean(r.turn_rate)))
+
+
+def waypoint_segments(waypoints: list[Waypoint], speeds: Speeds
+                      ) -> tuple[list[Segment], list[int]]:
+    """The path through ``waypoints`` from the origin facing +x, and for each
+    waypoint the index of its dwell (the stand segment at the goal)."""
+    x = y = yaw = 0.0
+    segs: list[Segment] = []
+    dwell: list[int] = []
+    for w in waypoints:
+        dx, dy = w.x - x, w.y - y
+        dist = math.hypot(dx, dy)
+        # The goal in the robot's heading frame.
+        fwd = math.cos(yaw) * dx + math.sin(yaw) * dy
+        lat = -math.sin(yaw) * dx + math.cos(yaw) * dy
+        if dist >= MIN_MOVE_M:
+            if abs(lat) <= SIDE_STEP_MAX_M and abs(fwd) < MIN_MOVE_M:
+                segs.append(Segment("side", distance=lat, speed=speeds.side))
+            else:
+                turn = float(wrap_angle(math.atan2(dy, dx) - yaw))
+                if abs(turn) >= MIN_TURN_RAD:
+                    segs.append(Segment("turn", angle=turn, rate=speeds.turn))
+                    yaw += turn
+                segs.append(Segment("walk", distance=dist, speed=speeds.walk))
+        x, y = w.x, w.y
+        if w.yaw is not None:
+            turn = float(wrap_angle(w.yaw - yaw))
+            if abs(turn) >= MIN_TURN_RAD:
+                segs.append(Segment("turn", angle=turn, rate=speeds.turn))
+            yaw = w.yaw
+        dwell.append(len(segs))
+        segs.append(Segment("stand", seconds=DWELL_S))
+    return segs, dwell
+
+
+def carry_recipe(recipe: Recipe, segments: list[Segment], *, mass: float) -> Recipe:
+    """``recipe`` with ``segments`` as its path from the origin facing +x, the
+    object at ``mass``, and nothing randomized."""
+    path = dataclasses.replace(recipe.path, mode="segments", segments=tuple(segments))
+    seconds = sum(s.duration for s in segments) + recipe.task.settle + recipe.task.end_stand
+    return dataclasses.replace(
+        recipe, name="carry", episodes=1,
+        object=dataclasses.replace(recipe.object, vary={}, params={}, mass=mass, mass_range=None),
+        carry=dataclasses.replace(recipe.carry, height_range=(0.0, 0.0),
+                                  forward_range=(0.0, 0.0)),
+        path=path,
+        randomize=dataclasses.replace(recipe.randomize, start_yaw_deg=(0.0, 0.0),
+                                      speed_scale=(1.0, 1.0), floor_friction=(1.0, 1.0)),
+        max_seconds=seconds + 30.0, video=None)
+
+
+@dataclass
+class CarryResult:
+    report: dict
+    frames: dict[str, np.ndarray]
+    info: dict  # the episode's record, as generated datasets keep it
+    task: str
+
+
+def judge_waypoints(waypoints: list[Waypoint], frames: dict[str, np.ndarray], ref, dwell: list[int],
+                    *, tolerance: Tolerance, completed: bool) -> list[dict]:
+    """Per waypoint: reached, when, and the position and heading error then."""
+    root = frames["root_pose"]
+    yaw = yaw_of(root[:, 3:7])
+    # The path's segments are preceded by the settle stand in the episode plan.
+    seg_of_step = np.asarray(ref.segment) - 1
+    n = len(root)
+    results = []
+    dwell_steps = [np.nonzero(seg_of_step == d)[0] for d in dwell]
+    for i, w in enumerate(waypoints):
+        steps = dwell_steps[i]
+        goal_yaw = w.yaw if w.yaw is not None else float(ref.pose[steps[-1], 2])
+        pos_err = np.linalg.norm(root[:, :2] - [w.x, w.y], axis=1)
+        head_err = np.degrees(np.abs(wrap_angle(yaw - goal_yaw)))
+        ok = (pos_err <= tolerance.position) & (head_err <= tolerance.heading_deg)
+        if i == len(waypoints) - 1:
+            # The last goal: where the robot ends up, having carried to the end.
+            k = n - 1
+            reached = bool(ok[k]) and completed
+            settled = np.nonzero(~ok)[0]
+            when = (float((settled[-1] + 1 if len(settled) else 0) * CONTROL_DT)
+                    if reached else None)
+        else:
+            # Between the previous goal's dwell and the next one's: a robot
+            # ahead of or behind its reference passes the goal off the dwell.
+            lo = int(dwell_steps[i - 1][-1]) + 1 if i else 0
+            window = np.arange(lo, min(int(dwell_steps[i + 1][0]), n))
+            hit = window[ok[window]]
+            reached = bool(len(hit))
+            k = (int(hit[0]) if reached else int(window[np.argmin(pos_err[window])])
+                 if len(window) else n - 1)
+            when = float(k * CONTROL_DT) if reached else None
+        results.append({**w.to_dict(), "reached": reached, "time_s": when,
+                        "position_error_m": float(pos_err[k]),
+                        "heading_error_deg": float(head_err[k]),
+                        "reference_arrives_s": float(steps[0] * CONTROL_DT)})
+    return results
+
+
+def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Waypoint],
+             tolerance: Tolerance = Tolerance(), recipe: Recipe | None = None,
+             corrections: int = CORRECTIONS) -> CarryResult:
+    """Carry ``build`` at ``mass`` kg through ``waypoints`` and judge each.
+
+    Up to ``corrections`` times, a carry that ends outside the last goal's
+    tolerance is planned again with that goal moved by the miss, the other way
+    (shooting: the simulation is deterministic, so the robot's overshoot under
+    the load is measured, not guessed); every shot is reported."""
+    from datagen.demos.episode import plan_episode
+
+    if not waypoints:
+        raise HeavyDemoError("give at least one goal with --to X,Y[,YAW_DEG]")
+    if corrections < 0:
+        raise HeavyDemoError(f"corrections must be 0 or more, got {corrections}")
+    policy.check_object(build)
+    policy.check_mass(mass)
+    base = recipe or load_recipe(None)
+    aim = list(waypoints)
+    runner = None
+    shots = []
+    for shot in range(corrections + 1):
+        segs, dwell = waypoint_segments(aim, recipe_speeds(base))
+        rec = carry_recipe(base, segs, mass=mass)
+        ep, _ = plan_episode(rec, 0, lambda _params: build)
+        runner = runner or HeavyRunner(rec, policy)
+        res = runner.run(ep, build)
+        run = runner.last_run
+        results = judge_waypoints(waypoints, res.frames, ep.reference, dwell,
+                                  tolerance=tolerance, completed=run.end == "completed")
+        end = res.frames["root_pose"][-1]
+        shots.append({"aim": aim[-1].to_dict(), "end": run.end,
+                      "final_position_error_m": results[-1]["position_error_m"],
+                      "final_heading_error_deg": results[-1]["heading_error_deg"],
+                      "reached": sum(r["reached"] for r in results)})
+        if all(r["reached"] for r in results) or run.end != "completed" or shot == corrections:
+            break
+        g, a = waypoints[-1], aim[-1]
+        yaw_miss = float(wrap_angle(yaw_of(end[3:7]) - g.yaw)) if g.yaw is not None else 0.0
+        aim[-1] = Waypoint(a.x - (end[0] - g.x), a.y - (end[1] - g.y),
+                           None if a.yaw is None else a.yaw - yaw_miss)
+    _, figures = heavy_gates(run, build)
+    f = res.frames
+    root = f["root_pose"]
+    yaw = yaw_of(root[:, 3:7])
+    ref = ep.reference
+    n = len(root)
+    final = results[-1]
+    report = {
+        "object": build.name, "build_hash": build.build_hash, "mass_kg": mass,
+        "policy": policy.record(),
+        "tolerance": {"position_m": tolerance.position, "heading_deg": tolerance.heading_deg},
+        "waypoints": results,
+        "reached": sum(r["reached"] for r in results),
+        "all_reached": all(r["reached"] for r in results),
+        "final_position_error_m": final["position_error_m"],
+        "final_heading_error_deg": final["heading_error_deg"],
+        "final_pose": [float(root[-1, 0]), float(root[-1, 1]), math.degrees(float(yaw[-1]))],
+        "duration_s": run.carried_s, "reference_s": len(ref.t) * CONTROL_DT,
+        "end": run.end, "dropped": run.end == "dropped", "fell": run.end == "fell",
+        "path": [s.describe() for s in segs if s.type != "stand"],
+        "shots": shots,
+        "max_wrench_residual_n": figures["max_wrench_residual_n"],
+        "max_torque_residual_nm": figures["max_torque_residual_nm"],
+    }
+    info = {"seed": ep.seed, "task": ep.task, "mode": ep.mode, "object": build.name,
+            "build_hash": build.build_hash, "build_dir": str(build.dir),
+            "nominal_mass": mass, "simulated_mass": mass, "policy": policy.record(),
+            "heavy": figures, "carry_report": report,
+            "dimensions": [float(v) for v in build.extents],
+            "grasp_frames": {k: {"pos": v[0].tolist(), "quat": v[1].tolist()}
+                             for k, v in build.grasp_frames.items()},
+            "frames": n, "duration_s": run.carried_s}
+    return CarryResult(report, f, info, ep.task)
+
+
+def object_build(spec: str, *, mass: float):
+    """The build ``--object`` names: a catalog kind, a build folder or a mesh file
+    (whose grasps are planned as ``haul objects build`` plans them)."""
+    from objects import build_object, catalog_names, load_build
+    from objects.errors import ObjectError
+
+    path = Path(spec)
+    try:
+        if path.is_dir():
+            return load_build(path)
+        if path.is_file():
+            from datagen.sim.carry_plan import plan_build
+
+            return plan_build(path, mass=mass, progress=False)
+        if spec in catalog_names():
+            return build_object(spec, progress=False)
+    except ObjectError as exc:
+        raise HeavyDemoError(f"--object {spec}: {exc}") from None
+    raise HeavyDemoError(f"--object {spec!r} is neither a catalog kind "
+                         f"({', '.join(catalog_names())}), a build folder nor a mesh file")

@@ -1,0 +1,224 @@
+"""Heavy-payload demonstrations (``haul generate --policy``) and ``haul carry``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+CHECKPOINT = ROOT / "learning/checkpoints/residual_loco_5000/model_5000.pt"
+
+HEAVY_RECIPE = """
+episodes = 1
+seed = 3
+max_seconds = 30.0
+
+[object]
+kind = "scaffold_frame"
+mass = 1.5
+
+[carry]
+hands = [0.40, 0.0, 0.92]
+height_range = [0.0, 0.0]
+forward_range = [0.0, 0.0]
+
+[task]
+mode = "start-grasped"
+settle = 0.5
+end_stand = 0.5
+
+[path]
+mode = "segments"
+segments = [{type = "walk", distance = 1.0, speed = 0.4}]
+
+[randomize]
+floor_friction = [1.0, 1.0]
+start_yaw_deg = [0.0, 0.0]
+speed_scale = [1.0, 1.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def zero_residual(tmp_path_factory) -> Path:
+    """The delivered checkpoint with its actor's last layer zeroed: the base alone."""
+    import torch
+
+    ck = torch.load(CHECKPOINT, weights_only=False, map_location="cpu")
+    for k in ("mlp.4.weight", "mlp.4.bias"):
+        ck["actor_state_dict"][k].zero_()
+    out = tmp_path_factory.mktemp("zero") / "model_5000.pt"
+    torch.save(ck, out)
+    return out
+
+
+# -- fast: refusals, the path, the physics check ------------------------------------
+def test_refuses_what_is_not_a_carrying_policy(tmp_path):
+    from learning.heavy_demos import HeavyDemoError, load_carrying_policy
+
+    with pytest.raises(HeavyDemoError, match="ONNX export"):
+        load_carrying_policy(ROOT / "learning/checkpoints/base/policy.onnx")
+    with pytest.raises(HeavyDemoError, match="'base' run's checkpoint, not a carrying policy"):
+        load_carrying_policy(ROOT / "learning/checkpoints/base/model_200.pt")
+    junk = tmp_path / "model_1.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(HeavyDemoError, match="not a haul training checkpoint"):
+        load_carrying_policy(junk)
+    with pytest.raises(HeavyDemoError, match="is not a file"):
+        load_carrying_policy(tmp_path / "missing.pt")
+
+
+def test_refuses_an_untrained_object_and_mass():
+    from learning.carry_goal import object_build
+    from learning.heavy_demos import HeavyDemoError, load_carrying_policy
+
+    pol = load_carrying_policy(CHECKPOINT)
+    assert pol.kind == "residual" and pol.mass_range == (0.05, 5.0)
+    assert len(pol.sha256) == 64
+    pol.check_object(object_build("scaffold_frame", mass=3.0))
+    with pytest.raises(HeavyDemoError, match="not cross_brace build .*no object-conditioned"):
+        pol.check_object(object_build("cross_brace", mass=1.2))
+    with pytest.raises(HeavyDemoError, match="beyond what .* was trained for"):
+        pol.check_mass(8.0)
+    with pytest.raises(HeavyDemoError, match="positive number"):
+        pol.check_mass(-1.0)
+    pol.check_mass(6.0)  # outside the trained range: a warning only
+
+
+def test_cli_refusals_are_one_line(capsys):
+    from datagen.cli.main import main
+
+    onnx = str(ROOT / "learning/checkpoints/base/policy.onnx")
+    assert main(["carry", onnx, "--object", "scaffold_frame", "--mass", "2",
+                 "--to", "1,0"]) == 2
+    assert "not a carrying policy" in capsys.readouterr().err
+    assert main(["carry", str(CHECKPOINT), "--object", "walk_board", "--mass", "2",
+                 "--to", "1,0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not walk_board build" in err
+    assert main(["carry", str(CHECKPOINT), "--object", "scaffold_frame", "--mass", "2",
+                 "--to", "1;0"]) == 2
+    assert "give X,Y or X,Y,YAW_DEG" in capsys.readouterr().err
+    recipe = ROOT / "datasets/scaffold_frame_pick_place.toml"
+    assert main(["generate", str(recipe), "--policy", str(CHECKPOINT), "--episodes", "1"]) == 2
+    assert "start-grasped" in capsys.readouterr().err
+
+
+def test_waypoints_become_turns_walks_and_side_steps():
+    from learning.carry_goal import Speeds, Waypoint, parse_waypoint, waypoint_segments
+
+    sp = Speeds(walk=0.4, side=0.2, turn=0.5)
+    segs, dwell = waypoint_segments([Waypoint(0.0, 2.0), parse_waypoint("0,2.3"),
+                                     parse_waypoint("0,2.3,-90")], sp)
+    kinds = [s.type for s in segs]
+    assert kinds == ["turn", "walk", "stand", "walk", "stand", "turn", "stand"]
+    assert segs[0].angle == pytest.approx(math.pi / 2)
+    assert segs[1].distance == pytest.approx(2.0) and segs[3].distance == pytest.approx(0.3)
+    assert segs[5].angle == pytest.approx(-math.pi)
+    assert dwell == [2, 4, 6]
+    side, _ = waypoint_segments([Waypoint(0.0, -0.4)], sp)
+    assert [s.type for s in side] == ["side", "stand"] and side[0].distance == pytest.approx(-0.4)
+
+
+def test_wrench_residual_is_newton_euler():
+    """A spinning, falling-and-held body: the residual is zero for the wrench
+    that moves it as recorded, and shows a missing force."""
+    from types import SimpleNamespace
+
+    from datagen.sim.rotations import quat_rotate
+    from learning.heavy_demos import wrench_residual
+
+    dt, T, mass = 0.02, 60, 2.0
+    inertia = np.diag([0.1, 0.2, 0.3])
+    build = SimpleNamespace(com=np.array([0.0, 0.0, 0.05]), inertia=inertia, mass=mass,
+                            grasp_frames={"left": (np.array([0.0, 0.2, 0.0]), None),
+                                          "right": (np.array([0.0, -0.2, 0.0]), None)})
+    w = np.array([0.0, 0.0, 1.0])  # about z, a principal axis: constant ω, no torque
+    t = np.arange(T) * dt
+    q = np.stack([np.cos(t / 2), 0 * t, 0 * t, np.sin(t / 2)], axis=1)
+    accel = np.array([0.5, 0.0, 0.0])
+    com = 0.5 * accel * t[:, None] ** 2
+    r = quat_rotate(q, np.broadcast_to(build.com, (T, 3)))
+    v_com = accel * t[:, None]
+    frames = {"object_pose": np.c_[com - r, q],
+              "object_vel": np.c_[v_com - np.cross(w, r), np.tile(w, (T, 1))],
+              "hands_closed": np.ones(T, bool)}
+    # Both hands share the force m(a - g); equal and opposite forces squeeze
+    # along the grip line without a net torque.
+    f = mass * (accel - np.array([0.0, 0.0, -9.81])) / 2
+    squeeze = quat_rotate(q, np.tile([0.0, 30.0, 0.0], (T, 1)))
+    grip = np.stack([com - r + quat_rotate(q, np.tile(build.grasp_frames[s][0], (T, 1)))
+                     for s in ("left", "right")], axis=1)
+    fl, fr = f + squeeze, f - squeeze
+    # Torques about each grasp point that cancel the forces' moments about the CoM.
+    tl = -np.cross(grip[:, 0] - com, fl)
+    tr = -np.cross(grip[:, 1] - com, fr)
+    frames["wrist_wrench"] = np.concatenate([fl, tl, fr, tr], axis=1)
+    force, torque = wrench_residual(frames, build, mass=mass)
+    assert np.abs(force).max() < 1e-6
+    # The lever arms turn within each step: a finite-difference error only.
+    assert np.abs(torque).max() < 0.2
+    frames["wrist_wrench"][:, 2] -= 3.0  # 3 N the hands did not carry
+    force, _ = wrench_residual(frames, build, mass=mass)
+    assert np.linalg.norm(force, axis=1) == pytest.approx(np.full(T - 1, 3.0))
+
+
+# -- slow: simulated carries --------------------------------------------------------
+@pytest.mark.slow
+def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_residual):
+    from datagen.dataset.reader import open_dataset
+    from datagen.dataset.validate import validate
+    from datagen.dataset.writer import HEAVY_FEATURES
+    from datagen.demos.generate import generate
+    from datagen.demos.recipe import parse_recipe
+    from datagen.sim import g1
+    from learning.heavy_demos import load_carrying_policy
+
+    pol = load_carrying_policy(zero_residual)
+    out = tmp_path / "heavy"
+    summary = generate(parse_recipe(HEAVY_RECIPE, name="heavy"), out=out, workers=1,
+                       progress=False, policy=pol)
+    assert summary.accepted == 1
+    ds = open_dataset(out)
+    ep = ds.haul_episode(0)
+    assert ep["simulated_mass"] == pytest.approx(1.5) and ep["nominal_mass"] == 1.5
+    assert ep["policy"]["sha256"] == pol.sha256 and ep["heavy"]["end"] == "completed"
+    assert ds.haul["policy"]["checkpoint"] == str(zero_residual.resolve())
+    for name, (_, names, _) in HEAVY_FEATURES.items():
+        assert ds.features[name]["names"] == names
+    cols = ds.episode_frames(0, ["observation.wrist_wrench", "action",
+                                 "observation.reference_action", "observation.hand_state"])
+    w = np.asarray(cols["observation.wrist_wrench"], float).reshape(-1, 2, 6)
+    # Held and carried: the hands' vertical forces average the object's weight.
+    assert w[:, :, 2].sum(axis=1).mean() == pytest.approx(1.5 * 9.81, rel=0.05)
+    assert ep["gates"]["max_wrench_residual"] < 0.5
+    assert ep["gates"]["max_torque_residual"] < 0.5
+    # The zero residual: the arms get exactly the reference's joint targets.
+    arms = list(g1.ARM_JOINTS)
+    np.testing.assert_allclose(np.asarray(cols["action"])[:, arms],
+                               np.asarray(cols["observation.reference_action"])[:, arms],
+                               atol=1e-6)
+    assert validate(out)["ok"]
+    info = json.loads((out / "meta" / "haul.json").read_text())
+    assert info["kind"] == "heavy-demonstrations"
+
+
+@pytest.mark.slow
+def test_carry_reaches_a_1m_goal_at_1kg(tmp_path, capsys):
+    from datagen.cli.main import main
+    from datagen.dataset.reader import open_dataset
+
+    out = tmp_path / "carry"
+    code = main(["carry", str(CHECKPOINT), "--object", "scaffold_frame", "--mass", "1",
+                 "--to", "1,0", "--out", str(out), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert code == 0 and doc["all_reached"], doc["shots"]
+    assert doc["final_position_error_m"] <= 0.3 and doc["end"] == "completed"
+    assert not doc["dropped"] and not doc["fell"]
+    ds = open_dataset(out)
+    assert ds.num_episodes == 1 and "observation.wrist_wrench" in ds.features
+    assert ds.haul_episode(0)["carry_report"]["all_reached"]
