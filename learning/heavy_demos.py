@@ -96,7 +96,10 @@ class CarryingPolicy:
 
     def record(self) -> dict:
         """What a dataset records of the policy that carried its episodes."""
-        return {"checkpoint": self.checkpoint, "sha256": self.sha256, "kind": self.kind,
+        path = Path(self.checkpoint)
+        # Relative to the working folder when inside it: datasets travel.
+        shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
+        return {"checkpoint": str(shown), "sha256": self.sha256, "kind": self.kind,
                 "iterations": self.iterations, "base": self.base,
                 "object_build": self.object_build,
                 "trained_mass_kg": list(self.mass_range)}

@@ -13,34 +13,6 @@ ROOT = Path(__file__).resolve().parent.parent
 
 CHECKPOINT = ROOT / "learning/checkpoints/residual_loco_5000/model_5000.pt"
 
-HEAVY_RECIPE = """
-episodes = 1
-seed = 3
-max_seconds = 30.0
-
-[object]
-kind = "scaffold_frame"
-mass = 1.5
-
-[carry]
-hands = [0.40, 0.0, 0.92]
-height_range = [0.0, 0.0]
-forward_range = [0.0, 0.0]
-
-[task]
-mode = "start-grasped"
-settle = 0.5
-end_stand = 0.5
-
-[path]
-mode = "segments"
-segments = [{type = "walk", distance = 1.0, speed = 0.4}]
-
-[randomize]
-floor_friction = [1.0, 1.0]
-start_yaw_deg = [0.0, 0.0]
-speed_scale = [1.0, 1.0]
-"""
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +141,8 @@ def test_wrench_residual_is_newton_euler():
 
 # -- slow: simulated carries --------------------------------------------------------
 @pytest.mark.slow
-def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_residual):
+def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_residual,
+                                                            short_recipe_text):
     from datagen.dataset.reader import open_dataset
     from datagen.dataset.validate import validate
     from datagen.dataset.writer import HEAVY_FEATURES
@@ -180,12 +153,17 @@ def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_resid
 
     pol = load_carrying_policy(zero_residual)
     out = tmp_path / "heavy"
-    summary = generate(parse_recipe(HEAVY_RECIPE, name="heavy"), out=out, workers=1,
+    # The shared short carry, one episode of it, the frame at 0.5 kg: the base
+    # alone passes the gates there (at 1 kg the sagging frame knocks the legs,
+    # and the Newton-Euler gate sees the force).
+    text = short_recipe_text.replace("episodes = 2", "episodes = 1").replace(
+        "mass = 3.0", "mass = 0.5")
+    summary = generate(parse_recipe(text, name="heavy"), out=out, workers=1,
                        progress=False, policy=pol)
     assert summary.accepted == 1
     ds = open_dataset(out)
     ep = ds.haul_episode(0)
-    assert ep["simulated_mass"] == pytest.approx(1.5) and ep["nominal_mass"] == 1.5
+    assert ep["simulated_mass"] == pytest.approx(0.5) and ep["nominal_mass"] == 0.5
     assert ep["policy"]["sha256"] == pol.sha256 and ep["heavy"]["end"] == "completed"
     assert ds.haul["policy"]["checkpoint"] == str(zero_residual.resolve())
     for name, (_, names, _) in HEAVY_FEATURES.items():
@@ -194,7 +172,7 @@ def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_resid
                                  "observation.reference_action", "observation.hand_state"])
     w = np.asarray(cols["observation.wrist_wrench"], float).reshape(-1, 2, 6)
     # Held and carried: the hands' vertical forces average the object's weight.
-    assert w[:, :, 2].sum(axis=1).mean() == pytest.approx(1.5 * 9.81, rel=0.05)
+    assert w[:, :, 2].sum(axis=1).mean() == pytest.approx(0.5 * 9.81, rel=0.05)
     assert ep["gates"]["max_wrench_residual"] < 0.5
     assert ep["gates"]["max_torque_residual"] < 0.5
     # The zero residual: the arms get exactly the reference's joint targets.

@@ -43,6 +43,18 @@ def _fmt(x, nd: int = 3) -> str:
     return f"{x:.{nd}f}"
 
 
+_STAGE1_METHOD = (
+    "A pretrained locomotion policy drives the legs and waist, bimanual inverse kinematics "
+    "drives the arms, and the object is simulated with negligible mass (its nominal mass is "
+    "recorded and used for the stability figures).")
+_HEAVY_METHOD = (
+    "Heavy-payload demonstrations: each episode's massless Stage-1 reference was carried "
+    "with the object at its real mass (`simulated_mass` in `meta/haul_episodes.jsonl`) by "
+    "the carrying policy `{policy}`; the frames are the simulated trajectory, `action` the "
+    "joint targets it applied, `observation.wrist_wrench` each hand's load and "
+    "`observation.reference_*` the reference it followed.")
+
+
 def card_text(root: Path, *, repo_id: str | None = None) -> str:
     from datagen.dataset.validate import dataset_info
     from datagen.dataset.writer import FEATURES, feature_table, is_heavy
@@ -74,9 +86,8 @@ def card_text(root: Path, *, repo_id: str | None = None) -> str:
         "Synthetic Unitree G1 (29 DoF) loco-manipulation demonstrations of carrying "
         "construction objects, generated in MuJoCo by **haul** and stored as a "
         f"[LeRobot](https://github.com/huggingface/lerobot) v{str(doc['codebase_version'])[1:]} "
-        "dataset. A pretrained locomotion policy drives the legs and waist, bimanual "
-        "inverse kinematics drives the arms, and the object is simulated with negligible "
-        "mass (its nominal mass is recorded and used for the stability figures).",
+        "dataset. " + (_HEAVY_METHOD.format(policy=(ds.haul.get("policy") or {}).get(
+            "checkpoint", "a carrying policy")) if is_heavy(ds.features) else _STAGE1_METHOD),
         "",
         "## Summary",
         "",
