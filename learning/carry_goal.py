@@ -200,7 +200,8 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
     Up to ``corrections`` times, a carry that ends outside the last goal's
     tolerance is planned again with that goal moved by the miss, the other way
     (shooting: the simulation is deterministic, so the robot's overshoot under
-    the load is measured, not guessed); every shot is reported."""
+    the load is measured, not guessed); every shot is reported, and the one
+    reaching most goals, then ending closest, is the result."""
     from datagen.demos.episode import plan_episode
 
     if not waypoints:
@@ -213,6 +214,7 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
     aim = list(waypoints)
     runner = None
     shots = []
+    best = None
     for shot in range(corrections + 1):
         segs, dwell = waypoint_segments(aim, recipe_speeds(base))
         rec = carry_recipe(base, segs, mass=mass)
@@ -227,12 +229,17 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
                       "final_position_error_m": results[-1]["position_error_m"],
                       "final_heading_error_deg": results[-1]["heading_error_deg"],
                       "reached": sum(r["reached"] for r in results)})
+        # The shot kept: most goals reached, then the smallest final miss.
+        score = (-shots[-1]["reached"], shots[-1]["final_position_error_m"])
+        if best is None or score < best[0]:
+            best = (score, shot, res, run, ep, segs, results)
         if all(r["reached"] for r in results) or run.end != "completed" or shot == corrections:
             break
         g, a = waypoints[-1], aim[-1]
         yaw_miss = float(wrap_angle(yaw_of(end[3:7]) - g.yaw)) if g.yaw is not None else 0.0
         aim[-1] = Waypoint(a.x - (end[0] - g.x), a.y - (end[1] - g.y),
                            None if a.yaw is None else a.yaw - yaw_miss)
+    _, kept, res, run, ep, segs, results = best
     _, figures = heavy_gates(run, build)
     f = res.frames
     root = f["root_pose"]
@@ -253,7 +260,7 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
         "duration_s": run.carried_s, "reference_s": len(ref.t) * CONTROL_DT,
         "end": run.end, "dropped": run.end == "dropped", "fell": run.end == "fell",
         "path": [s.describe() for s in segs if s.type != "stand"],
-        "shots": shots,
+        "shots": shots, "shot_kept": kept,
         "max_wrench_residual_n": figures["max_wrench_residual_n"],
         "max_torque_residual_nm": figures["max_torque_residual_nm"],
     }

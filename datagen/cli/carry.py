@@ -88,6 +88,10 @@ def _text(doc: dict) -> str:
     lines.append(f"  final pose ({x:.2f}, {y:.2f}, {yaw:.0f}°): error "
                  f"{doc['final_position_error_m']:.2f} m, {doc['final_heading_error_deg']:.0f}°")
     lines.append(f"  path: {', '.join(doc['path']) or 'stand'}")
+    if len(doc["shots"]) > 1:
+        misses = ", ".join(f"{s['final_position_error_m']:.2f} m" for s in doc["shots"])
+        lines.append(f"  shots (the last goal moved by each miss): {misses}; kept shot "
+                     f"{doc['shot_kept'] + 1}")
     if not math.isnan(doc["max_wrench_residual_n"]):
         lines.append(f"  Newton-Euler residual: {doc['max_wrench_residual_n']:.3f} N, "
                      f"{doc['max_torque_residual_nm']:.3f} N·m")
