@@ -179,9 +179,12 @@ def open_hands(scene: Scene, data: mujoco.MjData) -> None:
     data.eq_active[scene.weld_ids] = 0
 
 
-def weld_errors(scene: Scene, data: mujoco.MjData) -> tuple[float, float]:
-    """Worst (position m, angle rad) deviation of the object from its weld poses."""
-    m, hands = scene.rig.model, scene.rig.hand_ids
+def weld_errors(scene: Scene, data: mujoco.MjData, *,
+                model: mujoco.MjModel | None = None) -> tuple[float, float]:
+    """Worst (position m, angle rad) deviation of the object from its weld poses
+    (held in ``model``'s equality data, the scene's own by default)."""
+    m = model if model is not None else scene.rig.model
+    hands = scene.rig.hand_ids
     wrist = np.concatenate([data.xpos[hands], data.xquat[hands]], axis=1)
     obj = np.concatenate([data.xpos[scene.object_body], data.xquat[scene.object_body]])
     pe, ae = weld_pose_errors(wrist, m.eq_data[scene.weld_ids, 3:10], obj,
