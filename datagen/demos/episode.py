@@ -15,7 +15,17 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from datagen.demos.path import Reference, Segment, describe, plan, random_segments
+from datagen.demos.align import AlignConfig, Aligner, heading_error
+from datagen.demos.errors import DemoError
+from datagen.demos.path import (
+    Reference,
+    Segment,
+    approach,
+    describe,
+    plan,
+    random_segments,
+    reanchor,
+)
 from datagen.demos.recipe import Recipe
 from datagen.sim import g1
 from datagen.sim.command_tracking import CommandTracker
@@ -30,11 +40,13 @@ from datagen.sim.rotations import (
     quat_mul,
     quat_rotate,
     quat_slerp,
+    wrap_angle,
     yaw_of,
     yaw_quat,
 )
 from datagen.sim.scene import (
     MASSLESS_KG,
+    RAIL_HEIGHT,
     Scene,
     StandSpec,
     build_scene,
@@ -46,9 +58,18 @@ from datagen.sim.scene import (
 
 log = logging.getLogger(__name__)
 
+# Phase ids are stored in datasets (observation.task_phase): new phases go last.
 PHASES = ("settle", "approach", "reach", "close", "lift", "carry", "place", "release",
-          "retreat", "end")
+          "retreat", "end", "align", "approach_place", "align_place")
 PHASE_ID = {p: i for i, p in enumerate(PHASES)}
+# Approaches are planned again from the measured pose when they begin; the
+# alignments after them run closed-loop for as long as they need.
+APPROACH_PHASES = ("approach", "approach_place")
+ALIGN_PHASES = ("align", "align_place")
+# The lifted load must clear the rack's rails before the robot backs away.
+LIFT_CLEARANCE = RAIL_HEIGHT + 0.02
+_SHIFT_STEPS = 40  # control steps the hands take to put the load over the place rack
+_HELD_PHASES = ("lift", "carry", "approach_place", "align_place", "place")
 # Palm poses of the default arm pose, in the heading frame (z from the floor):
 # the "free hands" target before a grasp and after a release.
 _FREE_PALM = {"left": np.array([0.153, 0.227, 0.68]), "right": np.array([0.153, -0.227, 0.68])}
@@ -75,6 +96,7 @@ class EpisodePlan:
     stands: list[StandSpec] = field(default_factory=list)
     rest_poses: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     task: str = ""
+    hands: np.ndarray | None = None  # the carry pose's grasp midpoint, heading frame
 
     @property
     def steps(self) -> int:
@@ -133,10 +155,11 @@ def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, 
     t = recipe.task
     segs: list[Segment] = []
     phase_of: list[str] = []
+    one_step = Segment("stand", seconds=CONTROL_DT)  # an alignment's first step
     if t.mode == "pick-and-place":
         pre = [(Segment("stand", seconds=t.settle), "settle"),
                (Segment("walk", distance=t.approach_distance, speed=t.approach_speed), "approach"),
-               (Segment("stand", seconds=0.5), "approach"),
+               (one_step, "align"),
                (Segment("stand", seconds=t.reach), "reach"),
                (Segment("stand", seconds=t.close), "close"),
                (Segment("stand", seconds=t.lift), "lift"),
@@ -144,7 +167,9 @@ def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, 
                # does not lead through the stand just emptied.
                (Segment("walk", distance=-0.3, speed=0.2), "carry"),
                (Segment("turn", angle=float(rng.choice([-1.0, 1.0])) * np.pi, rate=0.5), "carry")]
-        post = [(Segment("stand", seconds=0.5), "carry"),
+        post = [(Segment("walk", distance=t.approach_distance, speed=t.approach_speed),
+                 "approach_place"),
+                (one_step, "align_place"),
                 (Segment("stand", seconds=t.place), "place"),
                 (Segment("stand", seconds=t.release), "release"),
                 (Segment("stand", seconds=0.6), "retreat"),
@@ -175,11 +200,31 @@ def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, 
     stands: list[StandSpec] = []
     rests: list[tuple[np.ndarray, np.ndarray]] = []
     if t.mode == "pick-and-place":
-        lift = np.array([0.0, 0.0, -t.lift_height])
-        for name, ph in (("stand_pick", "reach"), ("stand_place", "place")):
+        heights = []
+        for rng_range in (t.pick_height, t.place_height):
+            h = (hands[2] - t.lift_height if rng_range is None
+                 else float(rng.uniform(*rng_range)))
+            if hands[2] - h < LIFT_CLEARANCE:
+                raise DemoError(
+                    f"a rack grasp height of {h:.3f} m leaves {hands[2] - h:.3f} m to lift to the "
+                    f"carry height {hands[2]:.3f} m; the load must rise {LIFT_CLEARANCE:.2f} m "
+                    "to clear the rack's rails: lower task.pick_height/place_height or raise "
+                    "carry.hands")
+            heights.append(h)
+        lateral = float(rng.uniform(*t.place_lateral))
+        dyaw = float(np.radians(rng.uniform(*t.place_yaw_deg)))
+        # The place rack's pose: the planned arrival moved by the recipe's offsets.
+        goal = int(np.nonzero(phase == PHASE_ID["approach_place"])[0][-1])
+        g = ref.pose[goal]
+        moved = np.array([g[0] - np.sin(g[2]) * lateral, g[1] + np.cos(g[2]) * lateral,
+                          g[2] + dyaw])
+        ref.pose[goal:] = reanchor(ref.pose[goal:], g, moved)
+        for name, ph, h in (("stand_pick", "align", heights[0]),
+                            ("stand_place", "align_place", heights[1])):
             k = int(np.nonzero(phase == PHASE_ID[ph])[0][0])
             hp, hq = _heading_pose(*ref.pose[k])
-            rp, rq = _compose(hp, hq, carry_pos + lift, carry_quat)
+            rp, rq = _compose(hp, hq, carry_pos + np.array([0.0, 0.0, h - hands[2]]),
+                              carry_quat)
             stands.append(stand_for(name, build, rp, rq))
             rests.append((rp, rq))
         task = (f"pick up the {build.name.replace('_', ' ')} from a stand, turn round, "
@@ -190,9 +235,24 @@ def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, 
         index=attempt, seed=seed, mode=t.mode, object_params=params, nominal_mass=mass,
         carry_pos=carry_pos, carry_quat=carry_quat, floor_friction=friction,
         start=(0.0, 0.0, yaw0), segments=path, reference=ref, phase=phase, stands=stands,
-        rest_poses=rests, task=task,
+        rest_poses=rests, task=task, hands=hands,
     )
     return ep, build
+
+
+@dataclass(frozen=True)
+class EarlyStop:
+    """Why an attempt was ended before its schedule was done: a check of the task
+    script (``name value exceeds bound``, as a gate reads) in phase ``phase``."""
+
+    name: str
+    value: float
+    bound: float
+    phase: str
+    t: float  # s into the episode
+
+    def reason(self) -> str:
+        return f"{self.name} {self.value:.4g} exceeds {self.bound:.4g}"
 
 
 @dataclass
@@ -203,6 +263,68 @@ class EpisodeResult:
     wall_s: float
     sim_s: float
     physics_steps: int
+    completed: bool = True  # the schedule ran to its end with a finite state
+    early_stop: EarlyStop | None = None
+    phase_times: list[dict] = field(default_factory=list)
+
+
+def phase_times(phase: np.ndarray) -> list[dict]:
+    """The runs of ``phase`` (one id per control step) as
+    ``{"phase", "start_s", "end_s"}``, in order; an end is the next run's start."""
+    phase = np.asarray(phase)
+    if not len(phase):
+        return []
+    cuts = np.flatnonzero(np.diff(phase)) + 1
+    starts = np.concatenate([[0], cuts])
+    ends = np.concatenate([cuts, [len(phase)]])
+    return [{"phase": PHASES[int(phase[a])], "start_s": round(float(a * CONTROL_DT), 4),
+             "end_s": round(float(b * CONTROL_DT), 4)} for a, b in zip(starts, ends, strict=True)]
+
+
+class Schedule:
+    """The episode's reference, one row per control step (desired velocity, pose,
+    phase id), edited while the episode runs: approaches are planned again from
+    the measured pose, alignments grow a row at a time."""
+
+    def __init__(self, velocity: np.ndarray, pose: np.ndarray, phase: np.ndarray) -> None:
+        self.velocity = np.array(velocity, float)
+        self.pose = np.array(pose, float)
+        self.phase = np.array(phase, dtype=np.int16)
+
+    def __len__(self) -> int:
+        return len(self.phase)
+
+    def run_end(self, k: int) -> int:
+        """One past the last row of the phase run holding row ``k``."""
+        later = np.flatnonzero(self.phase[k:] != self.phase[k])
+        return k + int(later[0]) if len(later) else len(self)
+
+    def run_start(self, k: int) -> int:
+        earlier = np.flatnonzero(self.phase[:k + 1] != self.phase[k])
+        return int(earlier[-1]) + 1 if len(earlier) else 0
+
+    def progress(self, k: int) -> float:
+        """The fraction of row ``k``'s phase run done by the end of the row."""
+        a, b = self.run_start(k), self.run_end(k)
+        return (k - a + 1) / max(b - a, 1)
+
+    def splice(self, start: int, end: int, ref: Reference) -> None:
+        """Replace rows [start, end) by ``ref``'s rows, in the phase of row ``start``."""
+        ph = np.full(len(ref.t), self.phase[start], dtype=np.int16)
+        self.velocity = np.concatenate([self.velocity[:start], ref.velocity, self.velocity[end:]])
+        self.pose = np.concatenate([self.pose[:start], ref.pose, self.pose[end:]])
+        self.phase = np.concatenate([self.phase[:start], ph, self.phase[end:]])
+
+    def extend(self, k: int, n: int = 1) -> None:
+        """Repeat row ``k`` ``n`` more times right after it."""
+        idx = np.concatenate([np.arange(k + 1), np.full(n, k), np.arange(k + 1, len(self))])
+        self.velocity, self.pose, self.phase = self.velocity[idx], self.pose[idx], self.phase[idx]
+
+    def next_approach(self, k: int) -> int:
+        """The first row after ``k`` of an approach phase, else the end."""
+        ids = [PHASE_ID[p] for p in APPROACH_PHASES]
+        later = np.flatnonzero(np.isin(self.phase[k + 1:], ids))
+        return k + 1 + int(later[0]) if len(later) else len(self)
 
 
 def _T(p, q) -> np.ndarray:
@@ -230,6 +352,12 @@ class PhaseState:
     lift_from: tuple[np.ndarray, np.ndarray] | None = None  # the object as the lift began
     place_from: tuple[np.ndarray, np.ndarray] | None = None  # the carry pose as the place began
     free_from: dict[str, np.ndarray] | None = None  # the targets as the retreat began
+    aligner: Aligner | None = None  # the alignment under way
+    shift_k0: int | None = None  # the step the hands began to move the load over the rack
+    shift_from: tuple[np.ndarray, np.ndarray] | None = None  # the object as they began
+    preplace_error: float | None = None  # m, grasp midpoint from the pre-place pose
+    align_s: list[float] = field(default_factory=list)  # s each alignment took
+    grasp_offset: float | None = None  # m, worst palm from its grasp frame as they closed
 
 
 @dataclass
@@ -244,6 +372,8 @@ class _EpisodeSim:
     ik: BimanualIK
     contacts: Contacts
     stand_place: tuple[np.ndarray, np.ndarray] | None
+    sched: Schedule
+    k: int = 0  # the control step being taken
 
 
 def phase_progress(phase: np.ndarray) -> list[float]:
@@ -269,37 +399,183 @@ class EpisodeRunner:
         t_wall = time.perf_counter()
         sim = self._start(ep, build)
         rig, d = sim.scene.rig, sim.data
-        rec = EpisodeRecorder(ep.steps)
+        sched = sim.sched
+        align_cfg = AlignConfig()
+        # Room for both alignments to run to their time-outs.
+        spare = 2 * (int(align_cfg.timeout_s / CONTROL_DT) + _SHIFT_STEPS + 2)
+        rec = EpisodeRecorder(len(sched) + spare)
         state = PhaseState(hands_closed=ep.mode == "start-grasped")
-        progress = phase_progress(ep.phase)
         physics_steps = 0
         ik_err_max = 0.0
-        for k in range(ep.steps):
-            ph = int(ep.phase[k])
+        stop: EarlyStop | None = None
+        completed = True
+        k = 0
+        while k < len(sched):
+            if k >= rec.n:  # pragma: no cover - the spare rows bound every alignment
+                raise DemoError(f"episode {ep.index} outgrew its {rec.n} recorded steps")
+            sim.k = k
+            ph = int(sched.phase[k])
             name = PHASES[ph]
             root = rig.root_pose(d)
             hp, hq = _heading_pose(root[0], root[1], float(yaw_of(root[3:7])))
+            if name in APPROACH_PHASES and (k == 0 or sched.phase[k - 1] != ph):
+                self._replan_approach(sim, k, root)
+            command = None
+            if name in ALIGN_PHASES:
+                command, stop = self._align(sim, state, name, k, root, align_cfg)
             self._hands(sim, state, name)
-            targets = self._targets(sim, state, name, progress[k], hp, hq)
+            if stop is None and name == "close" and state.grasp_offset is not None:
+                stop = self._grasp_check(sim, state)
+            targets = self._targets(sim, state, name, sched.progress(k), hp, hq)
             state.last_targets = targets
-            joint_targets, ik_err = self._control(sim, k, root, targets)
+            joint_targets, ik_err = self._control(sim, k, root, targets, command=command)
             if ik_err is not None:
-                if name in ("carry", "lift", "place") or ep.mode == "start-grasped":
+                if name in _HELD_PHASES or ep.mode == "start-grasped":
                     ik_err_max = max(ik_err_max, ik_err)
                 rec.ik_error[k] = ik_err
             else:
                 rec.ik_error[k] = rec.ik_error[k - 1] if k else 0.0
-            self._record(sim, rec, k, ph, state, targets, joint_targets)
+            self._record(sim, rec, k, ph, state, targets, joint_targets, command=command)
             physics_steps += self._step(sim, joint_targets)
             rec.torque[k] = rig.joint_torques(d)
             if not np.isfinite(d.qpos).all():
+                completed = False
                 rec.truncate(k + 1)
                 break
+            if stop is None:
+                stop = self._progress_checks(sim, state, name, k)
+            if stop is not None:
+                completed = False
+                rec.truncate(k + 1)
+                break
+            k += 1
+        else:
+            rec.truncate(len(sched))
         frames = rec.finish(sim.scene, build, mass=ep.nominal_mass)
         figures = {"ik_error_max_carry": float(ik_err_max)}
+        if state.preplace_error is not None:
+            figures["preplace_error"] = float(state.preplace_error)
+        for i, t in enumerate(state.align_s):
+            figures[f"{ALIGN_PHASES[i]}_s"] = float(t)
         wall = time.perf_counter() - t_wall
         return EpisodeResult(ep, frames, figures, wall, len(frames["timestamp"]) * CONTROL_DT,
-                             physics_steps)
+                             physics_steps, completed=completed, early_stop=stop,
+                             phase_times=phase_times(frames["phase"]))
+
+    # -- closed-loop approach and alignment -------------------------------------
+    def _replan_approach(self, sim: _EpisodeSim, k: int, root: np.ndarray) -> None:
+        """Plan the approach again, from the measured pose to its planned end."""
+        sched = sim.sched
+        end = sched.run_end(k)
+        start = (float(root[0]), float(root[1]), float(yaw_of(root[3:7])))
+        goal = tuple(float(x) for x in sched.pose[end - 1])
+        ref = approach(start, goal, speed=self.recipe.task.approach_speed, dt=CONTROL_DT)
+        sched.splice(k, end, ref)
+        sim.tracker.reset()
+
+    def _align(self, sim: _EpisodeSim, state: PhaseState, name: str, k: int, root: np.ndarray,
+               cfg: AlignConfig) -> tuple[np.ndarray, EarlyStop | None]:
+        """This step's velocity command in an alignment, growing the phase while
+        it has not converged; an ``EarlyStop`` when it cannot."""
+        sched, ep = sim.sched, sim.ep
+        if state.aligner is None:
+            state.aligner = Aligner(cfg, dt=CONTROL_DT)
+            state.shift_k0 = None
+        last = k == sched.run_end(k) - 1
+        if state.shift_k0 is not None:  # the hands are putting the load over the rack
+            if last:
+                err = float(np.linalg.norm(self._grasp_mid(sim) - self._preplace_mid(sim)))
+                state.preplace_error = err
+                self._aligned(sim, state, k, root)
+                bound = self.recipe.gates.max_preplace_error
+                if err > bound:
+                    return np.zeros(3), EarlyStop("preplace_error", err, bound, name,
+                                                  k * CONTROL_DT)
+            return np.zeros(3), None
+        yaw = float(yaw_of(root[3:7]))
+        if name == "align":
+            # Where the hands will be, against the grasps on the rack.
+            hands = _compose(*_heading_pose(root[0], root[1], yaw), ep.hands, np.array(
+                [1.0, 0, 0, 0]))[0]
+            err_w = self._object_grasp_mid(sim)[:2] - hands[:2]
+        else:
+            err_w = self._preplace_mid(sim)[:2] - self._grasp_mid(sim)[:2]
+        yaw_err = float(wrap_angle(sched.pose[k][2] - yaw))
+        gait = None if self.loco.standing[0] else float(self.loco.phase[0, 0])
+        cmd, status = state.aligner.step(heading_error(err_w, yaw), yaw_err, gait_phase=gait)
+        if status == "timeout":
+            return cmd, EarlyStop("align_error", float(np.linalg.norm(err_w)), cfg.accept_tol,
+                                  name, k * CONTROL_DT)
+        if status != "done":
+            if last:
+                sched.extend(k)
+            return cmd, None
+        state.align_s.append(state.aligner.elapsed)
+        if name == "align_place":
+            state.shift_k0 = k + 1
+            state.shift_from = self._object_pose(sim)
+            sched.extend(k, _SHIFT_STEPS)
+        else:
+            self._aligned(sim, state, k, root)
+        return cmd, None
+
+    def _aligned(self, sim: _EpisodeSim, state: PhaseState, k: int, root: np.ndarray) -> None:
+        """The rest of the script, up to the next approach, from where the robot stands."""
+        sched = sim.sched
+        end = sched.next_approach(k)
+        measured = np.array([root[0], root[1], float(yaw_of(root[3:7]))])
+        sched.pose[k + 1:end] = reanchor(sched.pose[k + 1:end], sched.pose[k].copy(), measured)
+        sim.tracker.reset()
+        state.aligner = None
+
+    def _object_grasp_mid(self, sim: _EpisodeSim) -> np.ndarray:
+        ids = sim.scene.grasp_site_ids
+        return (sim.data.site_xpos[ids[0]] + sim.data.site_xpos[ids[1]]) / 2
+
+    def _grasp_mid(self, sim: _EpisodeSim) -> np.ndarray:
+        """The held object's grasp midpoint (world): the grasp sites ride on it."""
+        return self._object_grasp_mid(sim)
+
+    def _preplace_mid(self, sim: _EpisodeSim) -> np.ndarray:
+        """The grasp midpoint with the object at its pre-place pose."""
+        p, q = self._preplace_pose(sim)
+        b = sim.build
+        mid = (b.grasp_frames["left"][0] + b.grasp_frames["right"][0]) / 2
+        return p + quat_rotate(q, mid)
+
+    @staticmethod
+    def _preplace_pose(sim: _EpisodeSim) -> tuple[np.ndarray, np.ndarray]:
+        """The place rack's rest pose raised to the carry height."""
+        rp, rq = sim.stand_place
+        return np.array([rp[0], rp[1], sim.ep.carry_pos[2]]), rq
+
+    def _grasp_check(self, sim: _EpisodeSim, state: PhaseState) -> EarlyStop | None:
+        bound = self.recipe.gates.max_grasp_offset
+        off = state.grasp_offset
+        state.grasp_offset = None
+        if off > bound:
+            return EarlyStop("grasp_offset", off, bound, "close", sim.data.time)
+        return None
+
+    def _progress_checks(self, sim: _EpisodeSim, state: PhaseState, name: str,
+                         k: int) -> EarlyStop | None:
+        """Checks at the end of a phase, and a fall at any step."""
+        g, d = self.recipe.gates, sim.data
+        z = float(d.qpos[sim.scene.rig.root_qpos_adr + 2])
+        if z < g.min_pelvis_height:
+            return EarlyStop("pelvis_drop", g.min_pelvis_height - z, 0.0, name, k * CONTROL_DT)
+        if name == "lift" and k == sim.sched.run_end(k) - 1 and state.lift_from is not None:
+            planned = float(sim.ep.carry_pos[2] - state.lift_from[0][2])
+            rose = float(self._object_pose(sim)[0][2] - state.lift_from[0][2])
+            short = 1.0 - rose / planned if planned > 1e-6 else 0.0
+            if short > 1.0 - g.min_lift_fraction:
+                return EarlyStop("lift_shortfall", short, 1.0 - g.min_lift_fraction, name,
+                                 k * CONTROL_DT)
+            weld = weld_errors(sim.scene, d)[0]
+            if weld > g.max_weld_error:
+                return EarlyStop("lift_weld_error", weld, g.max_weld_error, name,
+                                 k * CONTROL_DT)
+        return None
 
     # -- the episode's start ----------------------------------------------------
     def _start(self, ep: EpisodePlan, build) -> _EpisodeSim:
@@ -328,6 +604,7 @@ class EpisodeRunner:
             ik=BimanualIK(rig, self.ik_config, dt=CONTROL_DT),
             contacts=Contacts(scene),
             stand_place=ep.rest_poses[1] if len(ep.rest_poses) > 1 else None,
+            sched=Schedule(ep.reference.velocity, ep.reference.pose, ep.phase),
         )
         if ep.mode == "start-grasped":
             self._grasp_at_start(sim, obj_pos, obj_quat)
@@ -370,6 +647,9 @@ class EpisodeRunner:
         if name == "close" and not state.hands_closed:
             close_hands(sim.scene, sim.data)
             state.grasp_rel = self._palm_in_object(sim.scene, sim.data)
+            state.grasp_offset = max(
+                float(np.linalg.norm(state.grasp_rel[s][0] - sim.build.grasp_frames[s][0]))
+                for s in SIDES)
             state.hands_closed = True
         if name == "release" and state.hands_closed:
             open_hands(sim.scene, sim.data)
@@ -379,7 +659,7 @@ class EpisodeRunner:
                  hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
         """The palm targets of phase ``name`` at progress ``tau`` through it."""
         mode = sim.ep.mode
-        if name in ("settle", "approach") and mode == "pick-and-place":
+        if name in ("settle", "approach", "align") and mode == "pick-and-place":
             return self._free_targets(hp, hq)
         if name == "reach":
             return self._reach_targets(sim, state, tau, hp, hq)
@@ -389,8 +669,7 @@ class EpisodeRunner:
             if state.close_at is None:
                 state.close_at = self._object_pose(sim)
             return self._object_palm_targets(sim.build, *state.close_at, state.grasp_rel)
-        if name in ("lift", "carry", "place") or (name in ("settle", "end")
-                                                  and mode == "start-grasped"):
+        if name in _HELD_PHASES or (name in ("settle", "end") and mode == "start-grasped"):
             return self._carry_targets(sim, state, name, tau, hp, hq)
         if name == "release":
             return state.last_targets
@@ -426,9 +705,15 @@ class EpisodeRunner:
             p0, q0 = state.lift_from
             s_ = _smooth(tau)
             op, oqq = p0 + s_ * (cp - p0), quat_slerp(q0, cq, s_)
+        elif name == "align_place" and state.shift_k0 is not None:
+            # The hands carry the load the last centimetres over the rack.
+            p0, q0 = state.shift_from
+            p1, q1 = self._preplace_pose(sim)
+            s_ = _smooth((sim.k - state.shift_k0 + 1) / _SHIFT_STEPS)
+            op, oqq = p0 + s_ * (p1 - p0), quat_slerp(q0, q1, s_)
         elif name == "place":
             if state.place_from is None:
-                state.place_from = (cp, cq)
+                state.place_from = self._preplace_pose(sim)
             p0, q0 = state.place_from
             p1, q1 = sim.stand_place
             s_ = _smooth(tau / 0.7)
@@ -459,10 +744,12 @@ class EpisodeRunner:
 
     # -- controllers, recording, physics ----------------------------------------
     def _control(self, sim: _EpisodeSim, k: int, root: np.ndarray,
-                 targets: dict[str, np.ndarray]) -> tuple[np.ndarray, float | None]:
+                 targets: dict[str, np.ndarray], *, command: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, float | None]:
         """Joint targets for step ``k`` (legs and waist from the policy, arms from
-        IK) and the palm IK error when IK ran this step."""
-        rig, d, ref, loco = sim.scene.rig, sim.data, sim.ep.reference, self.loco
+        IK) and the palm IK error when IK ran this step. ``command`` replaces
+        the tracked reference's velocity command (an alignment's steps)."""
+        rig, d, ref, loco = sim.scene.rig, sim.data, sim.sched, self.loco
         state = RobotState(
             joint_pos=rig.joint_pos(d)[None], joint_vel=rig.joint_vel(d)[None],
             root_quat=root[None, 3:7], root_ang_vel=rig.root_ang_vel_body(d)[None],
@@ -470,10 +757,11 @@ class EpisodeRunner:
         )
         # The policy answers a command change about a quarter second late;
         # feeding the reference velocity that far ahead stops it on the mark.
-        ahead = ref.velocity[min(k + _LOOKAHEAD, sim.ep.steps - 1)]
-        cmd = sim.tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
-                                  root_pos=root[None, :3], ref_pose=ref.pose[k][None])
-        loco.set_command(cmd)
+        if command is None:
+            ahead = ref.velocity[min(k + _LOOKAHEAD, len(ref) - 1)]
+            command = sim.tracker.command(ahead[None], state.root_quat, state.root_lin_vel,
+                                          root_pos=root[None, :3], ref_pose=ref.pose[k][None])
+        loco.set_command(command)
         joint_targets = loco.act(state)[0]
         ik_err = None
         if k % self.recipe.ik_every == 0:
@@ -486,9 +774,9 @@ class EpisodeRunner:
 
     def _record(self, sim: _EpisodeSim, rec: EpisodeRecorder, k: int, ph: int,
                 state: PhaseState, targets: dict[str, np.ndarray],
-                joint_targets: np.ndarray) -> None:
+                joint_targets: np.ndarray, *, command: np.ndarray | None = None) -> None:
         """Record the observation at step ``k`` with the action taken."""
-        scene, d, ref = sim.scene, sim.data, sim.ep.reference
+        scene, d, ref = sim.scene, sim.data, sim.sched
         m = scene.rig.model
         # mj_step leaves body poses from before its last integration; bring
         # them (and the CoM quantities) up to the recorded qpos/qvel.
@@ -497,7 +785,7 @@ class EpisodeRunner:
         mujoco.mj_comVel(m, d)
         rec.observe(k, scene, d, sim.contacts)
         rec.action[k] = joint_targets
-        rec.command[k] = ref.velocity[k]
+        rec.command[k] = ref.velocity[k] if command is None else command
         rec.policy_command[k] = self.loco.command[0]
         rec.hands_closed[k] = state.hands_closed
         rec.phase[k] = ph

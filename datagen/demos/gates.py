@@ -6,11 +6,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datagen.demos.episode import PHASE_ID, EpisodeResult
+from datagen.demos.episode import PHASE_ID, PHASES, EpisodeResult
 from datagen.demos.recipe import GateSpec
 from datagen.sim.rotations import tilt_of
 
-CARRY_PHASES = (PHASE_ID["lift"], PHASE_ID["carry"], PHASE_ID["place"])
+CARRY_PHASES = tuple(PHASE_ID[p] for p in ("lift", "carry", "approach_place", "align_place",
+                                            "place"))
 
 
 @dataclass(frozen=True)
@@ -19,41 +20,57 @@ class GateResult:
     value: float
     bound: float
     passed: bool
+    phase: str = ""  # the phase where the figure was worst ("" for whole-episode figures)
 
     def reason(self) -> str:
         return f"{self.name} {self.value:.4g} exceeds {self.bound:.4g}"
 
 
-def _check(name: str, value: float, bound: float, *, lower: bool = False) -> GateResult:
+def _check(name: str, value: float, bound: float, *, lower: bool = False,
+           phase: str = "") -> GateResult:
     ok = bool(np.isfinite(value)) and (value >= bound if lower else value <= bound)
-    return GateResult(name, float(value), float(bound), ok)
+    return GateResult(name, float(value), float(bound), ok, phase)
+
+
+def _worst(phase: np.ndarray, values: np.ndarray, *, lowest: bool = False,
+           where: np.ndarray | None = None) -> tuple[float, str]:
+    """The worst of per-frame ``values`` (over ``where``) and the phase it fell in."""
+    idx = np.arange(len(values)) if where is None else np.flatnonzero(where)
+    if not len(idx):
+        return 0.0, ""
+    v = values[idx]
+    i = idx[int(np.argmin(v) if lowest else np.argmax(v))]
+    return float(values[i]), PHASES[int(phase[i])]
 
 
 def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarray,
              place_pose: np.ndarray | None = None) -> list[GateResult]:
     f = result.frames
     n = len(f["timestamp"])
-    planned = result.plan.steps
     phase = f["phase"]
     carry = np.isin(phase, CARRY_PHASES)
     gates: list[GateResult] = []
     numeric = [v for k, v in f.items() if isinstance(v, np.ndarray) and v.dtype.kind == "f"]
-    finite = all(np.isfinite(v).all() for v in numeric) and n == planned
+    finite = all(np.isfinite(v).all() for v in numeric) and (
+        result.completed or result.early_stop is not None)
     gates.append(GateResult("non_finite_state", 0.0 if finite else 1.0, 0.0, finite))
-    gates.append(_check("min_pelvis_height", float(f["root_pose"][:, 2].min()),
-                        bounds.min_pelvis_height, lower=True))
-    tilt = tilt_of(f["anchor_pose"][:, 3:])
-    gates.append(_check("max_torso_tilt", float(tilt.max()), bounds.max_torso_tilt))
+    v, ph = _worst(phase, f["root_pose"][:, 2], lowest=True)
+    gates.append(_check("min_pelvis_height", v, bounds.min_pelvis_height, lower=True, phase=ph))
+    v, ph = _worst(phase, tilt_of(f["anchor_pose"][:, 3:]))
+    gates.append(_check("max_torso_tilt", v, bounds.max_torso_tilt, phase=ph))
     closed = f["hands_closed"].astype(bool)
     weld = f["weld"][closed] if closed.any() else np.zeros((1, 2))
     gates.append(_check("p95_weld_error", float(np.percentile(weld[:, 0], 95)),
                         bounds.max_weld_error))
     gates.append(_check("p95_weld_angle", float(np.percentile(weld[:, 1], 95)),
                         bounds.max_weld_angle))
-    gates.append(_check("max_object_robot_penetration", float(f["penetration"].max()),
-                        bounds.max_object_robot_penetration))
-    gates.append(_check("object_floor_frames", float(f["object_floor"][carry].sum()),
-                        bounds.max_object_floor_frames))
+    v, ph = _worst(phase, f["penetration"])
+    gates.append(_check("max_object_robot_penetration", v,
+                        bounds.max_object_robot_penetration, phase=ph))
+    floor = f["object_floor"] & carry
+    gates.append(_check("object_floor_frames", float(floor.sum()),
+                        bounds.max_object_floor_frames,
+                        phase=PHASES[int(phase[np.argmax(floor)])] if floor.any() else ""))
     sat = np.abs(f["torque"]) >= 0.99 * effort_limit
     gates.append(_check("max_torque_saturation", float(sat.mean(axis=0).max()),
                         bounds.max_torque_saturation))
@@ -68,16 +85,19 @@ def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarra
             slides.append(v)
     slide = float(np.mean(np.concatenate(slides))) if slides else 0.0
     gates.append(_check("mean_foot_slide", slide, bounds.max_foot_slide))
-    ik = f["ik_error"][carry] if carry.any() else f["ik_error"]
-    gates.append(_check("max_ik_error", float(ik.max()) if len(ik) else 0.0, bounds.max_ik_error))
+    v, ph = _worst(phase, f["ik_error"], where=carry if carry.any() else None)
+    gates.append(_check("max_ik_error", v, bounds.max_ik_error, phase=ph))
     palm = np.linalg.norm(f["hand_poses"][:, [0, 1, 2, 7, 8, 9]].reshape(n, 2, 3)
                           - f["targets"][:, [0, 1, 2, 7, 8, 9]].reshape(n, 2, 3), axis=2)
     gates.append(_check("mean_palm_tracking_error", float(palm[carry].mean() if carry.any()
                                                           else palm.mean()),
                         bounds.max_palm_tracking_error))
-    if place_pose is not None:
+    if place_pose is not None and result.early_stop is None:
         err = float(np.linalg.norm(f["object_pose"][-1, :3] - place_pose))
-        gates.append(_check("place_error", err, bounds.max_place_error))
+        gates.append(_check("place_error", err, bounds.max_place_error, phase="release"))
+    if result.early_stop is not None:
+        s = result.early_stop
+        gates.append(GateResult(s.name, s.value, s.bound, False, s.phase))
     return gates
 
 
@@ -87,3 +107,8 @@ def figures(gates: list[GateResult]) -> dict[str, float]:
 
 def failures(gates: list[GateResult]) -> list[str]:
     return [g.reason() for g in gates if not g.passed]
+
+
+def failed_phases(gates: list[GateResult]) -> dict[str, str]:
+    """Each failed gate's name and the phase it failed in ("" for a whole-episode figure)."""
+    return {g.name: g.phase for g in gates if not g.passed}

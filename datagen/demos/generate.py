@@ -140,7 +140,10 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         "gates": gates_mod.figures(gate_list),
         "min_support_margin": float(np.nanmin(f["support_margin"])),
         "path_end_error": float(np.linalg.norm(f["root_pose"][-1, :2]
-                                               - ep.reference.pose[-1, :2])),
+                                               - f["ref_pose"][-1, :2])),
+        "phases": res.phase_times,
+        "rejected_phases": gates_mod.failed_phases(gate_list),
+        "figures": res.figures,
         "critical_mass": crit,
         "critical_mass_frames_used": used,
         "sim_wall_s": res.wall_s,
@@ -168,6 +171,27 @@ def _pool_init() -> None:
 
 
 # -- main side --------------------------------------------------------------------
+def placement_accuracy(infos: list[dict]) -> dict[str, float] | None:
+    """Mean, median and 95th percentile of the place error (m) over episodes that
+    have one; None when none has."""
+    errs = [i["gates"]["place_error"] for i in infos if "place_error" in i.get("gates", {})]
+    if not errs:
+        return None
+    return {"episodes": len(errs), "mean": float(np.mean(errs)),
+            "median": float(np.median(errs)), "p95": float(np.percentile(errs, 95))}
+
+
+def rejections_by_phase(infos: list[dict]) -> dict[str, int]:
+    """Rejected attempts counted by ``gate@phase`` (``gate`` for whole-episode figures)."""
+    out: Counter = Counter()
+    for i in infos:
+        if i.get("accepted"):
+            continue
+        for gate, phase in (i.get("rejected_phases") or {}).items():
+            out[f"{gate}@{phase}" if phase else gate] += 1
+    return dict(out)
+
+
 @dataclass
 class Summary:
     out: str
@@ -179,26 +203,42 @@ class Summary:
     wall_s: float
     workers: int
     episodes: list[dict] = field(default_factory=list)
+    by_phase: dict[str, int] = field(default_factory=dict)  # rejections per gate@phase
+    placement: dict[str, float] | None = None  # placement_accuracy of the accepted episodes
 
     @property
     def real_time_factor(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
+    @property
+    def acceptance_rate(self) -> float:
+        n = self.accepted + self.rejected
+        return self.accepted / n if n else 0.0
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("episodes")
         d["real_time_factor"] = self.real_time_factor
+        d["acceptance_rate"] = self.acceptance_rate
         d["view_command"] = f"haul view {self.out}"
         return d
 
     def text(self) -> str:
         lines = [
-            f"haul generate: {self.accepted} episodes accepted, {self.rejected} rejected, "
+            f"haul generate: {self.accepted} episodes accepted, {self.rejected} rejected "
+            f"({100 * self.acceptance_rate:.0f} % of attempts accepted), "
             f"{self.frames} frames ({self.sim_s:.0f} s simulated) in {self.wall_s:.1f} s "
             f"({self.real_time_factor:.1f}x real time, {self.workers} worker(s))",
         ]
+        if self.placement:
+            p = self.placement
+            lines.append(f"  placement error: mean {100 * p['mean']:.1f} cm, median "
+                         f"{100 * p['median']:.1f} cm, p95 {100 * p['p95']:.1f} cm "
+                         f"({p['episodes']} episodes)")
         for reason, n in sorted(self.reasons.items(), key=lambda x: -x[1]):
             lines.append(f"  rejected {n}x: {reason}")
+        for where, n in sorted(self.by_phase.items(), key=lambda x: -x[1]):
+            lines.append(f"  rejected {n}x by phase: {where}")
         lines.append(f"  dataset: {self.out}")
         lines.append(f"  view it: haul view {self.out}")
         return "\n".join(lines)
@@ -614,7 +654,11 @@ def generate(
     final = accepted_sorted()
     wall = time.perf_counter() - t0
     rejected = sum(1 for r in results.values() if not r["accepted"])
+    by_phase = rejections_by_phase(list(results.values()))
+    placement = placement_accuracy(final)
     stats = {"accepted": len(final), "rejected": rejected, "reasons": dict(reasons),
+             "rejections_by_phase": by_phase, "placement": placement,
+             "acceptance_rate": len(final) / max(len(final) + rejected, 1),
              "wall_s": wall, "workers": workers, "executor": executor.kind}
     try:
         publish(recipe, out, work, final, target=target, stats=stats)
@@ -631,4 +675,4 @@ def generate(
     sim_s = sum(i["duration_s"] for i in final)
     return Summary(out=str(out), accepted=len(final), rejected=rejected, reasons=dict(reasons),
                    frames=sum(i["frames"] for i in final), sim_s=sim_s, wall_s=wall,
-                   workers=workers, episodes=final)
+                   workers=workers, episodes=final, by_phase=by_phase, placement=placement)

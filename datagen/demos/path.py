@@ -197,3 +197,37 @@ def plan(segments: list[Segment], *, start: tuple[float, float, float], dt: floa
 
 def describe(segments: list[Segment]) -> str:
     return ", ".join(s.describe() for s in segments if s.type != "stand") or "stand"
+
+
+def approach(start: tuple[float, float, float], goal: tuple[float, float, float], *,
+             speed: float, dt: float, yaw_rate: float = 0.3) -> Reference:
+    """A reference from the measured pose ``start`` to ``goal`` (x, y, yaw, world):
+    position and heading on one minimum-jerk profile, so the robot side-steps and
+    turns as it walks and arrives at rest; ``speed`` and ``yaw_rate`` bound the
+    mean rates."""
+    p0, p1 = np.asarray(start, float), np.asarray(goal, float)
+    delta = p1 - p0
+    delta[2] = (delta[2] + np.pi) % (2 * np.pi) - np.pi
+    dist = float(np.linalg.norm(delta[:2]))
+    duration = max(dist / speed, abs(delta[2]) / yaw_rate, 1.0)
+    n = max(int(np.ceil(duration / dt)), 2)
+    tau = np.arange(1, n + 1) / n
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / (n * dt)
+    pose = p0 + s[:, None] * delta
+    vw = ds[:, None] * delta  # world-frame rates
+    c, sn = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    vel = np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1], vw[:, 2]], 1)
+    return Reference(np.arange(n) * dt, vel, pose, np.zeros(n, dtype=int))
+
+
+def reanchor(pose: np.ndarray, planned: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """Poses (N, 3) moved rigidly so that the pose ``planned`` lands on ``measured``."""
+    dyaw = float(measured[2] - planned[2])
+    c, s = np.cos(dyaw), np.sin(dyaw)
+    rel = pose[:, :2] - planned[:2]
+    out = pose.copy()
+    out[:, 0] = measured[0] + c * rel[:, 0] - s * rel[:, 1]
+    out[:, 1] = measured[1] + s * rel[:, 0] + c * rel[:, 1]
+    out[:, 2] = pose[:, 2] + dyaw
+    return out

@@ -32,6 +32,12 @@ TASK_MODES = ("start-grasped", "pick-and-place")
 PATH_MODES = ("segments", "random")
 RECIPES_DIR = Path(__file__).resolve().parents[2] / "datasets"
 DEFAULT_RECIPE = RECIPES_DIR / "scaffold_frame_carry.toml"
+# The lowest grasp-midpoint height on a rack the G1 reaches without crouching:
+# the locomotion policy has no height command, so the pelvis stays at ~0.76 m
+# and only the arms reach down (measured with the episode runner, see
+# datagen/README.md). Picking from lower, or from the floor, needs a crouching
+# lower-body policy.
+MIN_RACK_HEIGHT = 0.78
 
 
 
@@ -111,14 +117,36 @@ class TaskSpec:
     release: float = 0.5  # s holding after the hands open
     retreat_distance: float = 0.3  # m stepped back after the release
     end_stand: float = 1.0  # s
+    # Grasp-midpoint heights on the pick and place racks (m above the floor),
+    # sampled per episode; left out, the rack holds the object lift_height
+    # below its carry pose.
+    pick_height: tuple[float, float] | None = None
+    place_height: tuple[float, float] | None = None
+    # The place rack's pose relative to where the planned path arrives: a
+    # sideways shift (m, left +) and a turn (degrees, left +), sampled per episode.
+    place_lateral: tuple[float, float] = (0.0, 0.0)
+    place_yaw_deg: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.mode not in TASK_MODES:
             raise RecipeError(f"task.mode {self.mode!r} is not one of {', '.join(TASK_MODES)}")
+        ranges = ("pick_height", "place_height", "place_lateral", "place_yaw_deg")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name != "mode" and not v >= 0:
+            if f.name != "mode" and f.name not in ranges and not v >= 0:
                 raise RecipeError(f"task.{f.name} must be >= 0, got {v}")
+        for name in ("pick_height", "place_height"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if v[0] < MIN_RACK_HEIGHT:
+                raise RecipeError(
+                    f"task.{name} {list(v)} goes below {MIN_RACK_HEIGHT} m, the lowest grasp "
+                    "height the G1 reaches without crouching (its locomotion policy has no "
+                    f"height command); raise it to >= {MIN_RACK_HEIGHT}")
+            _range(f"task.{name}", v, MIN_RACK_HEIGHT, 1.2)
+        _range("task.place_lateral", self.place_lateral, -0.5, 0.5)
+        _range("task.place_yaw_deg", self.place_yaw_deg, -45.0, 45.0)
         if not 0.05 <= self.approach_speed <= 0.6:
             raise RecipeError(f"task.approach_speed must be in [0.05, 0.6], got {self.approach_speed}")
 
@@ -183,6 +211,13 @@ class GateSpec:
     # stand holds it (a thin frame set on edge may lean in the rack, which
     # moves its origin a few centimetres; falling off moves it tens).
     max_place_error: float = 0.15
+    # Pick-and-place, checked as the attempt runs (a failure ends it there):
+    # each palm must close within 4 cm of its grasp frame, the lift must raise
+    # the object by at least half the planned height, and after the alignment
+    # the held object's grasp midpoint must be within 3 cm of the pre-place pose.
+    max_grasp_offset: float = 0.04
+    min_lift_fraction: float = 0.5
+    max_preplace_error: float = 0.03
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
