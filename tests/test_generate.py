@@ -190,19 +190,22 @@ def test_pick_and_place_puts_the_object_on_the_second_stand(tmp_path):
     text = load_recipe(ROOT / "datasets" / "scaffold_frame_pick_place.toml").source.replace(
         'mode = "random"', 'mode = "segments"\nsegments = [{type = "walk", distance = 1.0, '
         'speed = 0.4}]')
-    # A thin frame set on edge can topple out of the rack; the place gate
-    # rejects those, so look for an accepted one among a few seeds.
-    accepted = None
-    for attempt in range(6):
-        info = run_attempt(text, "pp", attempt, str(tmp_path))
-        if info["accepted"]:
-            accepted = info
-            break
-        assert any(r.split()[0] in ("place_error", "max_ik_error") for r in info["reasons"])
-    assert accepted is not None, "no pick-and-place episode passed the gates in 6 seeds"
+    accepted = run_attempt(text, "pp", 0, str(tmp_path))
+    assert accepted["accepted"], accepted["reasons"]
     g = accepted["gates"]
-    assert g["place_error"] < 0.15
+    # Closed-loop approach and alignment: centimetres, against the 15-cm gate.
+    assert g["place_error"] < 0.05
+    assert accepted["figures"]["preplace_error"] < 0.03
     assert "set it down on a second stand" in accepted["task"]
+    phases = accepted["phases"]
+    names = [p["phase"] for p in phases]
+    assert names[:4] == ["settle", "approach", "align", "reach"]
+    assert names.index("approach_place") < names.index("align_place") < names.index("place")
+    starts = [p["start_s"] for p in phases]
+    assert all(b > a for a, b in zip(starts, starts[1:], strict=False))
+    assert all(p["end_s"] > p["start_s"] for p in phases)
+    assert all(a["end_s"] == b["start_s"] for a, b in zip(phases, phases[1:], strict=False))
+    assert phases[-1]["end_s"] == pytest.approx(accepted["duration_s"], abs=1e-6)
     df = pd.read_parquet(next(tmp_path.rglob("data/**/*.parquet")))
     closed = np.array([np.ravel(x)[0] for x in df["observation.hand_state"]])
     # Hands open, close for the carry, and open again.

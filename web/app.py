@@ -90,6 +90,7 @@ class Viewer(Served):
         self._last_cam_t = 0.0
         self._cam_anchor: np.ndarray | None = None
         self.shown: _Shown | None = None
+        self.phases: list[tuple[str, int, int]] = []
         self.plots: list[Plot] = []
         self._restart_clock()
 
@@ -131,6 +132,11 @@ class Viewer(Served):
         with gui.add_folder("Playback"):
             self.gui["frame"] = gui.add_slider("frame", min=0, max=1, step=1, initial_value=0)
             self.gui["time"] = gui.add_markdown("")
+            # The task script's phases along the timeline, the current one in bold;
+            # picking one jumps to its start.
+            self.gui["phases"] = gui.add_markdown("")
+            self.gui["phase_jump"] = gui.add_dropdown("jump to phase", options=["-"],
+                                                      initial_value="-")
             self.gui["play"] = gui.add_button("play", icon=None)
             with gui.add_folder("step", expand_by_default=True):
                 self.gui["back"] = gui.add_button("◀ frame")
@@ -155,6 +161,7 @@ class Viewer(Served):
 
         self.gui["episode"].on_update(lambda _: self._on_episode())
         self.gui["frame"].on_update(lambda _: self._on_slider())
+        self.gui["phase_jump"].on_update(lambda _: self._on_phase_jump())
         self.gui["play"].on_click(lambda _: self.toggle_play())
         self.gui["back"].on_click(lambda _: self.step(-1))
         self.gui["fwd"].on_click(lambda _: self.step(1))
@@ -190,6 +197,15 @@ class Viewer(Served):
         i = int(label.split(" ", 1)[0].lstrip("#"))
         if i != self.episode_index:
             self.load_episode(i)
+
+    def _on_phase_jump(self) -> None:
+        if self._syncing or self.shown is None:
+            return
+        value = self.gui["phase_jump"].value
+        for i, (name, a, _) in enumerate(self.phases):
+            if value == f"{i + 1}. {name}":
+                self.set_frame(min(a, self.n_frames - 1))
+                return
 
     def _on_slider(self) -> None:
         if self._syncing:
@@ -281,6 +297,14 @@ class Viewer(Served):
             finally:
                 self._syncing = False
             self.gui["info"].content = self._episode_markdown(ep)
+            self.phases = phase_runs(ep)
+            self._syncing = True
+            try:
+                options = ["-"] + [f"{i + 1}. {n}" for i, (n, _, _) in enumerate(self.phases)]
+                self.gui["phase_jump"].options = options
+                self.gui["phase_jump"].value = "-"
+            finally:
+                self._syncing = False
             self._rebuild_plots()
             self.frame = -1
             self._cam_anchor = None
@@ -358,6 +382,7 @@ class Viewer(Served):
                     self._syncing = False
                 self.gui["time"].content = (f"t = {k / self.store.fps:.2f} s "
                                             f"/ {(n - 1) / self.store.fps:.2f} s")
+                self.gui["phases"].content = phase_timeline(self.phases, k, self.store.fps)
                 now = time.perf_counter()
                 if not from_playback or now - self._last_plot_t >= PLOT_PERIOD_S:
                     self._last_plot_t = now
@@ -485,3 +510,32 @@ class Viewer(Served):
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.stop_server()
+
+
+def phase_runs(ep: Episode) -> list[tuple[str, int, int]]:
+    """The episode's task-script phases as (name, first frame, one past the last):
+    from the per-episode phase times haul records, else from the recorded phase
+    ids (named by number) of a dataset without them."""
+    fps = ep.fps
+    times = ep.meta.get("phases")
+    if isinstance(times, list) and times:
+        return [(str(p["phase"]), int(round(float(p["start_s"]) * fps)),
+                 int(round(float(p["end_s"]) * fps))) for p in times]
+    ids = ep.get("observation.task_phase")
+    if ids is None or not len(ids):
+        return []
+    ids = np.asarray(ids).reshape(len(ids), -1)[:, 0]
+    cuts = np.flatnonzero(np.diff(ids)) + 1
+    starts = np.concatenate([[0], cuts]).astype(int)
+    ends = np.concatenate([cuts, [len(ids)]]).astype(int)
+    return [(f"phase {int(ids[a])}", int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
+
+
+def phase_timeline(phases: list[tuple[str, int, int]], k: int, fps: float) -> str:
+    """One markdown line of the phases and their start times, the one holding
+    frame ``k`` in bold."""
+    parts = []
+    for name, a, b in phases:
+        text = f"{name} {a / fps:.1f} s"
+        parts.append(f"**▶ {text}**" if a <= k < b else text)
+    return " · ".join(parts)

@@ -53,6 +53,23 @@ def _stats(values: list[float]) -> dict:
     return {"min": float(v.min()), "mean": float(v.mean()), "max": float(v.max())}
 
 
+def placement_accuracy(episodes: list[dict]) -> dict[str, float] | None:
+    """Mean, median and 95th percentile of the place error (m) over the episodes
+    (per-episode facts) that have one; None when none has (no pick-and-place)."""
+    errs = [e["gates"]["place_error"] for e in episodes
+            if "place_error" in (e.get("gates") or {})]
+    if not errs:
+        return None
+    return {"episodes": len(errs), "mean": float(np.mean(errs)),
+            "median": float(np.median(errs)), "p95": float(np.percentile(errs, 95))}
+
+
+def placement_text(p: dict[str, float]) -> str:
+    """One line of :func:`placement_accuracy`'s figures, in centimetres."""
+    return (f"placement error: mean {100 * p['mean']:.1f} cm, median {100 * p['median']:.1f} cm, "
+            f"p95 {100 * p['p95']:.1f} cm ({p['episodes']} episodes)")
+
+
 def dataset_info(path: str | Path) -> dict:
     """Summary of a dataset: sizes, objects, masses, tasks, gate figures, versions."""
     ds = open_dataset(path)
@@ -98,6 +115,7 @@ def dataset_info(path: str | Path) -> dict:
         "objects": objects,
         "masses_kg": _stats([e.get("nominal_mass") for e in he]),
         "gates": gates,
+        "placement_m": placement_accuracy(he),
         "recipe": {k: ds.haul.get("recipe", {}).get(k) for k in ("name", "digest")}
         if ds.haul.get("recipe") else None,
         "seed": ds.haul.get("seed"),
@@ -140,6 +158,8 @@ def info_text(doc: dict) -> str:
             f"    {name}: {o['episodes']} episodes, mass {_fmt(o['mass_kg']['min'], '', 2)}.."
             f"{_fmt(o['mass_kg']['max'], ' kg', 2)}, smallest support margin "
             f"{_fmt(o['min_support_margin_m'], ' m')}, critical mass {crit}")
+    if doc.get("placement_m"):
+        lines.append("  " + placement_text(doc["placement_m"]))
     if doc["gates"]:
         lines.append("  gate figures (min / mean / max over episodes):")
         for g, s in doc["gates"].items():

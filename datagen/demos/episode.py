@@ -26,7 +26,7 @@ from datagen.demos.path import (
     random_segments,
     reanchor,
 )
-from datagen.demos.recipe import Recipe
+from datagen.demos.recipe import MIN_RACK_HEIGHT, Recipe
 from datagen.sim import g1
 from datagen.sim.command_tracking import CommandTracker
 from datagen.sim.ik import BimanualIK, IKConfig, pose_matrix
@@ -69,6 +69,7 @@ ALIGN_PHASES = ("align", "align_place")
 # The lifted load must clear the rack's rails before the robot backs away.
 LIFT_CLEARANCE = RAIL_HEIGHT + 0.02
 _SHIFT_STEPS = 40  # control steps the hands take to put the load over the place rack
+_READY_BACK, _READY_UP = 0.10, 0.05  # m: the ready hands behind and above the pre-grasp
 _HELD_PHASES = ("lift", "carry", "approach_place", "align_place", "place")
 # Palm poses of the default arm pose, in the heading frame (z from the floor):
 # the "free hands" target before a grasp and after a release.
@@ -210,6 +211,11 @@ def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, 
                     f"carry height {hands[2]:.3f} m; the load must rise {LIFT_CLEARANCE:.2f} m "
                     "to clear the rack's rails: lower task.pick_height/place_height or raise "
                     "carry.hands")
+            if h < MIN_RACK_HEIGHT:
+                raise DemoError(
+                    f"a rack grasp height of {h:.3f} m is below {MIN_RACK_HEIGHT} m, the lowest "
+                    "the G1 reaches without crouching (its locomotion policy has no height "
+                    "command): set task.pick_height/place_height, or carry.hands higher")
             heights.append(h)
         lateral = float(rng.uniform(*t.place_lateral))
         dyaw = float(np.radians(rng.uniform(*t.place_yaw_deg)))
@@ -659,8 +665,13 @@ class EpisodeRunner:
                  hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:
         """The palm targets of phase ``name`` at progress ``tau`` through it."""
         mode = sim.ep.mode
-        if name in ("settle", "approach", "align") and mode == "pick-and-place":
+        if name == "settle" and mode == "pick-and-place":
             return self._free_targets(hp, hq)
+        if name in ("approach", "align"):
+            # Walking up, the hands rise from the free pose to a ready pose
+            # behind and above the grasps, clear of the rack's rails.
+            w = _smooth(2 * tau) if name == "approach" else 1.0
+            return _blend(self._free_targets(hp, hq), self._ready_targets(sim, hp, hq), w)
         if name == "reach":
             return self._reach_targets(sim, state, tau, hp, hq)
         if name == "close":
@@ -693,6 +704,20 @@ class EpisodeRunner:
         if tau < 0.6:
             return _blend(state.reach_from, pre, _smooth(tau / 0.6))
         return _blend(pre, grasp, _smooth((tau - 0.6) / 0.4))
+
+    def _ready_targets(self, sim: _EpisodeSim, hp: np.ndarray,
+                       hq: np.ndarray) -> dict[str, np.ndarray]:
+        """The palms on the grasps of the object as it rests on the pick rack,
+        seen from where the robot stands now, pulled back and raised."""
+        ep = sim.ep
+        rest = np.array([ep.carry_pos[0], ep.carry_pos[1], ep.rest_poses[0][0][2]])
+        targets = self._object_palm_targets(sim.build, *_compose(hp, hq, rest, ep.carry_quat),
+                                            None)
+        shift = quat_rotate(hq, np.array([-(self.recipe.task.pregrasp_offset + _READY_BACK),
+                                          0.0, _READY_UP]))
+        for s_ in SIDES:
+            targets[s_][:3, 3] += shift
+        return targets
 
     def _carry_targets(self, sim: _EpisodeSim, state: PhaseState, name: str, tau: float,
                        hp: np.ndarray, hq: np.ndarray) -> dict[str, np.ndarray]:

@@ -85,7 +85,8 @@ def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarra
             slides.append(v)
     slide = float(np.mean(np.concatenate(slides))) if slides else 0.0
     gates.append(_check("mean_foot_slide", slide, bounds.max_foot_slide))
-    v, ph = _worst(phase, f["ik_error"], where=carry if carry.any() else None)
+    # Reaching for a grasp is not gated: an attempt stopped before the lift has none.
+    v, ph = _worst(phase, f["ik_error"], where=carry)
     gates.append(_check("max_ik_error", v, bounds.max_ik_error, phase=ph))
     palm = np.linalg.norm(f["hand_poses"][:, [0, 1, 2, 7, 8, 9]].reshape(n, 2, 3)
                           - f["targets"][:, [0, 1, 2, 7, 8, 9]].reshape(n, 2, 3), axis=2)

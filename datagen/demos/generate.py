@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.dataset.provenance import HAUL_FORMAT, REPO_PREFIX, package_versions
+from datagen.dataset.validate import placement_accuracy, placement_text
 from datagen.demos.errors import DemoError
 from datagen.demos.recipe import Recipe, parse_recipe, recipe_summary
 
@@ -171,16 +172,6 @@ def _pool_init() -> None:
 
 
 # -- main side --------------------------------------------------------------------
-def placement_accuracy(infos: list[dict]) -> dict[str, float] | None:
-    """Mean, median and 95th percentile of the place error (m) over episodes that
-    have one; None when none has."""
-    errs = [i["gates"]["place_error"] for i in infos if "place_error" in i.get("gates", {})]
-    if not errs:
-        return None
-    return {"episodes": len(errs), "mean": float(np.mean(errs)),
-            "median": float(np.median(errs)), "p95": float(np.percentile(errs, 95))}
-
-
 def rejections_by_phase(infos: list[dict]) -> dict[str, int]:
     """Rejected attempts counted by ``gate@phase`` (``gate`` for whole-episode figures)."""
     out: Counter = Counter()
@@ -231,10 +222,7 @@ class Summary:
             f"({self.real_time_factor:.1f}x real time, {self.workers} worker(s))",
         ]
         if self.placement:
-            p = self.placement
-            lines.append(f"  placement error: mean {100 * p['mean']:.1f} cm, median "
-                         f"{100 * p['median']:.1f} cm, p95 {100 * p['p95']:.1f} cm "
-                         f"({p['episodes']} episodes)")
+            lines.append("  " + placement_text(self.placement))
         for reason, n in sorted(self.reasons.items(), key=lambda x: -x[1]):
             lines.append(f"  rejected {n}x: {reason}")
         for where, n in sorted(self.by_phase.items(), key=lambda x: -x[1]):

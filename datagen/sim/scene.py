@@ -20,9 +20,19 @@ STAND_TOP_THICKNESS = 0.03
 STAND_MARGIN = 0.03  # m of stand top beyond the object's footprint
 # A rack's rails on either side (along x) of the object's footprint keep a
 # thin upright load (a frame on its edge) from toppling once set down; they
-# are lower than the lift height, so the lifted load clears them.
+# are lower than the lift height, so the lifted load clears them. They rise a
+# third of the load's height, at most RAIL_HEIGHT, so the hands reaching for a
+# low load (a board on edge) pass over them; a load under RAIL_MIN_LOAD tall
+# (a tube lying flat) gets none: a hand closing round it would hit them.
 RAIL_HEIGHT = 0.12
+RAIL_SHARE = 1 / 3
+RAIL_MIN_LOAD = 0.1
 RAIL_GAP = 0.03
+# The top leaves the hands' stations free: a hand closing round a bar that
+# lies on the top (a tube) would otherwise meet the top. It becomes two pads
+# when at least MIN_PAD of top is left at each end.
+HAND_CLEARANCE = 0.06
+MIN_PAD = 0.05
 
 
 @dataclass
@@ -31,16 +41,20 @@ class StandSpec:
     top_center: np.ndarray  # world (3,), centre of the top face
     half_size: np.ndarray  # (2,) half extents of the top in x, y (stand frame)
     yaw: float
+    rail_height: float = RAIL_HEIGHT  # m above the top; 0 for no rails
+    gap_half: float = 0.0  # m: half-width (along y) of the top's gap between two pads
 
     def to_dict(self) -> dict:
         return {"name": self.name, "top_center": self.top_center.tolist(),
-                "half_size": self.half_size.tolist(), "yaw": self.yaw}
+                "half_size": self.half_size.tolist(), "yaw": self.yaw,
+                "rail_height": self.rail_height, "gap_half": self.gap_half}
 
     @classmethod
     def from_dict(cls, d: dict) -> StandSpec:
         """The inverse of ``to_dict`` (as stored in ``meta/haul_episodes.jsonl``)."""
         return cls(str(d["name"]), np.asarray(d["top_center"], float),
-                   np.asarray(d["half_size"], float), float(d["yaw"]))
+                   np.asarray(d["half_size"], float), float(d["yaw"]),
+                   float(d.get("rail_height", RAIL_HEIGHT)), float(d.get("gap_half", 0.0)))
 
 
 def stand_for(name: str, build, rest_pos: np.ndarray, rest_quat: np.ndarray) -> StandSpec:
@@ -48,6 +62,8 @@ def stand_for(name: str, build, rest_pos: np.ndarray, rest_quat: np.ndarray) -> 
     pts = build.visual_mesh.vertices
     world = rest_pos + quat_rotate(np.broadcast_to(rest_quat, (len(pts), 4)), pts)
     bottom = float(world[:, 2].min())
+    tall = float(world[:, 2].max()) - bottom
+    rails = min(RAIL_HEIGHT, RAIL_SHARE * tall) if tall >= RAIL_MIN_LOAD else 0.0
     yaw = 2 * np.arctan2(rest_quat[3], rest_quat[0])
     c, s = np.cos(-yaw), np.sin(-yaw)
     local = (world[:, :2] - rest_pos[:2]) @ np.array([[c, s], [-s, c]])
@@ -58,7 +74,13 @@ def stand_for(name: str, build, rest_pos: np.ndarray, rest_quat: np.ndarray) -> 
     cw, sw = np.cos(yaw), np.sin(yaw)
     center_xy = rest_pos[:2] + np.array([cw * center_local[0] - sw * center_local[1],
                                          sw * center_local[0] + cw * center_local[1]])
-    return StandSpec(name, np.array([center_xy[0], center_xy[1], bottom]), half, float(yaw))
+    grasps = np.array([rest_pos + quat_rotate(rest_quat, build.grasp_frames[k][0])
+                       for k in ("left", "right")])
+    grasp_y = ((grasps[:, :2] - rest_pos[:2]) @ np.array([[c, s], [-s, c]]))[:, 1]
+    gap = float(np.abs(grasp_y - center_local[1]).max()) + HAND_CLEARANCE
+    gap = gap if half[1] - gap >= MIN_PAD else 0.0
+    return StandSpec(name, np.array([center_xy[0], center_xy[1], bottom]), half, float(yaw),
+                     rails, gap)
 
 
 def add_stand(spec: mujoco.MjSpec, stand: StandSpec) -> None:
@@ -67,19 +89,23 @@ def add_stand(spec: mujoco.MjSpec, stand: StandSpec) -> None:
         name=stand.name, pos=[stand.top_center[0], stand.top_center[1], 0.0],
         quat=yaw_quat(stand.yaw))
     h = float(stand.top_center[2])
-    top = body.add_geom()
-    top.name = f"{stand.name}/top"
-    top.type = mujoco.mjtGeom.mjGEOM_BOX
-    top.size = [stand.half_size[0], stand.half_size[1], STAND_TOP_THICKNESS / 2]
-    top.pos = [0, 0, h - STAND_TOP_THICKNESS / 2]
-    top.rgba = [0.55, 0.4, 0.25, 1]
-    for i, x in enumerate((-1, 1)):
+    hx, hy, gap = float(stand.half_size[0]), float(stand.half_size[1]), stand.gap_half
+    pads = [(0.0, hy)] if gap <= 0 else [(-(hy + gap) / 2, (hy - gap) / 2),
+                                         ((hy + gap) / 2, (hy - gap) / 2)]
+    for i, (y, half_y) in enumerate(pads):
+        top = body.add_geom()
+        top.name = f"{stand.name}/top" if len(pads) == 1 else f"{stand.name}/top{i}"
+        top.type = mujoco.mjtGeom.mjGEOM_BOX
+        top.size = [hx, half_y, STAND_TOP_THICKNESS / 2]
+        top.pos = [0, y, h - STAND_TOP_THICKNESS / 2]
+        top.rgba = [0.55, 0.4, 0.25, 1]
+    for i, x in enumerate((-1, 1) if stand.rail_height > 0 else ()):
         rail = body.add_geom()
         rail.name = f"{stand.name}/rail{i}"
         rail.type = mujoco.mjtGeom.mjGEOM_BOX
-        rail.size = [0.01, stand.half_size[1], RAIL_HEIGHT / 2]
+        rail.size = [0.01, stand.half_size[1], stand.rail_height / 2]
         rail.pos = [x * (stand.half_size[0] - STAND_MARGIN + RAIL_GAP + 0.01), 0,
-                    h + RAIL_HEIGHT / 2]
+                    h + stand.rail_height / 2]
         rail.rgba = [0.5, 0.35, 0.2, 1]
     leg_h = max(h - STAND_TOP_THICKNESS, 0.01)
     for i, y in enumerate((-1, 1)):
