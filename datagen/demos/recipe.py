@@ -34,10 +34,12 @@ RECIPES_DIR = Path(__file__).resolve().parents[2] / "datasets"
 DEFAULT_RECIPE = RECIPES_DIR / "scaffold_frame_carry.toml"
 # The lowest grasp-midpoint height on a rack the G1 reaches without crouching:
 # the locomotion policy has no height command, so the pelvis stays at ~0.76 m
-# and only the arms reach down (measured with the episode runner, see
-# datagen/README.md). Picking from lower, or from the floor, needs a crouching
-# lower-body policy.
-MIN_RACK_HEIGHT = 0.78
+# and only the arms reach down. Measured with the episode runner, hands 0.30-
+# 0.32 m ahead of the pelvis: the scaffold frame closes its hands 2.5 cm off
+# the grasps at 0.76 m and 4.9 cm off at 0.74 m (the 4-cm grasp check fails);
+# the walk board reaches 0.74 m (5.5 cm off at 0.72). Picking from lower, or
+# from the floor, needs a crouching lower-body policy.
+MIN_RACK_HEIGHT = 0.76
 
 
 
