@@ -105,3 +105,26 @@ def test_the_viewer_timeline_shows_the_phases():
     old = Episode(0, 50.0, {"observation.root_pose": np.zeros((5, 7)),
                             "observation.task_phase": ids})
     assert phase_runs(old) == [("phase 0", 0, 3), ("phase 10", 3, 5)]
+
+
+def test_the_summary_gives_acceptance_placement_and_rejections_per_phase():
+    from datagen.dataset.validate import placement_accuracy
+    from datagen.demos.generate import Summary, rejections_by_phase
+
+    infos = [{"accepted": True, "gates": {"place_error": e}} for e in (0.01, 0.02, 0.03, 0.10)]
+    infos += [{"accepted": False, "rejected_phases": {"grasp_offset": "close"}},
+              {"accepted": False, "rejected_phases": {"grasp_offset": "close",
+                                                      "mean_foot_slide": ""}}]
+    p = placement_accuracy(infos)
+    assert p["episodes"] == 4
+    assert p["mean"] == pytest.approx(0.04) and p["median"] == pytest.approx(0.025)
+    assert p["p95"] == pytest.approx(np.percentile([0.01, 0.02, 0.03, 0.10], 95))
+    by_phase = rejections_by_phase(infos)
+    assert by_phase == {"grasp_offset@close": 2, "mean_foot_slide": 1}
+    s = Summary(out="x", accepted=4, rejected=2, reasons={"grasp_offset": 2}, frames=10,
+                sim_s=1.0, wall_s=1.0, workers=1, by_phase=by_phase, placement=p)
+    text = s.text()
+    assert "(67 % of attempts accepted)" in text
+    assert "placement error: mean 4.0 cm, median 2.5 cm" in text
+    assert "rejected 2x by phase: grasp_offset@close" in text
+    assert s.to_dict()["acceptance_rate"] == pytest.approx(4 / 6)
