@@ -44,7 +44,7 @@ def _fmt(x, nd: int = 3) -> str:
 
 
 def card_text(root: Path, *, repo_id: str | None = None) -> str:
-    from datagen.dataset.validate import dataset_info
+    from datagen.dataset.validate import dataset_info, placement_text
     from datagen.dataset.writer import FEATURES
 
     ds = open_dataset(root)
@@ -144,6 +144,8 @@ def card_text(root: Path, *, repo_id: str | None = None) -> str:
         lines.append(f"- quality gates: {gen.get('accepted')} episodes accepted, "
                      f"{gen.get('rejected')} rejected "
                      f"({json.dumps(gen.get('reasons', {}))})")
+    if doc.get("placement_m"):
+        lines.append(f"- {placement_text(doc['placement_m'])}")
     if not haul:
         lines.append("- (no meta/haul.json: provenance unknown)")
     if doc["gates"]:
@@ -157,7 +159,9 @@ def card_text(root: Path, *, repo_id: str | None = None) -> str:
         "", "## Filtering episodes by object or mass", "",
         "`meta/haul_episodes.jsonl` has one JSON object per episode (`episode_index`, "
         "`object`, `build_hash`, `nominal_mass`, `dimensions`, `grasp_frames`, `task`, "
-        "`seed`, `gates`, `min_support_margin`, `critical_mass`, ...). Object builds "
+        "`seed`, `gates`, `min_support_margin`, `critical_mass`, `phases`: the task "
+        "script's phases by name with their start and end times, which "
+        "`observation.task_phase` numbers, ...). Object builds "
         "(meshes, convex hulls, MJCF, USD) are in `meta/objects/<build_hash>/`. Episodes "
         f"without an object (imported motions) have `object` = `\"{NO_OBJECT}\"`; their "
         "object pose features are zeros with an identity quaternion.", "",
