@@ -60,7 +60,7 @@ class Overlay:
     @visible.setter
     def visible(self, v: bool) -> None:
         self.root.visible = bool(v)
-        if v and self.ep is not None and self._k >= 0:
+        if v and self.ep is not None and self._k >= 0 and self.available:
             self._update(self._k)
 
     @property
