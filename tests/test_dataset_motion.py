@@ -11,6 +11,7 @@ from datagen.cli import main
 from datagen.dataset.motion import resample
 from datagen.dataset.reader import open_dataset
 from datagen.dataset.validate import validate
+from datagen.sim import g1
 from datagen.sim.kinematics import body_poses, robot_body_names
 from datagen.sim.rotations import quat_geodesic, quat_normalize, quat_slerp
 
@@ -126,9 +127,132 @@ def test_mjlab_npz_import(short_dataset, tmp_path, capsys):
     assert main(["dataset", "import", str(sorted(out.glob("*.npz"))[1]), "--format",
                  "mjlab-npz", "--out", str(ds)]) == 0
     capsys.readouterr()
-    src = _episode(short_dataset, 1, ["observation.state"])["observation.state"]
-    back = _episode(ds, 0, ["observation.state"])["observation.state"]
-    np.testing.assert_allclose(back, src, atol=1e-5)  # same fps: no resampling
+    obj = ["observation.object_pose", "observation.object_velocity", "observation.hand_state"]
+    src = _episode(short_dataset, 1, ["observation.state", *obj])
+    back = _episode(ds, 0, ["observation.state", *obj])
+    np.testing.assert_allclose(back["observation.state"], src["observation.state"],
+                               atol=1e-5)  # same fps: no resampling
+    # The object and the grip come back as they were recorded.
+    for k in obj:
+        np.testing.assert_allclose(back[k], src[k], atol=1e-6, err_msg=k)
+    assert src["observation.hand_state"].min() == 1.0
+    he = json.loads((ds / "meta" / "haul_episodes.jsonl").read_text().splitlines()[0])
+    assert he["object"] == "scaffold_frame" and he["source_layout"] == "mjlab"
     assert main(["dataset", "import", str(out), "--format", "unitree-csv", "--out",
                  str(tmp_path / "bad")]) == 2
     assert "no .csv files" in capsys.readouterr().err
+
+
+def _holosoma_npz(path, short_dataset, npz, *, perm):
+    """A holosoma-layout motion built from haul's episode 0 and its mjlab export ``npz``:
+    qpos-style joint_pos (T, 36), body 0 world, the object as the scene's last body,
+    joints stored in the order ``perm``, float64."""
+    src = _episode(short_dataset, 0, ["observation.root_pose", "observation.state",
+                                      "observation.root_velocity", "observation.velocity",
+                                      "observation.object_pose",
+                                      "observation.object_velocity"])
+    src = {k: v.astype(np.float64) for k, v in src.items()}
+    z = np.load(npz)
+    n = len(src["observation.state"])
+    op, ov = src["observation.object_pose"], src["observation.object_velocity"]
+    world = {"body_pos_w": np.zeros((n, 1, 3)), "body_quat_w": np.tile([1.0, 0, 0, 0], (n, 1, 1)),
+             "body_lin_vel_w": np.zeros((n, 1, 3)), "body_ang_vel_w": np.zeros((n, 1, 3))}
+    obj = {"body_pos_w": op[:, None, :3], "body_quat_w": op[:, None, 3:],
+           "body_lin_vel_w": ov[:, None, :3], "body_ang_vel_w": ov[:, None, 3:]}
+    bodies = {k: np.concatenate([world[k], z[k].astype(np.float64), obj[k]], axis=1)
+              for k in world}
+    names = np.array(g1.JOINT_NAMES)[perm]
+    np.savez(path, fps=np.array([50.0]),
+             joint_pos=np.concatenate([src["observation.root_pose"],
+                                       src["observation.state"][:, perm]], axis=1),
+             joint_vel=np.concatenate([src["observation.root_velocity"],
+                                       src["observation.velocity"][:, perm]], axis=1),
+             joint_names=names, body_names=np.array(["world", *z["body_names"], "frame_body"]),
+             object_pos_w=op[:, :3], object_quat_w=op[:, 3:], object_lin_vel_w=ov[:, :3],
+             object_ang_vel_w=ov[:, 3:], **bodies)
+    return src
+
+
+def test_holosoma_npz_imports_by_name_and_round_trips_the_object(short_dataset, tmp_path,
+                                                                 capsys):
+    from datagen.dataset.writer import environment_state
+
+    npz = tmp_path / "npz"
+    assert main(["dataset", "export", str(short_dataset), "--format", "mjlab-npz",
+                 "--out", str(npz)]) == 0
+    first = sorted(npz.glob("*.npz"))[0]
+    z = np.load(first)
+    assert list(z["joint_names"]) == list(g1.JOINT_NAMES)
+    assert z["body_pos_w"].shape[1] == len(z["body_names"])
+    perm = np.random.default_rng(0).permutation(g1.NUM_JOINTS)
+    holo = tmp_path / "holosoma" / "motion.npz"
+    holo.parent.mkdir()
+    src = _holosoma_npz(holo, short_dataset, first, perm=perm)
+    h = np.load(holo)
+    assert h["joint_pos"].shape == (len(src["observation.state"]), 36)
+    assert h["joint_vel"].shape[1] == 35 and h["joint_pos"].dtype == np.float64
+
+    ds = tmp_path / "from_holosoma"
+    assert main(["dataset", "import", str(holo), "--format", "mjlab-npz", "--out", str(ds),
+                 "--json"]) == 0
+    capsys.readouterr()
+    assert validate(ds)["ok"]
+    keys = ["observation.state", "observation.root_pose", "observation.object_pose",
+            "observation.object_velocity", "observation.environment_state",
+            "observation.hand_state"]
+    back = _episode(ds, 0, keys)
+    # Joints by name: the permuted columns land back in the G1's order.
+    np.testing.assert_allclose(back["observation.state"], src["observation.state"], atol=1e-6)
+    np.testing.assert_allclose(back["observation.root_pose"], src["observation.root_pose"],
+                               atol=1e-6)
+    np.testing.assert_allclose(back["observation.object_pose"],
+                               src["observation.object_pose"], atol=1e-6)
+    np.testing.assert_allclose(back["observation.object_velocity"],
+                               src["observation.object_velocity"], atol=1e-6)
+    # Held all along in haul, but the file says nothing of the grip: open.
+    assert back["observation.hand_state"].max() == 0.0
+    env = environment_state({"root_pose": src["observation.root_pose"],
+                             "object_pose": src["observation.object_pose"],
+                             "object_vel": src["observation.object_velocity"],
+                             "hands_closed": back["observation.hand_state"]})
+    np.testing.assert_allclose(back["observation.environment_state"], env, atol=1e-5)
+    he = json.loads((ds / "meta" / "haul_episodes.jsonl").read_text().splitlines()[0])
+    assert he["object"] == "frame_body" and he["source_layout"] == "holosoma"
+
+    again = tmp_path / "again"
+    assert main(["dataset", "export", str(ds), "--format", "mjlab-npz", "--out",
+                 str(again)]) == 0
+    capsys.readouterr()
+    z2 = np.load(sorted(again.glob("*.npz"))[0])
+    for k in ("object_pos_w", "object_quat_w", "object_lin_vel_w", "object_ang_vel_w"):
+        np.testing.assert_allclose(z2[k], h[k], atol=1e-6, err_msg=k)
+    assert str(z2["object_name"]) == "frame_body"
+
+
+def test_holosoma_npz_refusals(short_dataset, tmp_path, capsys):
+    npz = tmp_path / "npz"
+    assert main(["dataset", "export", str(short_dataset), "--format", "mjlab-npz",
+                 "--out", str(npz)]) == 0
+    first = sorted(npz.glob("*.npz"))[0]
+    holo = tmp_path / "h.npz"
+    _holosoma_npz(holo, short_dataset, first, perm=np.arange(g1.NUM_JOINTS))
+    z = dict(np.load(holo))
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    cases = {
+        "names.npz": (z | {"joint_names": z["joint_names"][:-1]},
+                      "joint_pos has 36 columns; with 28 joint_names it must have 28"),
+        "renamed.npz": (z | {"joint_names": np.array(["j"] + list(z["joint_names"][1:]))},
+                        "joint_names lacks left_hip_pitch_joint"),
+        "half_object.npz": ({k: v for k, v in z.items() if k != "object_quat_w"},
+                            "has object_pos_w without object_quat_w"),
+        "short_object.npz": (z | {"object_pos_w": z["object_pos_w"][:-1]},
+                             "object_pos_w has shape"),
+    }
+    for name, (arrays, message) in cases.items():
+        np.savez(bad / name, **arrays)
+        assert main(["dataset", "import", str(bad / name), "--format", "mjlab-npz", "--out",
+                     str(tmp_path / f"out_{name}")]) == 2
+        err = capsys.readouterr().err
+        assert message in err, (name, err)
+        assert not (tmp_path / f"out_{name}").exists()

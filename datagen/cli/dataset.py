@@ -119,7 +119,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_validate)
 
-    p = sub.add_parser("export", help="motions as mjlab's tracking npz or Unitree CSV")
+    p = sub.add_parser("export", help="motions as mjlab's tracking npz (the object under "
+                       "holosoma's keys) or Unitree CSV")
     p.add_argument("dir")
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--out", required=True, help="folder for one file per episode")
@@ -127,7 +128,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("import", help="external robot motions as a haul dataset (no object)")
+    p = sub.add_parser("import", help="external robot motions as a haul dataset: Unitree CSV, "
+                       "mjlab or holosoma npz (with its object trajectory)")
     p.add_argument("path", help="a motion file or a folder of them")
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--out", required=True)

@@ -7,7 +7,13 @@ Formats:
   ``joint_pos``/``joint_vel`` (T, 29) in the G1's joint order, and
   ``body_pos_w``/``body_quat_w`` (wxyz)/``body_lin_vel_w``/``body_ang_vel_w``
   (T, B, ·) for every body of mjlab's G1 model, in that model's body order
-  (pelvis first), all in the world frame. One file per episode.
+  (pelvis first), all in the world frame. One file per episode. haul's export
+  names the columns (``joint_names``, ``body_names``) and, for an episode with
+  an object, adds its trajectory as holosoma writes one (``object_pos_w``,
+  ``object_quat_w``, ``object_lin_vel_w``, ``object_ang_vel_w``), with
+  ``object_name`` and the grip state ``hands_closed``. Import also reads
+  holosoma's retargeted motions, whose ``joint_pos`` is (T, 36) with the root
+  in front (:mod:`datagen.dataset.motion_npz`).
 - ``unitree-csv`` — as Unitree's retargeted LAFAN1 release: no header, one row
   per frame: root position (3), root quaternion (x, y, z, w), the 29 joint
   angles in the G1's joint order; 30 fps by default. One file per episode.
@@ -15,12 +21,19 @@ Formats:
 Resampling between frame rates interpolates positions and joint angles
 linearly and root orientations by slerp.
 
-Importing a motion writes a haul dataset *without an object* so it can train
-the base policy. The convention for the features a motion file lacks:
+Importing a motion writes a haul dataset so it can train the base policy. A
+motion with an object trajectory keeps it (``observation.object_pose``,
+``observation.object_velocity`` and so ``observation.environment_state``);
+its velocities, when the file has none, are central differences of the
+poses. The convention for the features a motion file lacks:
 
-- object pose = zeros with an identity quaternion (1, 0, 0, 0), object
-  velocity zeros, hands open (``observation.hand_state`` 0), task phase 0,
-  ``meta/haul_episodes.jsonl`` says ``object: "none"``, mass 0;
+- without an object trajectory: object pose = zeros with an identity
+  quaternion (1, 0, 0, 0), object velocity zeros, ``meta/haul_episodes.jsonl``
+  says ``object: "none"``; with one, the object is named by the file's
+  ``object_name``, else its one non-robot body, else ``"imported_object"``;
+- the mass is unknown: 0, so the combined CoM is the robot's;
+- hands open (``observation.hand_state`` 0) unless the file has haul's
+  ``hands_closed``; task phase 0;
 - anchor, palm and foot poses, the robot CoM and its velocity come from
   forward kinematics on the rig's model; velocities from central differences
   of the (resampled) poses (``mj_differentiatePos``);
@@ -41,14 +54,18 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from datagen.dataset.motion_npz import NPZ_KEYS, Motion, ObjectTrack, read_npz
 from datagen.dataset.provenance import HAUL_FORMAT, package_versions
 from datagen.dataset.reader import NO_OBJECT, DatasetError, open_dataset, write_jsonl
 from datagen.sim import g1
 from datagen.sim.rotations import (
     heading_quat,
+    quat_conj,
+    quat_mul,
     quat_normalize,
     quat_rotate_inverse,
     quat_slerp,
+    quat_to_rotvec,
     yaw_of,
 )
 
@@ -58,8 +75,7 @@ FORMATS = ("mjlab-npz", "unitree-csv")
 CSV_FPS = 30.0
 CONTACT_HEIGHT = 0.03
 CONTACT_SPEED = 0.25
-NPZ_KEYS = ("fps", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w",
-            "body_ang_vel_w")
+IMPORTED_OBJECT = "imported_object"
 
 
 def _check_format(fmt: str) -> None:
@@ -165,6 +181,10 @@ def body_kinematics(root_pose: np.ndarray, joint_pos: np.ndarray, *, qvel: np.nd
 
 
 # -- export -----------------------------------------------------------------------
+OBJECT_FEATURES = ["observation.object_pose", "observation.object_velocity",
+                   "observation.hand_state"]
+
+
 def export_dataset(path: str | Path, out: str | Path, *, fmt: str,
                    fps: float | None = None) -> dict:
     """Write one motion file per episode of a dataset into ``out``."""
@@ -184,13 +204,22 @@ def export_dataset(path: str | Path, out: str | Path, *, fmt: str,
     files = []
     for e in ds.episodes:
         i = int(e["episode_index"])
-        a = ds.episode_frames(i, need)
+        obj_name = str(ds.haul_episode(i).get("object", NO_OBJECT))
+        with_object = (fmt == "mjlab-npz" and obj_name != NO_OBJECT
+                       and all(n in ds.features for n in OBJECT_FEATURES))
+        a = ds.episode_frames(i, need + (OBJECT_FEATURES if with_object else []))
         rp, jp = a["observation.root_pose"].astype(float), a["observation.state"].astype(float)
         if fmt == "mjlab-npz":
             p = out / f"episode_{i:06d}.npz"
+            obj = None
+            if with_object:
+                obj = ObjectTrack(pose=a["observation.object_pose"],
+                                  velocity=a["observation.object_velocity"],
+                                  hands_closed=a["observation.hand_state"].reshape(-1),
+                                  name=obj_name)
             write_mjlab_npz(p, root_pose=rp, joint_pos=jp, fps=ds.fps,
                             root_vel=a["observation.root_velocity"].astype(float),
-                            joint_vel=a["observation.velocity"].astype(float))
+                            joint_vel=a["observation.velocity"].astype(float), obj=obj)
         else:
             p = out / f"episode_{i:06d}.csv"
             write_unitree_csv(p, root_pose=rp, joint_pos=jp, fps_in=ds.fps,
@@ -203,9 +232,11 @@ def export_dataset(path: str | Path, out: str | Path, *, fmt: str,
 
 def write_mjlab_npz(path: Path, *, root_pose: np.ndarray, joint_pos: np.ndarray, fps: float,
                     root_vel: np.ndarray | None = None,
-                    joint_vel: np.ndarray | None = None) -> None:
-    """One motion as mjlab's tracking npz (recorded velocities when given)."""
-    from datagen.sim.kinematics import robot_rig
+                    joint_vel: np.ndarray | None = None,
+                    obj: ObjectTrack | None = None) -> None:
+    """One motion as mjlab's tracking npz (recorded velocities when given), with the
+    object's trajectory under holosoma's keys when ``obj`` is given."""
+    from datagen.sim.kinematics import robot_body_names, robot_rig
 
     rig = robot_rig()
     qvel = None
@@ -216,9 +247,34 @@ def write_mjlab_npz(path: Path, *, root_pose: np.ndarray, joint_pos: np.ndarray,
         qvel[:, rig.qvel_adr] = joint_vel
     kin = body_kinematics(root_pose, joint_pos, qvel=qvel, fps=fps, rig=rig)
     jv = joint_vel if joint_vel is not None else qvel_joints(rig, root_pose, joint_pos, fps)
+    arrays = {k: kin[k].astype(np.float32) for k in NPZ_KEYS[3:]}
+    if obj is not None:
+        pose = np.asarray(obj.pose, np.float32)
+        vel = (np.asarray(obj.velocity, np.float32) if obj.velocity is not None
+               else object_velocity(pose.astype(float), fps).astype(np.float32))
+        arrays |= {"object_pos_w": pose[:, :3], "object_quat_w": pose[:, 3:7],
+                   "object_lin_vel_w": vel[:, :3], "object_ang_vel_w": vel[:, 3:6],
+                   "object_name": np.array(obj.name or IMPORTED_OBJECT)}
+        if obj.hands_closed is not None:
+            arrays["hands_closed"] = np.asarray(obj.hands_closed, np.float32)
     np.savez(path, fps=np.array([fps]), joint_pos=np.asarray(joint_pos, np.float32),
-             joint_vel=np.asarray(jv, np.float32),
-             **{k: kin[k].astype(np.float32) for k in NPZ_KEYS[3:]})
+             joint_vel=np.asarray(jv, np.float32), joint_names=np.array(g1.JOINT_NAMES),
+             body_names=np.array(robot_body_names(rig)), **arrays)
+
+
+def object_velocity(pose: np.ndarray, fps: float) -> np.ndarray:
+    """(T, 6) world linear and angular velocity of a (T, 7) pose path, central
+    differences (one-sided at the ends)."""
+    n = len(pose)
+    if n < 2:
+        return np.zeros((n, 6))
+    lo = np.maximum(np.arange(n) - 1, 0)
+    hi = np.minimum(np.arange(n) + 1, n - 1)
+    dt = ((hi - lo) / fps)[:, None]
+    lin = (pose[hi, :3] - pose[lo, :3]) / dt
+    q = quat_normalize(pose[:, 3:7])
+    ang = quat_to_rotvec(quat_mul(q[hi], quat_conj(q[lo]))) / dt
+    return np.concatenate([lin, ang], axis=1)
 
 
 def qvel_joints(rig, root_pose, joint_pos, fps) -> np.ndarray:
@@ -253,45 +309,54 @@ def _motion_files(path: Path, fmt: str) -> list[Path]:
     return [path]
 
 
-def read_motion(path: Path, fmt: str, *, fps: float | None = None) -> tuple[np.ndarray,
-                                                                           np.ndarray, float]:
-    """(root_pose (T, 7) wxyz, joint_pos (T, 29), fps) of one motion file."""
+def read_motion(path: Path, fmt: str, *, fps: float | None = None) -> Motion:
+    """One motion file: root pose (T, 7) wxyz, joints (T, 29) in haul's order, its fps
+    and, for an npz with one, the object's trajectory."""
     _check_format(fmt)
-    if fmt == "unitree-csv":
-        try:
-            rows = np.loadtxt(path, delimiter=",", ndmin=2)
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{path} is not a numeric CSV ({exc})") from None
-        if rows.shape[1] != 7 + g1.NUM_JOINTS:
-            raise DatasetError(f"{path} has {rows.shape[1]} columns; unitree-csv rows are root "
-                               f"position (3), quaternion xyzw (4) and {g1.NUM_JOINTS} joints")
-        root = np.concatenate([rows[:, :3], rows[:, [6, 3, 4, 5]]], axis=1)
-        return root, rows[:, 7:], float(fps or CSV_FPS)
+    if fmt == "mjlab-npz":
+        return read_npz(path, fps=fps)
     try:
-        with np.load(path) as z:
-            missing = [k for k in ("fps", "joint_pos", "body_pos_w", "body_quat_w")
-                       if k not in z.files]
-            if missing:
-                raise DatasetError(f"{path} lacks {', '.join(missing)}; an mjlab motion npz "
-                                   f"has {', '.join(NPZ_KEYS)}")
-            f = float(np.asarray(z["fps"]).reshape(-1)[0])
-            jp = np.asarray(z["joint_pos"], float)
-            root = np.concatenate([z["body_pos_w"][:, 0], z["body_quat_w"][:, 0]], axis=1)
-    except (OSError, ValueError, EOFError) as exc:
-        raise DatasetError(f"{path} is not a readable npz file ({exc})") from None
-    if jp.ndim != 2 or jp.shape[1] != g1.NUM_JOINTS:
-        raise DatasetError(f"{path}: joint_pos has shape {jp.shape}, expected (T, "
-                           f"{g1.NUM_JOINTS})")
-    return root.astype(float), jp, float(fps or f)
+        rows = np.loadtxt(path, delimiter=",", ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path} is not a numeric CSV ({exc})") from None
+    if rows.shape[1] != 7 + g1.NUM_JOINTS:
+        raise DatasetError(f"{path} has {rows.shape[1]} columns; unitree-csv rows are root "
+                           f"position (3), quaternion xyzw (4) and {g1.NUM_JOINTS} joints")
+    root = np.concatenate([rows[:, :3], rows[:, [6, 3, 4, 5]]], axis=1)
+    return Motion(root_pose=root, joint_pos=rows[:, 7:], fps=float(fps or CSV_FPS),
+                  layout="unitree")
 
 
-def motion_frames(root_pose: np.ndarray, joint_pos: np.ndarray, *, fps_in: float,
-                  fps_out: float) -> dict[str, np.ndarray]:
-    """All of haul's frame arrays for a bare robot motion (conventions in the module doc)."""
+def _object_frames(obj: ObjectTrack | None, t_in: np.ndarray, t_out: np.ndarray,
+                   fps_out: float) -> dict[str, np.ndarray]:
+    """Object pose, velocity and grip state at ``t_out`` (the no-object convention
+    when ``obj`` is None)."""
+    n = len(t_out)
+    if obj is None:
+        pose = np.zeros((n, 7))
+        pose[:, 3] = 1.0
+        return {"object_pose": pose, "object_vel": np.zeros((n, 6)), "hands_closed": np.zeros(n)}
+    extra = [np.zeros((len(t_in), 0))]
+    if obj.velocity is not None:
+        extra.append(np.asarray(obj.velocity, float))
+    if obj.hands_closed is not None:
+        extra.append(np.asarray(obj.hands_closed, float)[:, None])
+    pos, quat, rest = resample(t_in, t_out, pos=obj.pose[:, :3], quat=obj.pose[:, 3:7],
+                               joints=np.concatenate(extra, axis=1))
+    pose = np.concatenate([pos, quat], axis=1)
+    vel = rest[:, :6] if obj.velocity is not None else object_velocity(pose, fps_out)
+    # A resampled grip state between open and closed frames is open.
+    grip = (np.floor(rest[:, -1] + 1e-9) if obj.hands_closed is not None else np.zeros(n))
+    return {"object_pose": pose, "object_vel": vel, "hands_closed": grip}
+
+
+def motion_frames(motion: Motion, *, fps_out: float) -> dict[str, np.ndarray]:
+    """All of haul's frame arrays for a motion (conventions in the module doc)."""
     from datagen.sim import stability
     from datagen.sim.kinematics import robot_rig
 
     rig = robot_rig()
+    root_pose, joint_pos, fps_in = motion.root_pose, motion.joint_pos, motion.fps
     if len(root_pose) < 2:
         raise DatasetError("a motion needs at least 2 frames")
     t_in = _times(len(root_pose), fps_in)
@@ -331,17 +396,15 @@ def motion_frames(root_pose: np.ndarray, joint_pos: np.ndarray, *, fps_in: float
     fp = feet.reshape(n, 2, 7)
     corners = stability.foot_corners(fp[..., :3], fp[..., 3:])
     polys = [stability.support_polygon(corners[i], contacts[i] > 0) for i in range(n)]
-    obj_pose = np.zeros((n, 7))
-    obj_pose[:, 3] = 1.0
     return {
         "timestamp": t_out,
         "joint_pos": jp, "joint_vel": joint_vel, "torque": np.zeros((n, g1.NUM_JOINTS)),
         "root_pose": rp, "root_vel": root_vel,
         "anchor_pose": pose(ti), "anchor_vel": twist(ti),
-        "object_pose": obj_pose, "object_vel": np.zeros((n, 6)),
+        **_object_frames(motion.obj, t_in, t_out, fps_out),
         "hand_poses": hands, "targets": hands.copy(), "foot_poses": feet,
         "contacts": contacts, "command": command, "policy_command": command.copy(),
-        "hands_closed": np.zeros(n), "phase": np.zeros(n),
+        "phase": np.zeros(n),
         "combined_com": com, "robot_com": com, "robot_com_vel": com_vel,
         "capture_point": xi, "support_margin": stability.margins(xi, polys),
         "action": jp.copy(),
@@ -362,7 +425,7 @@ def import_motions(path: str | Path, out: str | Path, *, fmt: str,
     files = _motion_files(src, fmt)
     t0 = time.perf_counter()
     # Every file is read (and refused) before anything is written.
-    motions = [(f, *read_motion(f, fmt, fps=fps)) for f in files]
+    motions = [(f, read_motion(f, fmt, fps=fps)) for f in files]
     work = out.parent / f".{out.name}.haul-import"
     if work.exists():
         shutil.rmtree(work)
@@ -370,16 +433,20 @@ def import_motions(path: str | Path, out: str | Path, *, fmt: str,
     repo_id = f"haul/{out.name}"
     shards, episodes = [], []
     try:
-        for i, (f, root, jp, f_in) in enumerate(motions):
-            frames = motion_frames(root, jp, fps_in=f_in, fps_out=FPS)
+        for i, (f, motion) in enumerate(motions):
+            frames = motion_frames(motion, fps_out=FPS)
             shard = work / f"ep_{i:06d}"
             write_shard(shard, repo_id=repo_id, frames=frames, task=task)
             shards.append(shard)
             n = len(frames["timestamp"])
+            obj = motion.obj
             episodes.append({
-                "episode_index": i, "object": NO_OBJECT, "build_hash": None,
+                "episode_index": i,
+                "object": NO_OBJECT if obj is None else (obj.name or IMPORTED_OBJECT),
+                "build_hash": None,
                 "nominal_mass": 0.0, "simulated_mass": 0.0, "task": task, "mode": "motion",
-                "source_file": f.name, "source_format": fmt, "source_fps": f_in,
+                "source_file": f.name, "source_format": fmt, "source_layout": motion.layout,
+                "source_fps": motion.fps,
                 "frames": n, "duration_s": n / FPS, "gates": {},
                 "min_support_margin": float(np.nanmin(frames["support_margin"])),
                 "critical_mass": None, "stands": [],
