@@ -16,7 +16,7 @@ import pytest
 
 from datagen.dataset.writer import FEATURES, quiet_lerobot
 from datagen.demos.generate import GenerateError, generate, run_attempt
-from datagen.demos.recipe import parse_recipe
+from datagen.demos.recipe import GateSpec, parse_recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,6 +90,36 @@ def test_carried_object_stays_in_the_hands_and_robot_follows_path(short_dataset)
         # The policy over-walks slow commands and stops late; the path tracker
         # pulls it back, to within ~0.3 m after a 0.5 s final stand.
         assert abs(travelled - expect) < 0.35, (travelled, expect)
+
+
+def test_action_is_the_applied_pd_target_and_its_divergence_is_recorded(short_dataset):
+    from datagen.dataset.reader import open_dataset
+    from datagen.sim import g1
+    from datagen.sim.policy_config import builtin_policy
+
+    pol = builtin_policy("ppo")
+    limit = g1.actuator_constants().effort_limit
+    ds = open_dataset(short_dataset)
+    keys = ["action", "observation.state", "observation.velocity", "observation.effort"]
+    for e in ds.episodes:
+        i = int(e["episode_index"])
+        a, q, qd, tau = (ds.episode_frames(i, keys)[k].astype(float) for k in keys)
+        # The torque of the step after frame k is the PD law on action k and the
+        # state that step reached (to within one 5 ms substep of motion): the
+        # recorded action is what the actuators were given. In another joint
+        # order the error is tens of N·m.
+        pd_law = np.clip(pol.kp * (a[:-1] - q[1:]) - pol.kd * qd[1:], -limit, limit)
+        err = np.median(np.abs(tau[:-1] - pd_law), axis=0)
+        assert err.max() < 1.5, dict(zip(g1.JOINT_NAMES, err.round(2), strict=True))
+        he = ds.haul_episode(i)
+        div = np.abs(a[:-1] - q[1:]).mean(axis=0)
+        recorded = np.array([he["joint_divergence"][j] for j in g1.JOINT_NAMES])
+        np.testing.assert_allclose(recorded, div, atol=1e-3)
+        assert he["gates"]["max_joint_divergence"] == pytest.approx(recorded.max(), abs=1e-4)
+        # The waist pitch carries the forward arms' load on soft PD gains: the
+        # worst joint, well under the gate's bound.
+        assert g1.JOINT_NAMES[int(np.argmax(div))] == "waist_pitch_joint"
+        assert 0.25 < div.max() < GateSpec().max_joint_divergence
 
 
 def test_same_seed_same_frames(short_recipe_text, tmp_path):

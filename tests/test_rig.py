@@ -134,3 +134,42 @@ def test_motor_constants_match_mjlab():
                 assert consts.damping[i] == pytest.approx(cfg.damping, rel=1e-12), jn
                 assert consts.effort_limit[i] == pytest.approx(cfg.effort_limit), jn
                 assert consts.armature[i] == pytest.approx(cfg.armature, rel=1e-12), jn
+
+
+def _ankle_roll_peak(integrator: str, steps: int = 2500) -> float:
+    """Largest ankle-roll velocity, in standard deviations, sampled at the control
+    instants of a walk with the arms on the carry pose."""
+    from datagen.sim.carry_arms import carry_arm_targets, walk_step
+    from datagen.sim.command_tracking import CommandTracker
+    from datagen.sim.locomotion import LocomotionPolicy
+
+    pol = builtin_policy("ppo")
+    rig = RigBuilder(RigConfig(kp=pol.kp, kd=pol.kd, integrator=integrator)).compile()
+    d = rig.make_data()
+    rig.reset(d)
+    loco = LocomotionPolicy(pol, num_envs=1, arm_mask=True)
+    tracker = CommandTracker(1, dt=0.02)
+    arms = carry_arm_targets()
+    joints = [g1.JOINT_NAMES.index(j) for j in ("left_ankle_roll_joint",
+                                                 "right_ankle_roll_joint")]
+    v = []
+    for _ in range(steps):
+        walk_step(rig, d, loco, desired=np.array([[0.4, 0.0, 0.0]]), tracker=tracker,
+                  arm_targets=arms)
+        v.append(rig.joint_vel(d)[joints])
+    v = np.array(v)[100:]
+    return float((np.abs(v - v.mean(0)) / v.std(0)).max())
+
+
+def test_integrator_is_mjlabs_and_foot_strikes_do_not_spike_the_ankles():
+    from mjlab.sim.sim import MujocoCfg
+
+    assert RigConfig().integrator == MujocoCfg().integrator == "implicitfast"
+    assert RigBuilder().compile().model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    with pytest.raises(RigError, match="choose one of implicitfast, euler"):
+        RigConfig(integrator="rk4")
+    # Explicit Euler at the 5 ms step resolves each foot strike in one step and
+    # the ankle-roll velocity spikes past 10 standard deviations; with the PD
+    # damping integrated implicitly it stays a few.
+    peaks = {i: _ankle_roll_peak(i) for i in ("euler", "implicitfast")}
+    assert peaks["euler"] > 10 and peaks["implicitfast"] < 6, peaks

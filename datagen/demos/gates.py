@@ -29,6 +29,17 @@ def _check(name: str, value: float, bound: float, *, lower: bool = False) -> Gat
     return GateResult(name, float(value), float(bound), ok)
 
 
+def joint_divergence(frames: dict[str, np.ndarray]) -> np.ndarray:
+    """Per joint (haul's order), the mean |PD target − angle reached| (rad): each
+    control step's target (``action``) against the joint angle at the next frame,
+    the state that target was driving towards."""
+    a = np.asarray(frames["action"], float)
+    q = np.asarray(frames["joint_pos"], float)
+    if len(a) < 2:
+        return np.zeros(a.shape[1])
+    return np.abs(a[:-1] - q[1:]).mean(axis=0)
+
+
 def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarray,
              place_pose: np.ndarray | None = None) -> list[GateResult]:
     f = result.frames
@@ -75,6 +86,8 @@ def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarra
     gates.append(_check("mean_palm_tracking_error", float(palm[carry].mean() if carry.any()
                                                           else palm.mean()),
                         bounds.max_palm_tracking_error))
+    gates.append(_check("max_joint_divergence", float(joint_divergence(f).max()),
+                        bounds.max_joint_divergence))
     if place_pose is not None:
         err = float(np.linalg.norm(f["object_pose"][-1, :3] - place_pose))
         gates.append(_check("place_error", err, bounds.max_place_error))

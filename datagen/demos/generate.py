@@ -99,7 +99,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     from datagen.dataset.writer import write_shard
     from datagen.demos import gates as gates_mod
     from datagen.demos.episode import plan_episode
-    from datagen.sim import stability
+    from datagen.sim import g1, stability
 
     state = _worker_state(recipe_text, recipe_name)
     recipe: Recipe = state["recipe"]
@@ -138,6 +138,9 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         "frames": int(len(f["timestamp"])),
         "duration_s": float(res.sim_s),
         "gates": gates_mod.figures(gate_list),
+        "joint_divergence": dict(zip(g1.JOINT_NAMES,
+                                     gates_mod.joint_divergence(f).round(4).tolist(),
+                                     strict=True)),
         "min_support_margin": float(np.nanmin(f["support_margin"])),
         "path_end_error": float(np.linalg.norm(f["root_pose"][-1, :2]
                                                - ep.reference.pose[-1, :2])),

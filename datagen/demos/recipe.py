@@ -179,6 +179,14 @@ class GateSpec:
     # The PD-tracked palms lag the IK targets while walking (DESIGN.md measured
     # ~7 cm mean with gravity compensation); 12 cm mean is a broken arm.
     max_palm_tracking_error: float = 0.12
+    # Mean |PD target − angle reached| of the worst joint. The policy's PD
+    # gains are soft (kp = armature · (2π · 10 Hz)²), so a joint under a steady
+    # load sits load/kp from its target: with the arms on the carry pose the
+    # waist pitch holds 11-13 N·m at kp 28.5 N·m/rad, 0.4-0.5 rad off. Over 14
+    # accepted episodes of the seven catalog kinds the worst joint measured
+    # 0.24-0.49 rad (waist pitch or an ankle pitch), pick-and-place attempts
+    # 0.34-0.38; 0.7 rad leaves 40 % above that for a joint blocked or saturated.
+    max_joint_divergence: float = 0.7
     # Pick-and-place: the object must end within 15 cm of where the second
     # stand holds it (a thin frame set on edge may lean in the rack, which
     # moves its origin a few centimetres; falling off moves it tens).

@@ -26,6 +26,13 @@ CONTROL_DT = 0.02
 DECIMATION = round(CONTROL_DT / PHYSICS_DT)
 
 _FOOT_GEOM = re.compile(r"^(left|right)_foot[1-7]_collision$")
+# mjlab's default (``mjlab.sim.sim.MujocoCfg``): the actuators' PD damping is
+# integrated implicitly. Explicit Euler at the 5 ms step resolves a foot strike
+# in one step: the ankle-roll velocity then spikes past 12 standard deviations
+# for one physics step at touchdown, which neither a 1 ms Euler step nor
+# implicitfast at 5 ms shows (both stay under 4).
+INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+               "euler": mujoco.mjtIntegrator.mjINT_EULER}
 
 
 class RigError(SimError):
@@ -41,8 +48,12 @@ class RigConfig:
     kp: np.ndarray | None = None
     kd: np.ndarray | None = None
     timestep: float = PHYSICS_DT
+    integrator: str = "implicitfast"
 
     def __post_init__(self) -> None:
+        if self.integrator not in INTEGRATORS:
+            raise RigError(f"RigConfig.integrator {self.integrator!r} is unknown; choose one of "
+                           f"{', '.join(INTEGRATORS)}")
         for name in ("floor_friction", "foot_friction", "timestep"):
             if not getattr(self, name) > 0:
                 raise RigError(f"RigConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -76,6 +87,7 @@ class RigBuilder:
         cfg = self.config
         spec = self.spec
         spec.option.timestep = cfg.timestep
+        spec.option.integrator = INTEGRATORS[cfg.integrator]
         spec.option.iterations = 10
         spec.option.ls_iterations = 20
         world = spec.worldbody
