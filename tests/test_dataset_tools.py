@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen.cli import main
-from datagen.dataset.ops import parse_where
+from datagen.dataset.ops import parse_where, push_files
 from datagen.dataset.reader import DatasetError, open_dataset
 from datagen.dataset.validate import validate
 
@@ -186,6 +186,36 @@ def test_card_front_matter_schema_and_filter_snippet(short_dataset):
               if e["object"] == "scaffold_frame" and 2.0 <= e["nominal_mass"] <= 4.0][:1]
     ds = _lerobot(short_dataset, episodes=wanted)
     assert ds.num_episodes == 1
+
+
+def test_card_sections_figure_following_licence_and_loading(short_dataset):
+    import re
+
+    text = (short_dataset / "README.md").read_text()
+    for section in ("## Schema", "## How it was made", "### Gate figures over the accepted",
+                    "## Actions and what the robot reached", "## Loading", "## Licence"):
+        assert section in text, section
+    assert "| `observation.environment_state` | 14 |" in text
+    assert "max_joint_divergence" in text and "apache-2.0" in text and "mjlab" in text
+    # The Figure-2 image: a real PNG, linked from the card and sent by a push.
+    fig = short_dataset / "meta" / "figure2.png"
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 10_000
+    assert "](meta/figure2.png)" in text and "meta/figure2.png" in push_files(short_dataset)
+    # The joint table's waist-pitch row is the data's own figures.
+    row = next(r for r in text.splitlines() if r.startswith("| `waist_pitch_joint` |"))
+    mean_abs = float(row.strip("|").split("|")[-1])
+    from datagen.dataset.fidelity import joint_following
+
+    jf = joint_following(open_dataset(short_dataset))
+    assert mean_abs == pytest.approx(jf.mean_abs[14], abs=1e-3) and 0.2 < mean_abs < 0.7
+    # The loading snippet, run for real against the folder.
+    code = re.search(r"## Loading.*?```python\n(.*?)```", text, re.S).group(1)
+    code = code.replace(f"path/to/{short_dataset.name}", str(short_dataset))
+    scope: dict = {}
+    exec(code, scope)
+    assert scope["frame"]["observation.environment_state"].shape == (14,)
+    assert scope["chunks"][0]["action"].shape == (50, 29)
+    assert "lerobot-train --dataset.repo_id=" in text and "--policy.type=act" in text
 
 
 def test_dataloader_with_action_chunks(short_dataset):

@@ -24,6 +24,7 @@ from datagen.sim import g1
 log = logging.getLogger(__name__)
 
 FPS = 50
+STAGING_SUFFIX = ".staging"  # a dataset being assembled, beside where it will be swapped in
 ROBOT_TYPE = "unitree_g1_29dof"
 POSE = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 TWIST = ["vx", "vy", "vz", "wx", "wy", "wz"]
@@ -227,7 +228,7 @@ def aggregate(shards: list[Path], out: Path, *, repo_id: str) -> Path:
     quiet_lerobot()
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    staging = out.with_name(out.name + ".staging")
+    staging = out.with_name(out.name + STAGING_SUFFIX)
     if staging.exists():
         shutil.rmtree(staging)
     import functools

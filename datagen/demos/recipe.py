@@ -184,7 +184,8 @@ class GateSpec:
     # load sits load/kp from its target: with the arms on the carry pose the
     # waist pitch holds 11-13 N·m at kp 28.5 N·m/rad, 0.4-0.5 rad off. Over 14
     # accepted episodes of the seven catalog kinds the worst joint measured
-    # 0.24-0.49 rad (waist pitch or an ankle pitch), pick-and-place attempts
+    # 0.24-0.49 rad (waist pitch or an ankle pitch; the same with either
+    # integrator of datagen.sim.rig), pick-and-place attempts
     # 0.34-0.38; 0.7 rad leaves 40 % above that for a joint blocked or saturated.
     max_joint_divergence: float = 0.7
     # Pick-and-place: the object must end within 15 cm of where the second
