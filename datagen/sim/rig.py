@@ -26,6 +26,15 @@ CONTROL_DT = 0.02
 DECIMATION = round(CONTROL_DT / PHYSICS_DT)
 
 _FOOT_GEOM = re.compile(r"^(left|right)_foot[1-7]_collision$")
+# Explicit Euler at the 5 ms step resolves a foot strike in one step: the
+# ankle-roll velocity spikes past 12 standard deviations for one physics step at
+# touchdown, which neither a 1 ms Euler step nor implicitfast at 5 ms (mjlab's
+# default, ``mjlab.sim.sim.MujocoCfg``) shows (both stay under 4). Euler stays
+# the default because the MuJoCo Warp backend matches native stepping with it
+# (tests/test_learning_warp_parity.py) and does not yet with implicitfast
+# (qvel apart by 3.6 rad/s over the test's 0.5 s, against 0.06 with Euler).
+INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+               "euler": mujoco.mjtIntegrator.mjINT_EULER}
 
 
 class RigError(SimError):
@@ -41,8 +50,12 @@ class RigConfig:
     kp: np.ndarray | None = None
     kd: np.ndarray | None = None
     timestep: float = PHYSICS_DT
+    integrator: str = "euler"
 
     def __post_init__(self) -> None:
+        if self.integrator not in INTEGRATORS:
+            raise RigError(f"RigConfig.integrator {self.integrator!r} is unknown; choose one of "
+                           f"{', '.join(INTEGRATORS)}")
         for name in ("floor_friction", "foot_friction", "timestep"):
             if not getattr(self, name) > 0:
                 raise RigError(f"RigConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -76,6 +89,7 @@ class RigBuilder:
         cfg = self.config
         spec = self.spec
         spec.option.timestep = cfg.timestep
+        spec.option.integrator = INTEGRATORS[cfg.integrator]
         spec.option.iterations = 10
         spec.option.ls_iterations = 20
         world = spec.worldbody
