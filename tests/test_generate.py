@@ -151,6 +151,9 @@ def test_workers_match_serial(short_dataset, short_recipe_text, tmp_path):
         np.testing.assert_array_equal(np.stack(a[col]), np.stack(b[col]))
 
 
+# Slow: tests/test_generate_ray.py checks the same equality on a two-node cluster,
+# with a worker killed mid-run; both run with -m slow.
+@pytest.mark.slow
 def test_ray_matches_serial(short_dataset, short_recipe_text, tmp_path):
     os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"] = "0"
     ray = pytest.importorskip("ray")
