@@ -22,16 +22,6 @@ SUMMARY_RATES = ("success_rate", "on_path_rate", "completion_rate", "avg_length_
                  "anchor_pos_error_m", "joint_pos_error_rad", "object_rot_error_rad")
 
 
-def group_by_object(datasets: list[Path]) -> dict[str, list[Path]]:
-    """The datasets of each object build, in the order the objects first appear."""
-    from learning.train import dataset_build
-
-    out: dict[str, list[Path]] = {}
-    for ds in datasets:
-        out.setdefault(dataset_build(ds).name, []).append(Path(ds))
-    return out
-
-
 def grip_limits(build, masses: list[float], grip: GripStrength) -> dict[str, str]:
     """Per mass beyond what the grip can hold still, the sentence that says why."""
     load = static_grip_load(build_descriptor(build), force=grip.force, torque=grip.torque)
@@ -39,16 +29,16 @@ def grip_limits(build, masses: list[float], grip: GripStrength) -> dict[str, str
             for m in masses if m > load.max_mass}
 
 
-def evaluate_objects(checkpoint: Path | None, *, datasets: list[Path], masses: list[float],
+def evaluate_objects(checkpoint: Path | None, *,
+                     groups: dict[str, tuple[object, list[Path]]], masses: list[float],
                      **kw) -> dict:
-    """``evaluate`` per object; ``{"objects": {name: results}, "summary": {...}}``."""
-    from learning.train import dataset_build
-
+    """``evaluate`` per object of ``groups`` (``learning.train.group_by_object``);
+    ``{"objects": {name: results}, "summary": {...}}``."""
     per: dict[str, dict] = {}
-    for name, group in group_by_object(datasets).items():
+    for name, (build, group) in groups.items():
         res = evaluate(checkpoint, dataset=group, masses=masses, **kw)
         res["object"] = name
-        for m, why in grip_limits(dataset_build(group[0]), masses, GripStrength()).items():
+        for m, why in grip_limits(build, masses, GripStrength()).items():
             res["masses"][m]["beyond_grip"] = why
         per[name] = res
     return {"objects": per, "summary": summary(per)}

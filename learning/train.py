@@ -288,31 +288,41 @@ class ObjectReferences:
     held_out: dict[str, list[int]]
 
 
+def group_by_object(datasets: list[Path]) -> dict[str, tuple[object, list[Path]]]:
+    """Each object's build and datasets, in the order the objects first appear; a
+    dataset holding another build of an object already seen is refused (one object,
+    one build)."""
+    out: dict[str, tuple[object, list[Path]]] = {}
+    for ds in datasets:
+        build = dataset_build(ds)
+        first, group = out.setdefault(build.name, (build, []))
+        if Path(first.dir).name != Path(build.dir).name:
+            raise TrainError(f"{ds} holds another build of {build.name} ({Path(build.dir).name})"
+                             f" than {group[0]} ({Path(first.dir).name}); one object, one build")
+        group.append(Path(ds))
+    return out
+
+
 def object_references(datasets: list[Path], *, only: str | None = None
                       ) -> list[ObjectReferences]:
     """The training references grouped by object (in the datasets' order), or of
     object ``only``; each dataset's last two episodes are held out."""
-    groups: dict[str, ObjectReferences] = {}
-    for ds in datasets:
-        build = dataset_build(ds)
-        name = build.name
-        if only is not None and name != only:
-            continue
-        train_eps, held = split_episodes(ds)
-        g = groups.setdefault(name, ObjectReferences(name, build, [], [], {}, {}))
-        if Path(g.build.dir).name != Path(build.dir).name:
-            raise TrainError(f"{ds} holds another build of {name} ({Path(build.dir).name}) "
-                             f"than {g.datasets[0]} ({Path(g.build.dir).name}); one object, "
-                             "one build")
-        g.motions += load_motions(ds, episodes=train_eps)
-        g.datasets.append(ds)
-        key = str(Path(ds).resolve())
-        g.train_episodes[key], g.held_out[key] = train_eps, held
-    if not groups:
-        names = sorted({dataset_build(ds).name for ds in datasets})
-        raise TrainError(f"--object {only}: no dataset holds it; the datasets hold "
-                         f"{', '.join(names)}")
-    return list(groups.values())
+    groups = group_by_object(datasets)
+    if only is not None:
+        if only not in groups:
+            raise TrainError(f"--object {only}: no dataset holds it; the datasets hold "
+                             f"{', '.join(sorted(groups))}")
+        groups = {only: groups[only]}
+    refs = []
+    for name, (build, group) in groups.items():
+        r = ObjectReferences(name, build, [], group, {}, {})
+        for ds in group:
+            train_eps, held = split_episodes(ds)
+            r.motions += load_motions(ds, episodes=train_eps)
+            key = str(ds.resolve())
+            r.train_episodes[key], r.held_out[key] = train_eps, held
+        refs.append(r)
+    return refs
 
 
 def previous_record(cfg: TrainConfig) -> RunRecord:

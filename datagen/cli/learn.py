@@ -260,12 +260,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.rollouts:
         check_output(args.rollouts, kind="dataset", flag="--rollouts")
     try:
-        from learning.evaluate_objects import group_by_object
-        from learning.train import resolve_base
+        from learning.train import group_by_object, resolve_base
 
         datasets = [Path(d) for d in args.dataset]
-        if len(group_by_object(datasets)) > 1:
-            return _eval_objects(args, cp, datasets, masses, out)
+        groups = group_by_object(datasets)
+        if len(groups) > 1:
+            return _eval_objects(args, cp, groups, masses, out)
         res = evaluate(cp, dataset=datasets, masses=masses,
                        episodes=args.episodes, batch=args.batch,
                        max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
@@ -283,7 +283,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _eval_objects(args: argparse.Namespace, cp: Path | None, datasets: list[Path],
+def _eval_objects(args: argparse.Namespace, cp: Path | None, groups: dict,
                   masses: list[float], out: Path) -> int:
     """``haul eval`` over several objects' references: a table per object and a summary."""
     from learning.evaluate_objects import (
@@ -297,7 +297,7 @@ def _eval_objects(args: argparse.Namespace, cp: Path | None, datasets: list[Path
     if args.rollouts:
         raise CliError("--rollouts saves trials against one object's references; got "
                        "datasets of several objects")
-    doc = evaluate_objects(cp, datasets=datasets, masses=masses, episodes=args.episodes,
+    doc = evaluate_objects(cp, groups=groups, masses=masses, episodes=args.episodes,
                            batch=args.batch, max_s=args.seconds,
                            base=resolve_base(args.base) if cp is None else None)
     save_objects(doc, out)
