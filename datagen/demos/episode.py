@@ -383,13 +383,6 @@ class _EpisodeSim:
     k: int = 0  # the control step being taken
 
 
-def phase_progress(phase: np.ndarray) -> list[float]:
-    """Per control step, the fraction of its phase done by the end of the step."""
-    start = {int(p): int(np.nonzero(phase == p)[0][0]) for p in np.unique(phase)}
-    length = {p: int(np.sum(phase == p)) for p in start}
-    return [(k - start[int(p)] + 1) / max(length[int(p)], 1) for k, p in enumerate(phase)]
-
-
 class EpisodeRunner:
     """Runs planned episodes; reusable across episodes of one recipe in one process."""
 
