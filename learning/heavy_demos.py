@@ -91,8 +91,11 @@ class CarryingPolicy:
     kind: str
     iterations: int
     base: str
-    object_build: str  # the trained object's build hash
+    object_build: str  # the trained object's build hash (the first, for several)
     mass_range: tuple[float, float]  # kg, the curriculum's range
+    object_builds: tuple[str, ...] = ()  # every trained object's build hash
+    object_names: tuple[str, ...] = ()  # their names, in the same order
+    object_conditioned: bool = False  # the actor observes the object descriptor
 
     def record(self) -> dict:
         """What a dataset records of the policy that carried its episodes."""
@@ -105,14 +108,23 @@ class CarryingPolicy:
                 "trained_mass_kg": list(self.mass_range)}
 
     def check_object(self, build) -> None:
-        """Refuse an object build other than the one the policy was trained on."""
-        if build.build_hash != self.object_build:
-            raise HeavyDemoError(
-                f"{self.checkpoint} was trained to carry one object build "
-                f"({self.object_build[:16]}, the default scaffold_frame for the delivered "
-                f"policies), not {build.name} build {build.build_hash[:16]}; there is no "
-                "object-conditioned policy yet, so carry that build or train a policy on "
-                f"{build.name}")
+        """Accept a trained object build; an object-conditioned policy also
+        carries others zero-shot (warned), a single-object one refuses them."""
+        trained = self.object_builds or (self.object_build,)
+        if build.build_hash in trained:
+            return
+        names = ", ".join(self.object_names) or "its training object"
+        if self.object_conditioned:
+            log.warning("%s build %s is none of the objects %s was trained on (%s): it is "
+                        "carried zero-shot, from its object descriptor", build.name,
+                        build.build_hash[:16], self.checkpoint, names)
+            return
+        raise HeavyDemoError(
+            f"{self.checkpoint} was trained to carry {names} (build "
+            f"{', '.join(h[:16] for h in trained)}), not {build.name} build "
+            f"{build.build_hash[:16]}, and it does not observe the object (no object "
+            "descriptor), so carry a trained build, use an object-conditioned policy "
+            f"(haul train residual --object-obs), or train one on {build.name}")
 
     def check_mass(self, mass: float) -> None:
         """Refuse a mass far beyond the trained range; warn outside it."""
@@ -159,10 +171,14 @@ def load_carrying_policy(checkpoint: str | Path) -> CarryingPolicy:
                              "was trained to carry is unknown")
     cur = rec.env_config.get("curriculum") or {}
     mass_range = (float(cur.get("min_mass", 0.05)), float(cur.get("target_mass", 5.0)))
+    objects = rec.extra.get("objects") or [{"name": "", "object_build": rec.object_build}]
     return CarryingPolicy(checkpoint=str(path.resolve()), sha256=file_sha256(path),
                           kind=rec.kind, iterations=int(rec.iterations),
                           base=str(rec.env_config.get("base", "loco")),
-                          object_build=Path(rec.object_build).name, mass_range=mass_range)
+                          object_build=Path(rec.object_build).name, mass_range=mass_range,
+                          object_builds=tuple(Path(o["object_build"]).name for o in objects),
+                          object_names=tuple(o["name"] for o in objects if o["name"]),
+                          object_conditioned=bool(rec.env_config.get("object_obs", False)))
 
 
 def motion_from_frames(frames: dict[str, np.ndarray], *, name: str, pad: int = 0) -> Motion:

@@ -52,7 +52,7 @@ def test_refuses_an_untrained_object_and_mass():
     assert pol.kind == "residual" and pol.mass_range == (0.05, 5.0)
     assert len(pol.sha256) == 64
     pol.check_object(object_build("scaffold_frame", mass=3.0))
-    with pytest.raises(HeavyDemoError, match="not cross_brace build .*no object-conditioned"):
+    with pytest.raises(HeavyDemoError, match="not cross_brace build .*does not observe the object"):
         pol.check_object(object_build("cross_brace", mass=1.2))
     with pytest.raises(HeavyDemoError, match="beyond what .* was trained for"):
         pol.check_mass(8.0)

@@ -4,6 +4,7 @@ command residual, and a tiny run over two objects that trains, resumes and evalu
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
 from pathlib import Path
@@ -84,7 +85,7 @@ def _cli(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
 
 
 def test_tiny_multi_object_run_trains_resumes_and_evaluates(frame_dataset3, tube_dataset3,
-                                                            tmp_path):
+                                                            tmp_path, caplog):
     from learning.train import TrainConfig, TrainError, object_references, train
 
     both = (frame_dataset3, tube_dataset3)
@@ -119,3 +120,17 @@ def test_tiny_multi_object_run_trains_resumes_and_evaluates(frame_dataset3, tube
     md = (out / "table.md").read_text()
     assert "### scaffold_frame" in md and "### scaffold_tube" in md and "all 2 objects" in md
     assert (out / "figure_scaffold_tube.png").is_file()
+    # haul generate --policy and haul carry take every trained object, and any
+    # other zero-shot (warned): this policy observes the object.
+    from learning.carry_goal import object_build
+    from learning.heavy_demos import load_carrying_policy
+
+    pol = load_carrying_policy(run / "model_2.pt")
+    assert pol.object_conditioned and pol.object_names == ("scaffold_frame", "scaffold_tube")
+    tube = object_build("scaffold_tube", mass=3.0)
+    assert tube.build_hash in pol.object_builds
+    with caplog.at_level(logging.WARNING, logger="learning.heavy_demos"):
+        pol.check_object(tube)
+        assert not caplog.records
+        pol.check_object(object_build("cross_brace", mass=1.2))
+    assert "carried zero-shot" in caplog.text and "cross_brace" in caplog.text
