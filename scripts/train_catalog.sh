@@ -6,20 +6,12 @@
 #   bash scripts/train_catalog.sh [ITERATIONS]   (default 6000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-KINDS=(scaffold_frame cross_brace walk_board scaffold_tube ladder pipe_with_fitting plywood_sheet)
 RUN=runs/catalog
-data=()
-for k in "${KINDS[@]}"; do
-  ds="datasets/refs_$k"
-  if [ ! -f "$ds/meta/haul.json" ]; then
-    more=(); [ -d "datasets/.refs_$k.haul-work" ] && more=(--resume)
-    uv run haul generate "datasets/${k}_carry.toml" --episodes 6 --seed 0 --out "$ds" "${more[@]}"
-  fi
-  data+=(--dataset "$ds")
-done
+source scripts/catalog_refs.sh
+catalog_refs refs 0 6
 resume=()
 [ -f "$RUN/haul_run.json" ] && resume=(--resume)
-exec uv run haul train residual "${data[@]}" --object-obs --command-residual \
+exec uv run haul train residual "${CATALOG_DATA[@]}" --object-obs --command-residual \
   --envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8 \
   --grip-penalty 1 --anchor-pos-weight 0.5 --curriculum-failure 0.5 --max-path-error 1.0 \
   --iterations "${1:-6000}" --out "$RUN" "${resume[@]}"

@@ -1,0 +1,17 @@
+# Sourced by the catalog scripts: catalog_refs PREFIX SEED EPISODES makes (or resumes)
+# one dataset of each catalog kind's recipe, datasets/PREFIX_<kind>, and leaves their
+# --dataset arguments in the array CATALOG_DATA.
+KINDS=(scaffold_frame cross_brace walk_board scaffold_tube ladder pipe_with_fitting plywood_sheet)
+catalog_refs() {
+  local prefix=$1 seed=$2 episodes=$3 k ds
+  CATALOG_DATA=()
+  for k in "${KINDS[@]}"; do
+    ds="datasets/${prefix}_$k"
+    if [ ! -f "$ds/meta/haul.json" ]; then
+      local more=(); [ -d "datasets/.${prefix}_$k.haul-work" ] && more=(--resume)
+      uv run haul generate "datasets/${k}_carry.toml" --episodes "$episodes" --seed "$seed" \
+        --out "$ds" "${more[@]}"
+    fi
+    CATALOG_DATA+=(--dataset "$ds")
+  done
+}
