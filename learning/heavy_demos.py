@@ -33,7 +33,6 @@ from datagen.demos.recipe import Recipe
 from datagen.sim.recorder import Contacts, EpisodeRecorder
 from datagen.sim.rig import CONTROL_DT, DECIMATION
 from datagen.sim.rotations import quat_mul, quat_rotate, yaw_of, yaw_quat
-from datagen.sim.scene import weld_errors
 from learning.errors import LearningError
 from learning.motion import COLUMNS, OPTIONAL_COLUMNS, Motion
 
@@ -326,7 +325,9 @@ def _observe(rec: EpisodeRecorder, k: int, env, m: mujoco.MjModel, d: mujoco.MjD
     rec.observe(k, sc, d, contacts)
     held = d.eq_active[sc.weld_ids].astype(bool)
     rec.hands_closed[k] = bool(held.all())
-    rec.weld[k] = weld_errors(sc, d, model=m) if held.any() else (0.0, 0.0)
+    # The welds' poses live in this world's model, not the scene template the
+    # recorder reads; the weld errors are computed from them after the episode.
+    rec.weld_rel[k] = m.eq_data[sc.weld_ids, 3:10]
     rec.command[k] = reference["command"][k]
     rec.policy_command[k] = (env.prior.loco.command[0] if env.tracker_base is None
                              else reference["policy_command"][k])
