@@ -123,6 +123,29 @@ class CheckpointPolicy:
             return self.actor(obs)
 
 
+class CheckpointActor:
+    """A carrying checkpoint (None: the base alone) as an evaluation actor. An
+    actor (this, or ``learning.lerobot_actor.LeRobotActor``) gives the trials'
+    env config and, per batch of trials, the callable mapping the env's
+    observation to its action."""
+
+    def __init__(self, checkpoint: Path | None, meta: RunRecord, *, base: str = "loco") -> None:
+        self.checkpoint, self.meta, self.base = checkpoint, meta, base
+        self.policy: CheckpointPolicy | None = None
+
+    def env_config(self, *, mass: float, max_s: float) -> CarryEnvConfig:
+        return trial_config(self.meta if self.checkpoint else None, mass=mass, max_s=max_s,
+                            base=self.base)
+
+    def start(self, env: CarryEnv) -> CheckpointPolicy:
+        if self.policy is None:
+            self.policy = CheckpointPolicy(self.checkpoint, env, self.meta)
+        return self.policy
+
+    def close(self) -> None:
+        """Nothing held beyond the loaded policy."""
+
+
 def held_out_references(datasets: list[Path]) -> tuple[list, list[int], dict, object]:
     """The held-out motions of each dataset, each motion's dataset index, the
     held-out episodes (a list for one dataset, by resolved path for several)
@@ -156,15 +179,13 @@ class _Trials:
 
 @dataclasses.dataclass
 class _Shared:
-    """Built by an evaluation's first batch, used by the rest: the loaded
-    policy and the references' replayed gait phases."""
-    policy: CheckpointPolicy | None = None
+    """Built by an evaluation's first batch, used by the rest: the references'
+    replayed gait phases."""
     gait_tracks: list | None = None
 
 
 def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: CarryEnvConfig,
-                mass: float, checkpoint: Path | None, meta: RunRecord, max_s: float,
-                record: bool, shared: _Shared) -> _Trials:
+                mass: float, actor, max_s: float, record: bool, shared: _Shared) -> _Trials:
     """Run ``trials`` (motion, start frame) side by side in one env of as many
     scenes, until each ends or ``max_s``."""
     n = len(trials)
@@ -172,9 +193,7 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
                    gait_tracks=shared.gait_tracks)
     shared.gait_tracks = env.gait_tracks
     obs = env.reset_to(np.array([m for m, _ in trials]), np.array([s for _, s in trials]))
-    if shared.policy is None:
-        shared.policy = CheckpointPolicy(checkpoint, env, meta)
-    policy = shared.policy
+    policy = actor.start(env)
     alive = np.ones(n, dtype=bool)
     length = np.zeros(n)
     completed = np.zeros(n, dtype=bool)
@@ -239,28 +258,37 @@ def trial_config(meta: RunRecord | None, *, mass: float, max_s: float,
 def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: list[float],
              episodes: int = 4, run_meta: RunRecord | None = None, max_s: float = 120.0,
              base: str | None = None, rollouts: Path | None = None,
-             batch: int | None = EVAL_BATCH) -> dict:
+             batch: int | None = EVAL_BATCH, actor=None) -> dict:
     """``dataset``: one or several datasets of the same object; trials cycle
     through all their held-out references. ``base``: the frozen base for
     ``checkpoint=None`` (the base alone); a checkpoint's own run records its
     base. ``rollouts``: also save every trial as a haul dataset there.
     ``batch``: trials simulated at once (None: all); the worlds of a batch share
-    one model per thread, and a batch of 8 takes about 0.45 GB."""
+    one model per thread, and a batch of 8 takes about 0.45 GB. ``actor``: act
+    with another kind of policy instead of ``checkpoint`` (with it None), such
+    as ``learning.lerobot_actor.LeRobotActor``."""
     from learning.train import TrainError
 
     datasets = [Path(d) for d in dataset] if isinstance(dataset, list | tuple) else [Path(dataset)]
     if rollouts is not None and len(datasets) > 1:
         raise TrainError("--rollouts saves trials against one reference dataset; "
                          f"got {len(datasets)}")
-    meta = run_meta or (RunRecord.of_checkpoint(checkpoint) if checkpoint
-                        else RunRecord(kind="base"))
-    base = (meta.env_config.get("base", "loco") if checkpoint else base) or "loco"
+    if actor is not None and checkpoint is not None:
+        raise TrainError("evaluate one policy at a time: a checkpoint or an actor, not both")
     motions, source, held, build = held_out_references(datasets)
     trials = trial_starts([mo.length for mo in motions], episodes)
-    results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
-                     "kind": meta.kind, "masses": {},
-                     "held_out_episodes": held,
-                     "base": base}
+    if actor is None:
+        meta = run_meta or (RunRecord.of_checkpoint(checkpoint) if checkpoint
+                            else RunRecord(kind="base"))
+        base = (meta.env_config.get("base", "loco") if checkpoint else base) or "loco"
+        actor = CheckpointActor(checkpoint, meta, base=base)
+        results: dict = {"checkpoint": str(checkpoint) if checkpoint else "base-only",
+                         "kind": meta.kind, "base": base}
+        results["iterations"], results["env_steps"] = (
+            checkpoint_budget(checkpoint, meta) if checkpoint else (0, 0))
+    else:
+        results = actor.describe()
+    results |= {"masses": {}, "held_out_episodes": held}
 
     def where(mi: int) -> dict:
         """A trial's reference; its dataset too when there are several."""
@@ -268,8 +296,6 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
         if len(datasets) > 1:
             ref["reference_dataset"] = str(datasets[source[mi]])
         return ref
-    results["iterations"], results["env_steps"] = (
-        checkpoint_budget(checkpoint, meta) if checkpoint else (0, 0))
     if batch is not None and batch < 1:
         raise TrainError(f"evaluation batch must be at least 1 trial, got {batch}")
     results["trial_batch"] = min(batch or len(trials), len(trials))
@@ -278,9 +304,9 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
     size = batch or len(trials)
     shared = _Shared()
     for mass in masses:
-        cfg = trial_config(meta if checkpoint else None, mass=mass, max_s=max_s, base=base)
+        cfg = actor.env_config(mass=mass, max_s=max_s)
         parts = [_run_trials(trials[i:i + size], motions=motions, build=build, cfg=cfg,
-                             mass=mass, checkpoint=checkpoint, meta=meta, max_s=max_s,
+                             mass=mass, actor=actor, max_s=max_s,
                              record=rollouts is not None, shared=shared)
                  for i in range(0, len(trials), size)]
         n = len(trials)
@@ -335,13 +361,17 @@ def evaluate(checkpoint: Path | None, *, dataset: Path | list[Path], masses: lis
 
 
 KIND_NAMES = {"base": "base alone", "residual": "residual", "scratch": "learn from scratch",
-              "finetune": "fine-tuning"}
+              "finetune": "fine-tuning", "lerobot": "LeRobot"}
 
 
 def method_label(r: dict) -> str:
-    """"residual on the Stage-2 tracker", "base alone: locomotion prior", …"""
-    base = "locomotion prior" if r.get("base", "loco") == "loco" else "Stage-2 tracker"
+    """"residual on the Stage-2 tracker", "base alone: locomotion prior",
+    "LeRobot act (act_stage1), 2000 steps", …"""
     kind = r.get("kind", "residual")
+    if kind == "lerobot":
+        return (f"LeRobot {r.get('policy_type', 'policy')} ({r.get('name', '?')}), "
+                f"{r.get('iterations', 0)} steps")
+    base = "locomotion prior" if r.get("base", "loco") == "loco" else "Stage-2 tracker"
     if kind == "base":
         return f"base alone: {base}"
     its = f", {r['iterations']} it" if r.get("iterations") else ""
@@ -368,9 +398,14 @@ def table(results: list[dict]) -> str:
                 f"| {method_label(r)} | {mass} | {100 * v['success_rate']:.0f} % | "
                 f"{100 * v['completion_rate']:.0f} % | {on_path(v)} | {v['avg_length_s']:.2f} | "
                 f"{v['anchor_pos_error_m']:.3f} | {v['joint_pos_error_rad']:.3f} | "
-                f"{v['object_rot_error_rad']:.3f} | {r['env_steps']} | {r['iterations']} | "
+                f"{v['object_rot_error_rad']:.3f} | {_or_dash(r['env_steps'])} | {r['iterations']} | "
                 f"{'-' if bm is None else f'{bm:.1f}'} |")
     return "\n".join(lines)
+
+
+def _or_dash(v) -> str:
+    """A figure, or '-' where a method has none (a LeRobot policy's env-steps)."""
+    return "-" if v is None else str(v)
 
 
 def ends_table(results: list[dict]) -> str:

@@ -79,9 +79,16 @@ def register(sub, rig_sub) -> None:
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="base: cuda trains on the GPU with MuJoCo Warp worlds")
     t.set_defaults(func=_cmd_train)
-    e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
-    e.add_argument("checkpoint", help="a model_*.pt of a haul run, 'base' for the base alone, "
+    e = sub.add_parser("eval", help="evaluate a checkpoint or a LeRobot policy at several masses")
+    e.add_argument("checkpoint", nargs="?",
+                   help="a model_*.pt of a haul run, 'base' for the base alone, "
                    "or a tracker's policy.onnx (Stage 2: tracking on held-out episodes)")
+    e.add_argument("--lerobot", metavar="POLICY_DIR",
+                   help="instead of a checkpoint: a LeRobot policy (lerobot-train's output "
+                   "folder, a checkpoint of it or its pretrained_model/) acting on haul's "
+                   "features, cameras rendered live for image policies, its action the 29 "
+                   "joint targets at 50 fps; it has no grip action, so the hands hold the "
+                   "object with the grip welds as for carrying policies")
     e.add_argument("--dataset", required=True, action="append",
                    help="haul dataset whose held-out episodes are the references; repeat it "
                    "to pool several of the same object (residual checkpoints and the base)")
@@ -241,10 +248,14 @@ def _parse_masses(text: str) -> list[float]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if (args.checkpoint is None) == (args.lerobot is None):
+        raise CliError("haul eval takes a CHECKPOINT ('base', a model_*.pt or a policy.onnx) "
+                       "or --lerobot POLICY_DIR, one of the two")
+    if args.lerobot is not None:
+        return _eval_lerobot(args)
     if args.checkpoint.endswith(".onnx"):
         return _eval_tracker(args)
-    from datagen.dataset.output_dir import check_output
-    from learning.evaluate import ends_table, evaluate, save, strip, table
+    from learning.evaluate import evaluate
     from learning.train import TrainError
 
     masses = _parse_masses(args.masses)
@@ -255,10 +266,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     # evaluation committed beside a delivered checkpoint.
     out = Path(args.out) if args.out else (
         Path("runs/eval") / f"{cp.parent.name}-{cp.stem}" if cp else Path("runs/base_eval"))
-    # Both folders are checked before minutes of simulation, not after.
-    check_output(out, kind="eval")
-    if args.rollouts:
-        check_output(args.rollouts, kind="dataset", flag="--rollouts")
+    _check_eval_outputs(args, out)
     try:
         from learning.train import group_by_object, resolve_base
 
@@ -272,8 +280,25 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                        rollouts=Path(args.rollouts) if args.rollouts else None)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
+    return _emit_eval(res, out, as_json=args.json)
+
+
+def _check_eval_outputs(args: argparse.Namespace, out: Path) -> None:
+    """The eval folder and any --rollouts folder, checked before minutes of
+    simulation, not after."""
+    from datagen.dataset.output_dir import check_output
+
+    check_output(out, kind="eval")
+    if args.rollouts:
+        check_output(args.rollouts, kind="dataset", flag="--rollouts")
+
+
+def _emit_eval(res: dict, out: Path, *, as_json: bool) -> int:
+    """Save one object's evaluation in ``out`` and print it (its table, or JSON)."""
+    from learning.evaluate import ends_table, save, strip, table
+
     save(res, out)
-    if args.json:
+    if as_json:
         emit_json(strip(res))
     else:
         print(table([res]))
@@ -283,8 +308,46 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_lerobot(args: argparse.Namespace) -> int:
+    """``haul eval --lerobot POLICY_DIR``: the carrying-policy evaluation with a
+    LeRobot policy as the actor."""
+    from datagen.demos.gl import choose_gl
+
+    choose_gl()  # image policies render; before anything imports mujoco
+    from learning.errors import LearningError
+    from learning.evaluate import evaluate
+    from learning.lerobot_actor import LeRobotActor, policy_folder, policy_name
+
+    masses = _parse_masses(args.masses)
+    if args.base != "loco":
+        raise CliError("--base chooses the base that runs alone; a LeRobot policy has none")
+    try:
+        folder = policy_folder(Path(args.lerobot))
+    except LearningError as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out) if args.out else Path("runs/eval") / f"lerobot-{policy_name(folder)}"
+    _check_eval_outputs(args, out)
+    try:
+        from learning.train import group_by_object
+
+        datasets = [Path(d) for d in args.dataset]
+        groups = group_by_object(datasets)
+        actor = LeRobotActor(folder)
+        try:
+            if len(groups) > 1:
+                return _eval_objects(args, None, groups, masses, out, actor=actor)
+            res = evaluate(None, actor=actor, dataset=datasets, masses=masses,
+                           episodes=args.episodes, batch=args.batch, max_s=args.seconds,
+                           rollouts=Path(args.rollouts) if args.rollouts else None)
+        finally:
+            actor.close()
+    except LearningError as exc:
+        raise CliError(str(exc)) from exc
+    return _emit_eval(res, out, as_json=args.json)
+
+
 def _eval_objects(args: argparse.Namespace, cp: Path | None, groups: dict,
-                  masses: list[float], out: Path) -> int:
+                  masses: list[float], out: Path, *, actor=None) -> int:
     """``haul eval`` over several objects' references: a table per object and a summary."""
     from learning.evaluate_objects import (
         evaluate_objects,
@@ -298,8 +361,9 @@ def _eval_objects(args: argparse.Namespace, cp: Path | None, groups: dict,
         raise CliError("--rollouts saves trials against one object's references; got "
                        "datasets of several objects")
     doc = evaluate_objects(cp, groups=groups, masses=masses, episodes=args.episodes,
-                           batch=args.batch, max_s=args.seconds,
-                           base=resolve_base(args.base) if cp is None else None)
+                           batch=args.batch, max_s=args.seconds, actor=actor,
+                           base=resolve_base(args.base) if cp is None and actor is None
+                           else None)
     save_objects(doc, out)
     if args.json:
         emit_json(strip_objects(doc))
