@@ -96,6 +96,13 @@ def test_video_dataset_loads_and_decodes(video_dataset):
     # Held frames: frames 5..9 of an episode show the render at frame 5.
     a, b = ds[N + 5]["observation.images.head"], ds[N + 9]["observation.images.head"]
     assert float((a - b).abs().mean()) < 0.02
+    # A clip of the stream, as a policy's loader asks for it.
+    clips = LeRobotDataset("haul/video", root=video_dataset, video_backend="pyav",
+                           delta_timestamps={"observation.images.head": [-0.1, 0.0]})
+    clip = clips[N + 7]["observation.images.head"]
+    assert tuple(clip.shape) == (2, 3, 64, 96)
+    assert float((clip[1] - a).abs().mean()) < 0.02  # frame 7 holds the render at 5
+    assert float((clip[0] - ds[N + 2]["observation.images.head"]).abs().mean()) < 0.02
     rep = validate(video_dataset)
     assert rep["ok"], rep
 

@@ -20,27 +20,28 @@ def random_frames(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     return frames
 
 
-def lerobot_shard(root, frames, task: str) -> None:
+def lerobot_shard(root, frames, task: str, *, videos: dict | None = None,
+                  extra: dict | None = None) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create(repo_id="haul/ref", fps=FPS, features=features(), root=root,
-                               robot_type=ROBOT_TYPE, use_videos=False)
+    from datagen.dataset.writer import video_encoder
+
+    ds = LeRobotDataset.create(repo_id="haul/ref", fps=FPS, features=features() | (extra or {}),
+                               root=root, robot_type=ROBOT_TYPE, use_videos=bool(videos),
+                               rgb_encoder=video_encoder())
     arrays = frame_arrays(frames)
     for i in range(len(frames["timestamp"])):
-        ds.add_frame({**{k: v[i] for k, v in arrays.items()}, "task": task})
+        images = {k: v[i] for k, v in (videos or {}).items()}
+        ds.add_frame({**{k: v[i] for k, v in arrays.items()}, **images, "task": task})
     ds.save_episode()
     ds.finalize()
 
 
-def test_shard_equals_lerobots_own_writer_column_for_column(tmp_path):
-    frames = random_frames(137)
-    task = "carry the frame: walk 2 m forward"
-    write_shard(tmp_path / "haul", repo_id="haul/ref", frames=frames, task=task)
-    lerobot_shard(tmp_path / "lerobot", frames, task)
-    a, b = tmp_path / "haul", tmp_path / "lerobot"
+def assert_same_dataset(a, b, *, tables: int) -> None:
+    """Every table column for column, ``info.json`` and ``stats.json`` equal."""
     files = sorted(p.relative_to(b) for p in b.rglob("*.parquet"))
     assert files == sorted(p.relative_to(a) for p in a.rglob("*.parquet"))
-    assert len(files) == 3  # data, episodes, tasks
+    assert len(files) == tables
     for rel in files:
         ta, tb = pq.read_table(a / rel), pq.read_table(b / rel)
         assert ta.schema == tb.schema, rel
@@ -48,6 +49,69 @@ def test_shard_equals_lerobots_own_writer_column_for_column(tmp_path):
             assert ta.column(name).equals(tb.column(name)), (rel, name)
     for rel in ("meta/info.json", "meta/stats.json"):
         assert json.loads((a / rel).read_text()) == json.loads((b / rel).read_text()), rel
+
+
+def test_shard_equals_lerobots_own_writer_column_for_column(tmp_path):
+    frames = random_frames(137)
+    task = "carry the frame: walk 2 m forward"
+    write_shard(tmp_path / "haul", repo_id="haul/ref", frames=frames, task=task)
+    lerobot_shard(tmp_path / "lerobot", frames, task)
+    assert_same_dataset(tmp_path / "haul", tmp_path / "lerobot", tables=3)  # data, episodes, tasks
+
+
+def moving_images(n: int, shift: int) -> np.ndarray:
+    """(n, 32, 48, 3) uint8 gradients that move a frame, on a blue that
+    steps by 40 a frame: each frame is told apart from its neighbours after
+    lossy coding."""
+    yy, xx = np.mgrid[0:32, 0:48]
+    return np.stack([np.stack([(xx * 5 + i * shift) % 256, (yy * 7 + 2 * i) % 256,
+                               np.full_like(xx, 20 + (40 * i + 20 * shift) % 200)], axis=-1)
+                     for i in range(n)]).astype(np.uint8)
+
+
+def test_video_shard_equals_lerobots_writer_and_decodes_with_delta_timestamps(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from datagen.demos.render import video_features, video_key
+
+    n = 30
+    frames = random_frames(n, seed=5)
+    videos = {video_key("follow"): moving_images(n, 3), video_key("head"): moving_images(n, 6)}
+    extra = video_features(["follow", "head"], width=48, height=32)
+    write_shard(tmp_path / "haul", repo_id="haul/ref", frames=frames, task="carry",
+                videos=videos, extra_features=extra)
+    lerobot_shard(tmp_path / "lerobot", frames, "carry", videos=videos, extra=extra)
+    a, b = tmp_path / "haul", tmp_path / "lerobot"
+    assert_same_dataset(a, b, tables=3)
+    info = json.loads((a / "meta" / "info.json").read_text())
+    assert info["features"][video_key("head")]["info"]["video.codec"] == "h264"
+    for key in videos:
+        rel = f"videos/{key}/chunk-000/file-000.mp4"
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+
+    ds = LeRobotDataset("haul/ref", root=a, video_backend="pyav",
+                        delta_timestamps={video_key("head"): [-0.04, -0.02, 0.0]})
+    item = ds[10]
+    clip = item[video_key("head")]
+    assert tuple(clip.shape) == (3, 3, 32, 48)  # three frames, channels first
+    got = (clip.numpy().transpose(0, 2, 3, 1) * 255.0)
+    want = videos[video_key("head")][[8, 9, 10]].astype(float)
+    err = np.abs(got - want).mean(axis=(1, 2, 3))
+    wrong = np.abs(got - videos[video_key("head")][[9, 10, 11]]).mean(axis=(1, 2, 3))
+    assert (err < 10.0).all() and (err < wrong / 2).all(), (err, wrong)
+    follow = item[video_key("follow")].numpy().transpose(1, 2, 0) * 255.0
+    assert np.abs(follow - videos[video_key("follow")][10]).mean() < 10.0
+
+
+def test_shard_refuses_videos_its_features_do_not_name(tmp_path):
+    from datagen.demos.render import video_features, video_key
+
+    frames = random_frames(4)
+    extra = video_features(["follow", "head"], width=48, height=32)
+    with pytest.raises(ValueError, match="pass one image stream per video feature"):
+        write_shard(tmp_path / "s", repo_id="haul/s", frames=frames, task="carry",
+                    videos={video_key("head"): moving_images(4, 3)}, extra_features=extra)
+    assert not (tmp_path / "s").exists() and not (tmp_path / "s.tmp").exists()
 
 
 def test_shard_loads_with_lerobot_and_holds_the_frames(tmp_path):

@@ -160,9 +160,12 @@ def frame_arrays(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def quiet_lerobot() -> None:
-    """Keep lerobot's torchcodec fallback traceback and datasets' progress bars
-    out of haul's output."""
+    """Keep lerobot's torchcodec fallback traceback, datasets' progress bars and
+    the video codecs' banners out of haul's output."""
+    import av.logging
+
     warnings.filterwarnings("ignore", message=".*torchcodec.*")
+    av.logging.set_libav_level(av.logging.ERROR)
     for name in ("lerobot", "datasets", "torchcodec", "huggingface_hub"):
         logging.getLogger(name).setLevel(logging.ERROR)
     import datasets
@@ -170,9 +173,23 @@ def quiet_lerobot() -> None:
     datasets.disable_progress_bars()
 
 
+def video_encoder():
+    """lerobot's encoder settings for haul's camera streams: H.264 at lerobot's
+    GOP of 2 (any frame decodes from at most one keyframe back), preset
+    ``ultrafast``. lerobot's default AV1 encoder took 0.9x the time of generating
+    the episode for its two 224x224 streams; H.264 ultrafast a fifth of that
+    (``haul bench render``)."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    return RGBEncoderConfig(vcodec="h264", g=2, crf=23, preset="ultrafast")
+
+
 def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray], task: str,
                 extra_features: dict | None = None, videos: dict | None = None) -> None:
-    """Write one episode as a complete LeRobot dataset at ``shard_dir`` (atomically)."""
+    """Write one episode as a complete LeRobot dataset at ``shard_dir`` (atomically).
+
+    ``videos``: ``{feature key: uint8 array (T, H, W, 3)}``, one image per frame,
+    for the ``video`` features among ``extra_features``."""
     quiet_lerobot()
     tmp = shard_dir.with_name(shard_dir.name + ".tmp")
     if tmp.exists():
@@ -180,52 +197,43 @@ def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray],
     feats = features(heavy=is_heavy(frames))
     if extra_features:
         feats.update(extra_features)
-    arrays = frame_arrays(frames)
-    if videos:
-        _write_with_videos(tmp, repo_id=repo_id, features=feats, arrays=arrays, task=task,
-                           videos=videos)
-    else:
-        _write_without_videos(tmp, repo_id=repo_id, features=feats, arrays=arrays, task=task)
+    videos = dict(videos or {})
+    wanted = sorted(k for k, f in feats.items() if f["dtype"] == "video")
+    if sorted(videos) != wanted:
+        raise ValueError(f"videos hold {sorted(videos) or 'none'}, the features name "
+                         f"{wanted or 'no video'}; pass one image stream per video feature")
+    _write_episode(tmp, repo_id=repo_id, features=feats, arrays=frame_arrays(frames), task=task,
+                   videos=videos)
     os.replace(tmp, shard_dir)
 
 
-def _write_with_videos(root: Path, *, repo_id: str, features: dict,
-                       arrays: dict[str, np.ndarray], task: str, videos: dict) -> None:
-    """Through ``LeRobotDataset``'s frame-by-frame writer, which encodes the videos."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=features, root=root,
-                               robot_type=ROBOT_TYPE, use_videos=True)
-    n = len(arrays["action"])
-    for i in range(n):
-        frame = {k: v[i] for k, v in arrays.items()}
-        for k, imgs in videos.items():
-            frame[k] = imgs[i]
-        frame["task"] = task
-        ds.add_frame(frame)
-    ds.save_episode()
-    ds.finalize()
-
-
-def _write_without_videos(root: Path, *, repo_id: str, features: dict,
-                          arrays: dict[str, np.ndarray], task: str) -> None:
-    """Through lerobot's metadata writer, with the frames written as one table.
+def _write_episode(root: Path, *, repo_id: str, features: dict,
+                   arrays: dict[str, np.ndarray], task: str, videos: dict) -> None:
+    """Through lerobot's metadata writer, with the frames written as one table
+    and each camera's images encoded as one video.
 
     ``LeRobotDataset.save_episode`` maps every row through image embedding
     even when a dataset has no images (≈ 1.1 ms a frame here, the writer's
-    ceiling), and validates each frame as it is added. Here the episode is one
-    batch: lerobot computes its stats and writes its metadata, and the frame
-    table gets the schema lerobot derives from the features. The result equals
+    ceiling), and validates each frame as it is added; with cameras, its
+    frame-by-frame path (validation, PIL conversion, an image file per frame)
+    cost 6x the episode's generation. Here the episode is one batch: lerobot
+    computes its stats and writes its metadata, the frame table gets the
+    schema lerobot derives from the features, and each video is lerobot's
+    layout, probed by lerobot (``update_video_info``). The result equals
     ``LeRobotDataset``'s column for column (tests/test_dataset_writer.py)."""
     import pyarrow.parquet as pq
     from lerobot.datasets.compute_stats import compute_episode_stats
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.feature_utils import get_hf_features_from_features
+    from lerobot.datasets.io_utils import write_info
+    from lerobot.datasets.video_utils import get_video_duration_in_s
 
     import datasets
+    from datagen.dataset.video import encode_video, image_stats
 
     meta = LeRobotDatasetMetadata.create(repo_id=repo_id, fps=FPS, features=features,
-                                         root=root, robot_type=ROBOT_TYPE, use_videos=False)
+                                         root=root, robot_type=ROBOT_TYPE,
+                                         use_videos=bool(videos))
     n = len(arrays["action"])
     meta.save_episode_tasks([task])
     values = {
@@ -239,7 +247,7 @@ def _write_without_videos(root: Path, *, repo_id: str, features: dict,
         # One-value features are stored as scalars (lerobot's datasets.Value).
         values[key] = v.reshape(n) if tuple(meta.features[key]["shape"]) == (1,) else v
     # In lerobot's feature order: the stats (and so the metadata columns) follow it.
-    episode = {key: values[key] for key in meta.features}
+    episode = {key: values[key] for key in meta.features if key not in videos}
     stats = compute_episode_stats(episode, meta.features)
     hf_features = get_hf_features_from_features(meta.features)
     table = datasets.Dataset.from_dict({k: episode[k] for k in hf_features},
@@ -250,10 +258,24 @@ def _write_without_videos(root: Path, *, repo_id: str, features: dict,
     with pq.ParquetWriter(path, schema=arrow.schema, compression="snappy",
                           use_dictionary=True) as writer:
         writer.write_table(arrow)
-    meta.save_episode(0, n, [task], stats, {
-        "data/chunk_index": 0, "data/file_index": 0,
-        "dataset_from_index": 0, "dataset_to_index": n,
-    })
+    ep_meta = {"data/chunk_index": 0, "data/file_index": 0,
+               "dataset_from_index": 0, "dataset_to_index": n}
+    encoder = video_encoder()
+    for key in meta.video_keys:
+        images = videos[key]
+        if len(images) != n:
+            raise ValueError(f"{key}: {len(images)} images for {n} frames")
+        video = root / meta.video_path.format(video_key=key, chunk_index=0, file_index=0)
+        encode_video(images, video, fps=FPS, encoder=encoder)
+        stats[key] = image_stats(images)
+        ep_meta |= {f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
+                    f"videos/{key}/from_timestamp": 0.0,
+                    f"videos/{key}/to_timestamp": get_video_duration_in_s(video)}
+        meta.update_video_info(key, video_encoder=encoder)
+    if videos:
+        write_info(meta.info, meta.root)
+    stats = {key: stats[key] for key in meta.features if key in stats}
+    meta.save_episode(0, n, [task], stats, ep_meta)
     meta.finalize()
 
 

@@ -1,0 +1,56 @@
+"""One camera's images of an episode as one LeRobot video, and their stats.
+
+lerobot encodes a video from an image file per frame (``encode_video_frames``)
+or from frames queued one by one to an encoder thread; haul has the whole
+episode in memory, so it hands the frames to PyAV in one pass with the
+encoder settings of lerobot's ``VideoEncoderConfig``, and takes the image
+stats from the frame sample lerobot's ``compute_episode_stats`` uses.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+
+def encode_video(images: np.ndarray, path: Path, *, fps: int, encoder) -> None:
+    """Encode ``images`` (uint8, (T, H, W, 3), RGB) as the MP4 ``path``, one
+    frame every 1/``fps`` s; ``encoder``: a lerobot ``VideoEncoderConfig``."""
+    import av
+
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"video images must be uint8 (T, H, W, 3), got {images.dtype} "
+                         f"{images.shape}")
+    if len(images) == 0:
+        raise ValueError("a video needs at least one image")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream(encoder.vcodec, fps,
+                                options=encoder.get_codec_options(as_strings=True))
+        stream.pix_fmt = encoder.pix_fmt
+        stream.height, stream.width = images.shape[1:3]
+        stream.time_base = Fraction(1, fps)
+        for i, image in enumerate(images):
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+            frame.pts = i
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+
+
+def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel stats of a camera stream, in [0, 1], shaped (3, 1, 1), from
+    the frames lerobot samples for an episode (``sample_indices``, downsampled
+    as lerobot does): what ``compute_episode_stats`` gives an image feature."""
+    from lerobot.datasets.compute_stats import (
+        auto_downsample_height_width,
+        get_feature_stats,
+        sample_indices,
+    )
+
+    picked = [auto_downsample_height_width(np.asarray(images[i]).transpose(2, 0, 1))
+              for i in sample_indices(len(images))]
+    stats = get_feature_stats(np.stack(picked), axis=(0, 2, 3), keepdims=True)
+    return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
