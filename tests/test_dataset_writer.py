@@ -24,11 +24,12 @@ def lerobot_shard(root, frames, task: str, *, videos: dict | None = None,
                   extra: dict | None = None) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from datagen.dataset.video import ENCODER_THREADS
     from datagen.dataset.writer import video_encoder
 
     ds = LeRobotDataset.create(repo_id="haul/ref", fps=FPS, features=features() | (extra or {}),
                                root=root, robot_type=ROBOT_TYPE, use_videos=bool(videos),
-                               rgb_encoder=video_encoder())
+                               rgb_encoder=video_encoder(), encoder_threads=ENCODER_THREADS)
     arrays = frame_arrays(frames)
     for i in range(len(frames["timestamp"])):
         images = {k: v[i] for k, v in (videos or {}).items()}
@@ -76,7 +77,8 @@ def test_video_shard_equals_lerobots_writer_and_decodes_with_delta_timestamps(tm
 
     n = 30
     frames = random_frames(n, seed=5)
-    videos = {video_key("follow"): moving_images(n, 3), video_key("head"): moving_images(n, 6)}
+    held = np.repeat(np.arange(0, n, 3), 3)  # follow: renders held for three frames
+    videos = {video_key("follow"): moving_images(n, 3)[held], video_key("head"): moving_images(n, 6)}
     extra = video_features(["follow", "head"], width=48, height=32)
     write_shard(tmp_path / "haul", repo_id="haul/ref", frames=frames, task="carry",
                 videos=videos, extra_features=extra)
@@ -100,7 +102,7 @@ def test_video_shard_equals_lerobots_writer_and_decodes_with_delta_timestamps(tm
     wrong = np.abs(got - videos[video_key("head")][[9, 10, 11]]).mean(axis=(1, 2, 3))
     assert (err < 10.0).all() and (err < wrong / 2).all(), (err, wrong)
     follow = item[video_key("follow")].numpy().transpose(1, 2, 0) * 255.0
-    assert np.abs(follow - videos[video_key("follow")][10]).mean() < 10.0
+    assert np.abs(follow - moving_images(n, 3)[9]).mean() < 10.0  # frame 10 holds frame 9
 
 
 def test_shard_refuses_videos_its_features_do_not_name(tmp_path):

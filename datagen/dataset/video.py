@@ -14,10 +14,18 @@ from pathlib import Path
 
 import numpy as np
 
+#: Threads per encoder: haul runs one episode per worker process, so parallel
+#: encoding threads would only add their overhead to the worker's CPU time.
+ENCODER_THREADS = 1
+
 
 def encode_video(images: np.ndarray, path: Path, *, fps: int, encoder) -> None:
     """Encode ``images`` (uint8, (T, H, W, 3), RGB) as the MP4 ``path``, one
-    frame every 1/``fps`` s; ``encoder``: a lerobot ``VideoEncoderConfig``."""
+    frame every 1/``fps`` s; ``encoder``: a lerobot ``VideoEncoderConfig``.
+
+    An image equal to the one before (a render held over data frames) reuses
+    that frame's pixel-format conversion: the file is the same, a quarter of
+    the encoding time less at a 10-fps render."""
     import av
 
     images = np.asarray(images)
@@ -28,29 +36,43 @@ def encode_video(images: np.ndarray, path: Path, *, fps: int, encoder) -> None:
         raise ValueError("a video needs at least one image")
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as out:
-        stream = out.add_stream(encoder.vcodec, fps,
-                                options=encoder.get_codec_options(as_strings=True))
+        options = encoder.get_codec_options(ENCODER_THREADS, as_strings=True)
+        stream = out.add_stream(encoder.vcodec, fps, options=options)
         stream.pix_fmt = encoder.pix_fmt
         stream.height, stream.width = images.shape[1:3]
         stream.time_base = Fraction(1, fps)
+        frame = None
         for i, image in enumerate(images):
-            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+            if frame is None or not np.array_equal(image, images[i - 1]):
+                frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(
+                    format=encoder.pix_fmt)
             frame.pts = i
             out.mux(stream.encode(frame))
         out.mux(stream.encode())
 
 
+#: Images at least this wide or high are strided to about ``STATS_SIZE`` for
+#: their stats (lerobot's ``auto_downsample_height_width``, whose own bounds
+#: are 300 and 150): at 224x224 lerobot's bound kept every pixel and the stats
+#: of two streams cost more CPU than generating the episode; every fourth
+#: pixel of each sampled frame still counts about 3,000 a frame.
+STATS_THRESHOLD = 100
+STATS_SIZE = 56
+
+
 def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel stats of a camera stream, in [0, 1], shaped (3, 1, 1), from
-    the frames lerobot samples for an episode (``sample_indices``, downsampled
-    as lerobot does): what ``compute_episode_stats`` gives an image feature."""
+    the frames lerobot samples for an episode (``sample_indices``), strided as
+    ``STATS_*`` say: what ``compute_episode_stats`` gives an image feature."""
     from lerobot.datasets.compute_stats import (
         auto_downsample_height_width,
         get_feature_stats,
         sample_indices,
     )
 
-    picked = [auto_downsample_height_width(np.asarray(images[i]).transpose(2, 0, 1))
+    picked = [auto_downsample_height_width(np.asarray(images[i]).transpose(2, 0, 1),
+                                           target_size=STATS_SIZE,
+                                           max_size_threshold=STATS_THRESHOLD)
               for i in sample_indices(len(images))]
     stats = get_feature_stats(np.stack(picked), axis=(0, 2, 3), keepdims=True)
     return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
