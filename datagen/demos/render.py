@@ -51,6 +51,14 @@ DECIMATE_CELL = 0.012
 FOLLOW_DISTANCE = 2.6
 FOLLOW_ELEVATION = -18.0
 FOLLOW_AZIMUTH = 150.0  # degrees from the robot's heading (behind, to its left)
+# The rendered floor: a finite plane drawn in 5-m grid cells (MuJoCo draws
+# the simulation's infinite plane as a 5-cm grid out to the far clip, which
+# took half the render time) under a 1-m checker, so that motion over the
+# floor shows in both cameras. Half a side of 60 m holds any recipe path.
+FLOOR_HALF_SIZE = 60.0
+FLOOR_GRID = 5.0
+FLOOR_CELL = 1.0
+FLOOR_RGB = ((0.42, 0.44, 0.46), (0.28, 0.30, 0.32))
 
 
 class RenderError(DemoError):
@@ -164,6 +172,7 @@ def build_render_scene(build=None, *, stands: Sequence[dict] = (),
         b.attach_object(build, name=OBJECT_BODY, pos=(0, 0, 1.0), mass=1.0)
     for st in stands:
         add_stand(spec, StandSpec.from_dict(st))
+    _checker_floor(spec)
     before, after = simplify_spec_meshes(spec, base=g1.g1_xml_path().parent, cell=cell)
     spec.visual.quality.shadowsize = 0
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
@@ -187,6 +196,28 @@ def build_render_scene(build=None, *, stands: Sequence[dict] = (),
         faces_before=before,
         faces_after=after,
     )
+
+
+def _checker_floor(spec: mujoco.MjSpec) -> None:
+    """Give the floor plane its rendered size and a checker (``FLOOR_*``)."""
+    tex = spec.add_texture()
+    tex.name = "haul_floor_checker"
+    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+    tex.builtin = mujoco.mjtBuiltin.mjBUILTIN_CHECKER
+    tex.rgb1, tex.rgb2 = FLOOR_RGB
+    tex.width = tex.height = 64
+    mat = spec.add_material()
+    mat.name = "haul_floor"
+    textures = list(mat.textures)
+    textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+    mat.textures = textures
+    mat.texuniform = True
+    # A checker texture is two cells a side: one repeat per two metres.
+    mat.texrepeat = [1.0 / (2 * FLOOR_CELL)] * 2
+    floor = spec.geom("floor")
+    floor.size = [FLOOR_HALF_SIZE, FLOOR_HALF_SIZE, FLOOR_GRID]
+    floor.material = mat.name
+    floor.rgba = [1.0, 1.0, 1.0, 1.0]
 
 
 def _xyaxes_quat(x: np.ndarray, y: np.ndarray) -> list[float]:
