@@ -154,3 +154,17 @@ def test_generate_hook_writes_videos(short_recipe_text, tmp_path):
     ds = open_dataset(shard)
     assert ds.video_keys == ["observation.images.follow", "observation.images.head"]
     assert info["render"]["images_rendered"] == 2 * int(np.ceil(info["frames"] / 10))
+
+
+def test_offscreen_gl_is_chosen_after_mujoco_was_imported():
+    """A process that imported mujoco with MUJOCO_GL unset still renders offscreen."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    code = ("import os, mujoco\nfrom datagen.demos.gl import check_gl\ncheck_gl()\n"
+            "print(os.environ['MUJOCO_GL'])")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() in ("egl", "osmesa")

@@ -3,7 +3,8 @@
 MuJoCo reads ``MUJOCO_GL`` once, when ``mujoco`` is first imported, and with
 it unset picks GLFW, which needs a display. haul renders only offscreen, so
 :func:`choose_gl` sets it (EGL, then OSMesa, whichever library this machine
-has) before anything imports ``mujoco``; a value the user set is kept.
+has), before anything imports ``mujoco`` where it can and otherwise by having
+mujoco read it again; a value the user set is kept.
 :func:`check_gl` opens one tiny context, so a recipe with video fails before
 minutes of simulation rather than after.
 """
@@ -36,14 +37,28 @@ def choose_gl() -> str | None:
     current = os.environ.get("MUJOCO_GL")
     if current:
         return current
-    if "mujoco" in sys.modules:
-        log.debug("mujoco was imported before MUJOCO_GL was chosen; it keeps its own backend")
-        return None
     for backend, lib in OFFSCREEN_BACKENDS:
         if ctypes.util.find_library(lib):
             os.environ["MUJOCO_GL"] = backend
+            if "mujoco" in sys.modules:
+                _reread_gl(backend)
             return backend
     return None
+
+
+def _reread_gl(backend: str) -> None:
+    """Have an imported mujoco pick its platform again, from ``MUJOCO_GL``.
+
+    mujoco binds its context class when ``mujoco.rendering.classic.gl_context``
+    is imported (GLFW with the variable unset), and ``mujoco.Renderer`` looks
+    it up there for each new renderer; re-running that module rebinds it."""
+    import importlib
+
+    from mujoco.rendering.classic import gl_context
+
+    importlib.reload(gl_context)
+    log.debug("mujoco was imported before MUJOCO_GL was chosen; it now renders with %s",
+              backend)
 
 
 def check_gl() -> None:
