@@ -12,6 +12,8 @@ def test_default_recipes_parse():
     assert r.name == "scaffold_frame_carry"
     assert r.object.kind == "scaffold_frame"
     assert 60 <= r.path.random.duration[0] <= r.path.random.duration[1] <= 120
+    assert set(r.video.cameras) == {"head", "follow"}
+    assert (r.video.width, r.video.height) == (224, 224)
     pp = load_recipe("datasets/scaffold_frame_pick_place.toml")
     assert pp.task.mode == "pick-and-place"
 
@@ -55,7 +57,10 @@ def test_left_out_keys_take_the_default_recipes_values():
                          '[task]\nmode = "start-grasped"\n', name=full.name)
     # Except the carry pose: left out, it is the object build's planned one.
     assert short.carry.hands is None and full.carry.hands == (0.40, 0.0, 0.92)
-    full = dataclasses.replace(full, carry=dataclasses.replace(full.carry, hands=None))
+    # And the cameras: a recipe asks for them with its own [video] table.
+    assert short.video is None and full.video is not None
+    full = dataclasses.replace(full, carry=dataclasses.replace(full.carry, hands=None),
+                               video=None)
     assert dataclasses.replace(short, source="") == dataclasses.replace(full, source="")
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import os
 import sys
@@ -125,6 +126,11 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         from learning.heavy_demos import HeavyRunner, load_carrying_policy
 
         policy = load_carrying_policy(args.policy)
+        if recipe.video is not None:
+            # The default recipe records cameras; heavy demonstrations have none.
+            log.info("heavy demonstrations are recorded without cameras: %s's [video] table "
+                     "is left out", recipe.name)
+            recipe = dataclasses.replace(recipe, video=None)
         HeavyRunner.check_recipe(recipe)
     summary = _run_generate(recipe, out=args.out, episodes=args.episodes, workers=args.workers,
                             ray=args.ray, seed=args.seed, resume=args.resume,
@@ -138,7 +144,6 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     """The default recipe, small: build the object, generate, check it loads."""
-    import dataclasses
     import shutil
     import time
 

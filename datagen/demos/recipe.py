@@ -8,8 +8,9 @@ Two keys are required, because no default could be right for every recipe:
 ``object.kind`` (or ``object.mesh``), what is carried, and ``task.mode``, how
 the episode starts. Every other key left out takes the value of the default
 recipe (``datasets/scaffold_frame_carry.toml``), except ``object.mass_range``
-(left out: the nominal mass is fixed), so a short recipe means "the default,
-changed here".
+(left out: the nominal mass is fixed) and the ``[video]`` table (left out: no
+cameras, as rendering them costs time a recipe should ask for), so a short
+recipe means "the default, changed here".
 """
 
 from __future__ import annotations
