@@ -220,7 +220,9 @@ def _write_episode(root: Path, *, repo_id: str, features: dict,
     computes its stats and writes its metadata, the frame table gets the
     schema lerobot derives from the features, and each video is lerobot's
     layout, probed by lerobot (``update_video_info``). The result equals
-    ``LeRobotDataset``'s column for column (tests/test_dataset_writer.py)."""
+    ``LeRobotDataset``'s file for file (tests/test_dataset_writer.py), but for
+    the image stats of frames of ``video.STATS_THRESHOLD`` px and more, which
+    count every fourth pixel of each sampled frame."""
     import pyarrow.parquet as pq
     from lerobot.datasets.compute_stats import compute_episode_stats
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
