@@ -96,6 +96,13 @@ def test_video_dataset_loads_and_decodes(video_dataset):
     # Held frames: frames 5..9 of an episode show the render at frame 5.
     a, b = ds[N + 5]["observation.images.head"], ds[N + 9]["observation.images.head"]
     assert float((a - b).abs().mean()) < 0.02
+    # A clip of the stream, as a policy's loader asks for it.
+    clips = LeRobotDataset("haul/video", root=video_dataset, video_backend="pyav",
+                           delta_timestamps={"observation.images.head": [-0.1, 0.0]})
+    clip = clips[N + 7]["observation.images.head"]
+    assert tuple(clip.shape) == (2, 3, 64, 96)
+    assert float((clip[1] - a).abs().mean()) < 0.02  # frame 7 holds the render at 5
+    assert float((clip[0] - ds[N + 2]["observation.images.head"]).abs().mean()) < 0.02
     rep = validate(video_dataset)
     assert rep["ok"], rep
 
@@ -147,3 +154,17 @@ def test_generate_hook_writes_videos(short_recipe_text, tmp_path):
     ds = open_dataset(shard)
     assert ds.video_keys == ["observation.images.follow", "observation.images.head"]
     assert info["render"]["images_rendered"] == 2 * int(np.ceil(info["frames"] / 10))
+
+
+def test_offscreen_gl_is_chosen_after_mujoco_was_imported():
+    """A process that imported mujoco with MUJOCO_GL unset still renders offscreen."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    code = ("import os, mujoco\nfrom datagen.demos.gl import check_gl\ncheck_gl()\n"
+            "print(os.environ['MUJOCO_GL'])")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() in ("egl", "osmesa")
