@@ -42,6 +42,7 @@ from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
 from learning.grasp import GripStrength, grip_check
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
+from learning.sim_backend import BACKENDS
 
 log = logging.getLogger(__name__)
 GRIP_GRACE_STEPS = 10
@@ -152,6 +153,10 @@ class CarryEnvConfig:
     # 20 ms); see datagen.sim.scene.build_scene.
     weld_solref: tuple[float, float] = (0.05, 1.0)
     threads: int = 2
+    # The simulation backend (learning.backends): "cpu" native MuJoCo on
+    # ``threads`` threads, "cuda" MuJoCo Warp on the GPU, "warp-cpu" MuJoCo Warp
+    # on its CPU device (parity tests). Records without it ran on "cpu".
+    backend: str = "cpu"
     seed: int = 0
     observe_object: bool = True  # False: the fine-tuning baseline's blind observation
     residual: bool = True  # False: the action is the whole joint target (scratch/fine-tune)
@@ -188,6 +193,9 @@ class CarryEnvConfig:
     command_scale: tuple[float, float, float] = (0.2, 0.1, 0.3)
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r}; choose one of "
+                             f"{', '.join(BACKENDS)}")
         if self.base_gait not in BASE_GAITS:
             raise ValueError(f"unknown base_gait {self.base_gait!r}; choose one of "
                              f"{', '.join(BASE_GAITS)}")
@@ -295,7 +303,7 @@ class CarryEnv:
         # The feed-forward compensates the arms' weight before each physics
         # step; kinematics are left as the last step's forward pass computed
         # them, which the delivered policies were trained and evaluated with.
-        self.sim = make_backend("cpu", mm, n, bodies=self._bodies,
+        self.sim = make_backend(cfg.backend, mm, n, bodies=self._bodies,
                                 contact_bodies=np.zeros(0, dtype=int), threads=cfg.threads,
                                 root_body=rig.pelvis_id, bias_dofs=self.arm_dofs, refresh=False)
         self._base_inertia = mm.body_inertia[sc.object_body].copy()

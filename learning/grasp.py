@@ -48,7 +48,8 @@ class GripStrength:
                              f"got {self}")
 
 
-def _free_dof(model: mujoco.MjModel, body: int) -> int:
+def free_dof(model: mujoco.MjModel, body: int) -> int:
+    """The first dof of ``body``'s free joint (a weld's held body must have one)."""
     if model.body_jntnum[body] != 1 or (
             model.jnt_type[model.body_jntadr[body]] != mujoco.mjtJoint.mjJNT_FREE):
         raise ValueError(f"a weld's second body {model.body(body).name!r} must be a free "
@@ -77,7 +78,7 @@ def weld_wrench_vectors(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.n
         if rows.sum() < 6:
             continue
         body = int(model.eq_obj2id[eq])
-        dof = _free_dof(model, body)
+        dof = free_dof(model, body)
         if dense:
             w = J[rows, dof:dof + 6].T @ lam[rows]
         else:

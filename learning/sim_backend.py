@@ -31,7 +31,7 @@ BACKENDS = ("cpu", "cuda", "warp-cpu")
 # Model fields the environments randomize per world; both backends support these.
 RANDOMIZABLE_FIELDS = ("geom_friction", "geom_solref", "body_ipos", "body_mass")
 # Per-world fields the carry scene needs as well (the held object's inertia,
-# scaled with its mass, and the hand welds' relative poses); native only so far.
+# scaled with its mass, and the hand welds' relative poses).
 CARRY_FIELDS = ("body_inertia", "eq_data")
 
 

@@ -6,17 +6,28 @@ substep count into a CUDA graph, so a control step is one graph launch instead
 of hundreds of kernel launches. Warp's CPU device runs the same kernels (one
 thread, no graphs); it exists so the parity test can run without a GPU.
 
+It covers the carry scene's needs as well: the arms' bias feed-forward
+(``bias_dofs``), stale kinematics (``refresh=False``), equality constraints
+switched per world (``Data.eq_active`` has a world axis) and the welds' wrench
+from the constraint rows, which MuJoCo Warp keeps per world
+(``efc.type/id/force/J``, sparse rows for models of more than 32 dofs).
+
 Differences from ``NativeBackend`` that callers may notice:
 
 - Warp computes in float32 (native MuJoCo in float64); trajectories agree to
-  float32 round-off amplified by contact dynamics (see the parity test).
+  float32 round-off amplified by contact dynamics (see the parity tests).
 - Domain randomization writes per-world copies of the ``RANDOMIZABLE_FIELDS``
-  (``put_model`` with a leading world dimension of ``num_envs``); derived model
-  quantities (e.g. ``body_subtreemass``) are not recomputed — as in native.
-- ``reset`` runs ``forward`` on all worlds (Warp has no per-world forward).
-  ``forward`` writes derived quantities only, so the other worlds' trajectories
-  are unchanged, but their ``contact`` and ``actuator_force`` are then from the
-  current instant rather than from the last substep.
+  and ``CARRY_FIELDS`` (``put_model`` with a leading world dimension of
+  ``num_envs``); derived model quantities (e.g. ``body_subtreemass``) are not
+  recomputed, as in native.
+- ``reset`` and ``forward`` run Warp's forward pass on all worlds (it has no
+  per-world one), then put back the other worlds' body poses, velocities,
+  bias and actuator forces (``KEPT_FIELDS``), so their state and next step
+  are as if nothing had run. Not put back: the contact list, shared by all
+  worlds, and the constraint rows, so after a ``reset`` or ``forward`` the
+  other worlds' ``contact`` and ``weld_wrenches`` are from the current instant
+  rather than from the last physics step (the carry env reads wrenches right
+  after stepping only).
 """
 
 from __future__ import annotations
@@ -31,9 +42,16 @@ import numpy as np
 import warp as wp
 
 # Not re-exported by mujoco_warp's public API.
-from mujoco_warp._src.types import ContactType, OverflowType
+from mujoco_warp._src.types import ConstraintType, ContactType, OverflowType
 
-from learning.sim_backend import RANDOMIZABLE_FIELDS, BackendError, SimState, body_velocities
+from learning.grasp import free_dof
+from learning.sim_backend import (
+    CARRY_FIELDS,
+    RANDOMIZABLE_FIELDS,
+    BackendError,
+    SimState,
+    body_velocities,
+)
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +61,12 @@ log = logging.getLogger(__name__)
 # what a fallen G1 produces (mjlab's G1 tasks use 70 / 300) and overflows are logged.
 DEFAULT_NCONMAX = 128
 DEFAULT_NJMAX = 512
+MODEL_FIELDS = RANDOMIZABLE_FIELDS + CARRY_FIELDS
+# Data a forward pass of all worlds rewrites that the worlds not asked for must
+# keep: what ``state`` and the bias feed-forward read, and the poses
+# ``weld_wrenches`` moves the torque with.
+KEPT_FIELDS = ("xpos", "xquat", "xmat", "site_xpos", "cvel", "subtree_com", "actuator_force",
+               "qfrc_bias")
 
 
 @wp.kernel
@@ -54,11 +78,65 @@ def _scatter_rows(ids: wp.array(dtype=wp.int32), row: int, src: wp.array(dtype=A
     dst[ids[i] * row + (t - i * row)] = src[t]
 
 
+@wp.kernel
+def _restore_rows(changed: wp.array(dtype=bool), row: int, saved: wp.array(dtype=Any),
+                  dst: wp.array(dtype=Any)):
+    """dst = saved in the world rows not ``changed``, of flat per-world arrays."""
+    t = wp.tid()
+    if not changed[t // row]:
+        dst[t] = saved[t]
+
+
+@wp.kernel
+def _bias_feedforward(dofs: wp.array(dtype=wp.int32), bias: wp.array2d(dtype=wp.float32),
+                      applied: wp.array2d(dtype=wp.float32)):
+    w, i = wp.tid()
+    applied[w, dofs[i]] = bias[w, dofs[i]]
+
+
+@wp.kernel
+def _weld_wrench(eq_ids: wp.array(dtype=wp.int32), bodies: wp.array(dtype=wp.int32),
+                 dofs: wp.array(dtype=wp.int32), sites: wp.array(dtype=wp.int32),
+                 equality: int, sparse: int, njmax: int, nefc: wp.array(dtype=wp.int32),
+                 efc_type: wp.array2d(dtype=wp.int32), efc_id: wp.array2d(dtype=wp.int32),
+                 efc_force: wp.array2d(dtype=wp.float32), efc_J: wp.array3d(dtype=wp.float32),
+                 rownnz: wp.array2d(dtype=wp.int32), rowadr: wp.array2d(dtype=wp.int32),
+                 colind: wp.array3d(dtype=wp.int32), xpos: wp.array2d(dtype=wp.vec3),
+                 xmat: wp.array2d(dtype=wp.mat33), site_xpos: wp.array2d(dtype=wp.vec3),
+                 out: wp.array3d(dtype=wp.float32)):
+    """out[w, i] = (force, torque about site i), world frame, that weld i applies
+    to its second body (a free body): Jᵀλ of the weld's rows on that body's six
+    dofs (translation world-frame, rotation body-frame), as ``weld_wrench_vectors``."""
+    w, i = wp.tid()
+    eq = eq_ids[i]
+    dof = dofs[i]
+    g = wp.spatial_vector()  # generalized force on the free joint's six dofs
+    for r in range(wp.min(nefc[w], njmax)):
+        if efc_type[w, r] == equality and efc_id[w, r] == eq:
+            lam = efc_force[w, r]
+            if sparse:
+                adr = rowadr[w, r]
+                for j in range(rownnz[w, r]):
+                    c = colind[w, 0, adr + j] - dof
+                    if c >= 0 and c < 6:
+                        g[c] = g[c] + efc_J[w, 0, adr + j] * lam
+            else:
+                for c in range(6):
+                    g[c] = g[c] + efc_J[w, r, dof + c] * lam
+    body = bodies[i]
+    f = wp.vec3(g[0], g[1], g[2])
+    t = xmat[w, body] @ wp.vec3(g[3], g[4], g[5]) + wp.cross(xpos[w, body] - site_xpos[w, sites[i]], f)
+    for c in range(3):
+        out[w, i, c] = f[c]
+        out[w, i, 3 + c] = t[c]
+
+
 class WarpBackend:
     """All worlds in one MuJoCo Warp ``Data`` with ``nworld = num_envs``."""
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
                  contact_bodies: np.ndarray, device: str = "cuda", root_body: int = 1,
+                 bias_dofs: np.ndarray | None = None, refresh: bool = True,
                  nconmax: int = DEFAULT_NCONMAX, njmax: int = DEFAULT_NJMAX) -> None:
         if num_envs < 1:
             raise BackendError(f"num_envs must be at least 1, got {num_envs}")
@@ -70,6 +148,8 @@ class WarpBackend:
         self.num_envs = num_envs
         self.bodies = np.asarray(bodies, dtype=int)
         self.root_body = root_body
+        self.refresh = refresh
+        self.njmax = njmax
         contact_bodies = np.asarray(contact_bodies, dtype=int)
         # Body id → column of ``contact`` (−1 for bodies not watched).
         self._contact_col = np.full(model.nbody, -1)
@@ -80,8 +160,9 @@ class WarpBackend:
         # numpy ``index`` works exactly as on an MjModel; changed rows are uploaded.
         self._fields = {name: np.broadcast_to(getattr(model, name),
                                               (num_envs, *getattr(model, name).shape)).copy()
-                        for name in RANDOMIZABLE_FIELDS}
+                        for name in MODEL_FIELDS}
         self._graphs: dict[int, Any] = {}
+        self._weld_cache: dict[tuple, tuple[list, wp.array]] = {}
         self._reset_graph = None
         self._forward_graph = None
         self._cache: SimState | None = None
@@ -90,24 +171,28 @@ class WarpBackend:
         mujoco.mj_forward(model, data)
         with wp.ScopedDevice(self.device):
             try:
-                self.m = mjw.put_model(model, batch_sizes={f: num_envs for f in RANDOMIZABLE_FIELDS})
+                self.m = mjw.put_model(model, batch_sizes={f: num_envs for f in MODEL_FIELDS})
             except NotImplementedError as e:
                 raise BackendError(f"MuJoCo Warp cannot simulate this model: {e}") from e
             self.d = mjw.put_data(model, data, nworld=num_envs, nconmax=nconmax, njmax=njmax)
             self._reset_mask = wp.zeros(num_envs, dtype=bool)
+            self._bias = (None if bias_dofs is None or not len(bias_dofs) else
+                          wp.array(np.asarray(bias_dofs, dtype=np.int32), dtype=wp.int32))
+            self._kept = [(getattr(self.d, f).flatten(), wp.empty_like(getattr(self.d, f).flatten()))
+                          for f in KEPT_FIELDS]
             self._use_graphs = self.device.is_cuda and wp.is_mempool_enabled(self.device)
             if self._use_graphs:
                 self._reset_graph = self._capture(
                     lambda: mjw.reset_data(self.m, self.d, reset=self._reset_mask))
-                self._forward_graph = self._capture(lambda: mjw.forward(self.m, self.d))
+                self._forward_graph = self._capture(self._masked_forward)
         log.info("WarpBackend: %d worlds on %s (CUDA graphs: %s)", num_envs, self.device,
                  self._use_graphs)
 
     # -- model fields ---------------------------------------------------------------
     def set_model_field(self, ids, name, index, values) -> None:
-        if name not in RANDOMIZABLE_FIELDS:
+        if name not in MODEL_FIELDS:
             raise BackendError(f"unknown randomizable field {name!r}; valid fields: "
-                               f"{', '.join(RANDOMIZABLE_FIELDS)}")
+                               f"{', '.join(MODEL_FIELDS)}")
         ids = self._check_ids(ids)
         values = np.asarray(values)
         mirror = self._fields[name]
@@ -122,18 +207,56 @@ class WarpBackend:
         if not len(ids):
             return
         uniq, rows = _last_unique(ids)
-        mask = np.zeros(self.num_envs, dtype=bool)
-        mask[uniq] = True
         with wp.ScopedDevice(self.device):
-            self._reset_mask.assign(mask)
+            self._set_mask(uniq)
             # Time, warm start, activations, applied forces → defaults, as mj_resetData.
             self._launch(self._reset_graph, lambda: mjw.reset_data(self.m, self.d,
                                                                    reset=self._reset_mask))
             self._scatter(self.d.qpos, uniq, np.asarray(qpos)[rows])
             self._scatter(self.d.qvel, uniq, np.asarray(qvel)[rows])
             self._scatter(self.d.ctrl, uniq, np.asarray(ctrl)[rows])
-            self._launch(self._forward_graph, lambda: mjw.forward(self.m, self.d))
+            self._launch(self._forward_graph, self._masked_forward)
         self._cache = None
+
+    def forward(self, ids) -> None:
+        ids = self._check_ids(ids)
+        if not len(ids):
+            return
+        with wp.ScopedDevice(self.device):
+            self._set_mask(np.unique(ids))
+            self._launch(self._forward_graph, self._masked_forward)
+        self._cache = None
+
+    def set_eq_active(self, ids, eq_ids, active) -> None:
+        ids = self._check_ids(ids)
+        if not len(ids):
+            return
+        # A few bytes a world: the whole flag table goes down and back up in place.
+        flags = self.d.eq_active.numpy()
+        flags[ids[:, None], np.asarray(eq_ids, dtype=int)] = np.asarray(active, dtype=bool)
+        self.d.eq_active.assign(flags)
+
+    def eq_active(self, eq_ids) -> np.ndarray:
+        return self.d.eq_active.numpy()[:, np.asarray(eq_ids, dtype=int)].astype(bool)
+
+    def weld_wrenches(self, eq_ids, about_sites, *, vectors: bool = False) -> np.ndarray:
+        eq_ids, sites = np.asarray(eq_ids, dtype=int), np.asarray(about_sites, dtype=int)
+        if len(eq_ids) != len(sites):
+            raise BackendError(f"{len(eq_ids)} welds need as many sites, got {len(sites)}")
+        out = np.zeros((self.num_envs, len(eq_ids), 6))
+        if len(eq_ids):
+            i32, res = self._weld_inputs(eq_ids, sites)
+            d, efc = self.d, self.d.efc
+            wp.launch(_weld_wrench, dim=(self.num_envs, len(eq_ids)), device=self.device,
+                      inputs=[*i32, int(ConstraintType.EQUALITY), int(self.m.is_sparse),
+                              self.njmax, d.nefc, efc.type, efc.id, efc.force, efc.J,
+                              efc.J_rownnz, efc.J_rowadr, efc.J_colind, d.xpos, d.xmat,
+                              d.site_xpos, res])
+            out = res.numpy().astype(np.float64)
+        if vectors:
+            return out
+        return np.stack([np.linalg.norm(out[..., :3], axis=-1),
+                         np.linalg.norm(out[..., 3:], axis=-1)], axis=-1)
 
     def set_qvel(self, ids, qvel) -> None:
         ids = self._check_ids(ids)
@@ -142,6 +265,19 @@ class WarpBackend:
         uniq, rows = _last_unique(ids)
         self._scatter(self.d.qvel, uniq, np.asarray(qvel)[rows])
         self._cache = None
+
+    def _weld_inputs(self, eq_ids: np.ndarray, sites: np.ndarray) -> tuple[list, wp.array]:
+        """The device arrays ``_weld_wrench`` takes for these welds and sites, made
+        once (the carry env asks twice a control step)."""
+        key = (tuple(eq_ids.tolist()), tuple(sites.tolist()))
+        if key not in self._weld_cache:
+            bodies = self.model.eq_obj2id[eq_ids]
+            dofs = [free_dof(self.model, int(b)) for b in bodies]
+            i32 = [wp.array(np.asarray(x, dtype=np.int32), dtype=wp.int32, device=self.device)
+                   for x in (eq_ids, bodies, dofs, sites)]
+            res = wp.zeros((self.num_envs, len(eq_ids), 6), dtype=wp.float32, device=self.device)
+            self._weld_cache[key] = (i32, res)
+        return self._weld_cache[key]
 
     # -- stepping -----------------------------------------------------------------------
     def step(self, ctrl: np.ndarray, substeps: int) -> None:
@@ -163,13 +299,33 @@ class WarpBackend:
 
     def _substeps(self, substeps: int) -> None:
         for _ in range(substeps):
+            if self._bias is not None:
+                # The bias force of the last forward pass, as NativeBackend applies it.
+                wp.launch(_bias_feedforward, dim=(self.num_envs, self._bias.shape[0]),
+                          inputs=[self._bias, self.d.qfrc_bias, self.d.qfrc_applied])
             mjw.step(self.m, self.d)
-        # mjw.step leaves positions one step ahead of the derived quantities;
-        # recompute kinematics and velocities so observations see one instant
-        # (the same calls NativeBackend makes; contacts stay from the last substep).
-        mjw.kinematics(self.m, self.d)
-        mjw.com_pos(self.m, self.d)
-        mjw.com_vel(self.m, self.d)
+        if self.refresh:
+            # mjw.step leaves positions one step ahead of the derived quantities;
+            # recompute kinematics and velocities so observations see one instant
+            # (the same calls NativeBackend makes; contacts stay from the last substep).
+            mjw.kinematics(self.m, self.d)
+            mjw.com_pos(self.m, self.d)
+            mjw.com_vel(self.m, self.d)
+
+    def _set_mask(self, ids: np.ndarray) -> None:
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[ids] = True
+        self._reset_mask.assign(mask)
+
+    def _masked_forward(self) -> None:
+        """Warp's forward pass on the worlds of ``_reset_mask``: all worlds run it,
+        then the others get their ``KEPT_FIELDS`` back."""
+        for src, saved in self._kept:
+            wp.copy(saved, src)
+        mjw.forward(self.m, self.d)
+        for src, saved in self._kept:
+            wp.launch(_restore_rows, dim=src.shape[0],
+                      inputs=[self._reset_mask, src.shape[0] // self.num_envs, saved, src])
 
     # -- reading ------------------------------------------------------------------------
     def state(self) -> SimState:
@@ -220,6 +376,7 @@ class WarpBackend:
 
     def close(self) -> None:
         self._graphs.clear()
+        self._weld_cache.clear()
         self._reset_graph = self._forward_graph = None
         self._cache = None
 

@@ -84,13 +84,15 @@ def test_backend_refresh_recomputes_kinematics_after_the_last_step():
     assert stale.state().xpos[0, 0, 2] > z_qpos + 1e-4  # falling: the stale pose is higher
 
 
-def test_make_backend_keeps_carry_features_on_the_native_backend():
+def test_unknown_backends_are_refused_with_the_choices():
     from learning.backends import make_backend
+    from learning.carry_env import CarryEnvConfig
 
     m = mujoco.MjModel.from_xml_string(HANGING)
-    with pytest.raises(BackendError, match="carry scene runs on 'cpu'"):
-        make_backend("warp-cpu", m, 1, bodies=np.array([1]), contact_bodies=np.zeros(0, int),
-                     bias_dofs=np.array([0]))
+    with pytest.raises(BackendError, match="choose one of cpu, cuda, warp-cpu"):
+        make_backend("gpu", m, 1, bodies=np.array([1]), contact_bodies=np.zeros(0, int))
+    with pytest.raises(ValueError, match="unknown backend 'gpu'; choose one of cpu, cuda"):
+        CarryEnvConfig(backend="gpu")
 
 
 # -- CarryEnv ------------------------------------------------------------------------------

@@ -207,3 +207,114 @@ def test_tracking_env_runs_the_same_code_on_warp(short_dataset):
     finally:
         for e in envs.values():
             e.close()
+
+
+# -- the carry env ----------------------------------------------------------------------
+# Max |warp − native| measured on the scenario below (2-core x86 CPU, mujoco 3.11,
+# mujoco-warp 3.11.0, warp 1.19): qpos 3.9e-4, qvel 1.3e-2, body xpos 3.3e-4,
+# grip load 6.7e-3, actor and critic observations 2.9e-3, reward 6.5e-4; the
+# grip let go at the same check in both. A run from other reference frames
+# saw foot-contact toggles (see TOL above) kick qvel by up to 1.1 and the
+# observations (which hold angular velocities unscaled) by 0.11, hence the
+# looser velocity terms. What the tolerances must catch, measured: Warp without
+# the arms' bias feed-forward is off by 1.4 in qpos within 10 steps; refreshed
+# kinematics (instead of the native one-step-stale poses) move a falling
+# object's xpos by its velocity × 5 ms (≥ 4 mm here); world 2's 3 kg loads
+# its grip 2-3× as much as world 0's 1 kg (0.12-0.20 against 0.05-0.06). The
+# physics phase stops before the released object hits the robot: that
+# impact, a substep earlier or later in float32, differed by 0.34 m/s.
+CARRY_TOL = {
+    "qpos": 8e-3,
+    "qvel": 0.25,
+    "xpos": 1.5e-3,  # m, below one physics step of a falling object's motion
+    "grip_load": 0.02,  # of a strength of 1
+    "actor": 0.25,
+    "critic": 0.25,
+    "reward": 5e-3,
+}
+# The short recipe's scene is built at 3 kg (world 2); worlds 0 and 1 change
+# the object's mass (and inertia), and world 1's grip lets go.
+CARRY_MASSES = (1.0, 40.0, 3.0)
+PHYSICS_STEPS = 14  # control steps past the grace period: the grip lets go in the 11th
+
+
+def _carry_record(env, obs=None, reward=None) -> dict[str, np.ndarray]:
+    s = env.sim.state()
+    out = {"qpos": s.qpos.copy(), "qvel": s.qvel.copy(), "xpos": s.xpos.copy(),
+           "xquat": s.xquat.copy(),
+           "grip_load": env.grip_load.copy(), "holding": env.sim.eq_active(env.scene.weld_ids)}
+    if obs is not None:
+        out |= {"actor": obs["actor"].numpy().copy(), "critic": obs["critic"].numpy().copy(),
+                "reward": reward.numpy().copy()}
+    return out
+
+
+def test_carry_env_runs_the_same_on_warp_and_native(short_dataset):
+    """The carry env on MuJoCo Warp (CPU device) against native MuJoCo, from the same
+    start: three worlds at 1, 40 and 3 kg. Physics alone past the grip's grace
+    period releases world 1's welds (only there) and its object falls; then
+    env steps with the same random residuals end world 1's episode by the drop
+    and reset it alone, and the others carry on. States, grip loads,
+    observations, rewards and episode ends must agree."""
+    import torch
+
+    from learning.carry_env import GRIP_GRACE_STEPS, CarryEnv, env_config
+    from learning.motion import load_motions
+    from learning.train import dataset_build
+
+    motions, build = load_motions(short_dataset), dataset_build(short_dataset)
+    envs: dict[str, CarryEnv] = {}
+    for b in ("cpu", "warp-cpu"):
+        envs[b] = CarryEnv(motions, build, env_config(num_envs=3, randomize=False, threads=1,
+                                                      backend=b),
+                           eval_mass=1.0, gait_tracks=envs["cpu"].gait_tracks if envs else None)
+    rng = np.random.default_rng(0)
+    actions = torch.as_tensor(rng.normal(0.0, 0.3, (10, 3, g1.NUM_JOINTS)), dtype=torch.float32)
+    runs: dict[str, list[dict]] = {b: [] for b in envs}
+    ends: dict[str, list[np.ndarray]] = {b: [] for b in envs}
+    try:
+        for b, env in envs.items():
+            env.reset_to(np.zeros(3, int), np.zeros(3, int), masses=np.array(CARRY_MASSES))
+            env.episode_length_buf[:] = GRIP_GRACE_STEPS
+            for _ in range(PHYSICS_STEPS):  # no episode ends: the drop stays visible
+                env.physics(env.base_targets)
+                env.update_base()
+                runs[b].append(_carry_record(env))
+            for a in actions:
+                obs, reward, done, _ = env.step(a)
+                runs[b].append(_carry_record(env, obs, reward))
+                ends[b].append(done.numpy().copy())
+        native, warp = runs["cpu"], runs["warp-cpu"]
+        dev = {f: max(float(np.abs(n[f] - w[f]).max()) for n, w in zip(native, warp, strict=True)
+                      if f in n) for f in CARRY_TOL}
+        log.info("carry env, max |warp - native|: %s", {f: f"{v:.2e}" for f, v in dev.items()})
+        for f, tol in CARRY_TOL.items():
+            assert dev[f] <= tol, f"{f}: max deviation {dev[f]:.3g} > {tol}"
+        for n, w in zip(native, warp, strict=True):
+            np.testing.assert_array_equal(n["holding"], w["holding"])
+        np.testing.assert_array_equal(np.array(ends["cpu"]), np.array(ends["warp-cpu"]))
+        # The physics phase: world 1 let go (both hands), the others hold.
+        last = warp[PHYSICS_STEPS - 1]
+        assert last["holding"].tolist() == [[True, True], [False, False], [True, True]]
+        # The object in the left hand's frame (watched bodies: torso, object, hands).
+        from datagen.sim.rotations import quat_rotate_inverse
+
+        def in_hand(r: dict) -> np.ndarray:
+            return quat_rotate_inverse(r["xquat"][:, 2], r["xpos"][:, 1] - r["xpos"][:, 2])
+
+        moved = np.linalg.norm(in_hand(last) - in_hand(warp[0]), axis=1)
+        assert moved[1] > 0.1 > 10 * max(moved[0], moved[2]), moved
+        # World 0's mass change reached Warp's model: its 1 kg loads the grip
+        # well under half what the scene's own 3 kg (world 2) does.
+        load = np.array([r["grip_load"].max(axis=1) for r in warp[2:PHYSICS_STEPS]])
+        assert load[:, 0].mean() < 0.5 * load[:, 2].mean(), load
+        # The first env step ends world 1 alone (the drop) and resets it at the env's mass.
+        assert ends["warp-cpu"][0].tolist() == [False, True, False]
+        for env in envs.values():
+            first = env.ended_episodes[0]
+            assert first["dropped"] and first["mass"] == 40.0
+            assert env.mass[1] == 1.0
+        assert warp[PHYSICS_STEPS]["holding"][1].all()
+    finally:
+        for env in envs.values():
+            env.close()
