@@ -9,6 +9,12 @@
 - the same three for Stage 3 (``bench_carry``: the residual carrying env on the
   locomotion prior, as ``haul train residual`` runs it).
 
+``backend`` picks the simulation (``learning.backends``): with "cuda" the envs
+step MuJoCo Warp worlds, PPO runs on the GPU and "bare" is Warp's own batched
+step of the same worlds (no observations, rewards or policy), so the ratios
+still say what the training loop costs on top of its physics; "warp-cpu" runs
+the same code on Warp's CPU device (slow: a check that it runs, not a speed).
+
 Ratios are the figures to compare across machines; absolute rates are noisy.
 """
 
@@ -25,6 +31,8 @@ import numpy as np
 import torch
 
 from datagen.sim.rig import DECIMATION, RigBuilder
+from learning.backends import check_device
+from learning.sim_backend import BACKENDS, BackendError
 
 
 def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
@@ -49,6 +57,51 @@ def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
             steps += num_envs
         dt = time.perf_counter() - t0
     return steps / dt
+
+
+def bare_warp_env_steps_per_s(model: mujoco.MjModel, num_envs: int, *, device: str = "cuda",
+                              seconds: float = 3.0) -> float:
+    """Env-steps/s of MuJoCo Warp stepping ``num_envs`` worlds on its ``device``,
+    DECIMATION physics steps a call (on CUDA one graph launch), standing start."""
+    import warp as wp
+
+    from learning.warp_backend import WarpBackend
+
+    sim = WarpBackend(model, num_envs, bodies=np.array([1]), contact_bodies=np.zeros(0, int),
+                      device=device)
+    qpos = np.repeat(model.qpos0[None], num_envs, axis=0)
+    qpos[:, 2] = 0.76
+    sim.reset(np.arange(num_envs), qpos, np.zeros((num_envs, model.nv)),
+              np.zeros((num_envs, model.nu)))
+    ctrl = np.zeros((num_envs, model.nu))
+    sim.step(ctrl, DECIMATION)  # captures the step's graph: not timed
+    wp.synchronize()
+    steps = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        sim.step(ctrl, DECIMATION)
+        steps += num_envs
+    wp.synchronize()
+    dt = time.perf_counter() - t0
+    sim.close()
+    return steps / dt
+
+
+def bare_rate(model: mujoco.MjModel, num_envs: int, threads: int, backend: str, *,
+              seconds: float) -> float:
+    """Bare physics env-steps/s on ``backend``."""
+    if backend == "cpu":
+        return bare_env_steps_per_s(model, num_envs, threads, seconds=seconds)
+    return bare_warp_env_steps_per_s(model, num_envs, seconds=seconds,
+                                     device="cuda" if backend == "cuda" else "cpu")
+
+
+def torch_device(backend: str) -> str:
+    """Where PPO runs next to ``backend`` (checked: "cuda" needs a GPU here)."""
+    if backend not in BACKENDS:
+        raise BackendError(f"unknown simulation backend {backend!r}; choose one of "
+                           f"{', '.join(BACKENDS)}")
+    return check_device("cuda" if backend == "cuda" else "cpu")
 
 
 def rollout_and_train_rates(env, runner, *, envs: int, seconds: float,
@@ -80,29 +133,31 @@ def rollout_and_train_rates(env, runner, *, envs: int, seconds: float,
 
 
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
-                iterations: int = 8, seconds: float = 3.0) -> dict:
+                iterations: int = 8, seconds: float = 3.0, backend: str = "cpu") -> dict:
     from learning.motion import load_motions, standing_motion
     from learning.ppo import make_runner, update_with_threads
     from learning.track_env import TrackEnv, track_config, tracker_rig_config
     from learning.train_base import base_ppo_config
 
+    device = torch_device(backend)
     torch_threads = torch.get_num_threads()
     # As in haul train base: torch's own thread pool fights the simulation threads.
     torch.set_num_threads(1)
     motions = load_motions(dataset) if dataset else [standing_motion()]
-    env = TrackEnv(motions, track_config(num_envs=envs, threads=threads))
+    env = TrackEnv(motions, track_config(num_envs=envs, threads=threads, backend=backend))
     model = RigBuilder(tracker_rig_config()).compile().model
-    bare = bare_env_steps_per_s(model, envs, threads, seconds=seconds)
+    bare = bare_rate(model, envs, threads, backend, seconds=seconds)
     ppo = base_ppo_config(warm=False)
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
-        runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False)
-        update_with_threads(runner, threads)
+        runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False, device=device)
+        if backend == "cpu":
+            update_with_threads(runner, threads)
         rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
                                                  iterations=iterations)
     env.close()
     torch.set_num_threads(torch_threads)
     return {
-        "envs": envs, "threads": threads, "backend": "cpu",
+        "envs": envs, "threads": threads, "backend": backend,
         "bare_mj_step_env_steps_per_s": bare,
         "rollout_env_steps_per_s": rollout, "train_env_steps_per_s": train,
         "rollout_vs_bare": rollout / bare, "train_vs_bare": train / bare,
@@ -112,16 +167,17 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
 
 
 def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2,
-                iterations: int = 4, seconds: float = 3.0) -> dict:
+                iterations: int = 4, seconds: float = 3.0, backend: str = "cpu") -> dict:
     """Stage 3 (the residual carrying env on the locomotion prior) against bare
-    ``mj_step`` on the carry scene: rollout and whole PPO iterations, as
-    ``haul train residual`` runs them. Without ``dataset`` a short two-episode
-    reference set is generated first (not timed)."""
+    physics of the carry scene on ``backend``: rollout and whole PPO
+    iterations, as ``haul train residual`` runs them. Without ``dataset`` a
+    short two-episode reference set is generated first (not timed)."""
     from learning.carry_env import CarryEnv, env_config
     from learning.motion import load_motions
     from learning.ppo import PPOConfig, make_runner, update_with_threads
     from learning.train import dataset_build
 
+    device = torch_device(backend)
     torch_threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory() as tmp:
         if dataset is None:
@@ -134,17 +190,21 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
                      progress=False)
         motions = load_motions(dataset)
         env = CarryEnv(motions, dataset_build(dataset), env_config(num_envs=envs,
-                                                                  threads=threads))
-        bare = bare_env_steps_per_s(env.scene.rig.model, envs, threads, seconds=seconds)
+                                                                  threads=threads,
+                                                                  backend=backend))
+        bare = bare_rate(env.scene.rig.model, envs, threads, backend, seconds=seconds)
         torch.set_num_threads(1)
         ppo = PPOConfig()
         with contextlib.redirect_stdout(None):
-            runner = make_runner(env, ppo, Path(tmp) / "run", zero_last_layer=True)
-            update_with_threads(runner, threads)
+            runner = make_runner(env, ppo, Path(tmp) / "run", zero_last_layer=True,
+                                 device=device)
+            if backend == "cpu":
+                update_with_threads(runner, threads)
             rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
                                                      iterations=iterations)
         env.close()
     torch.set_num_threads(torch_threads)
-    return {"carry_envs": envs, "carry_bare_mj_step_env_steps_per_s": bare,
+    return {"carry_envs": envs, "carry_backend": backend,
+            "carry_bare_mj_step_env_steps_per_s": bare,
             "carry_rollout_env_steps_per_s": rollout, "carry_train_env_steps_per_s": train,
             "carry_rollout_vs_bare": rollout / bare, "carry_train_vs_bare": train / bare}

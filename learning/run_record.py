@@ -198,6 +198,10 @@ class RunRecord:
         if was_ep is not None and was_ep != cfg.episode_s:
             changes.append({"iteration": at, "change": f"resumed with training episodes of "
                                                         f"{cfg.episode_s} s (were {was_ep} s)"})
+        was_backend = self.env_config.get("backend", "cpu")  # records without it ran on cpu
+        if was_backend != cfg.backend:
+            changes.append({"iteration": at, "change": f"resumed on the {cfg.backend} backend "
+                                                        f"(was {was_backend})"})
         was_bound = self.setting(None, "max_path_error")
         if was_bound != cfg.max_path_error:
             changes.append({"iteration": at, "change": f"resumed with max_path_error "

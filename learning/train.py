@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from learning.backends import check_device
 from learning.carry_env import (
     LAST_ACTION_OBS,
     CarryEnv,
@@ -48,6 +49,7 @@ from learning.ppo import (
     update_with_threads,
 )
 from learning.run_record import RECORD_FILE, CurriculumState, RunRecord
+from learning.sim_backend import BackendError
 
 log = logging.getLogger(__name__)
 KINDS = ("residual", "scratch", "finetune")
@@ -266,6 +268,9 @@ class TrainConfig:
     init_from: Path | None = None  # a residual checkpoint to start a new run at
     seed: int = 0
     threads: int = 2
+    # "cpu": native MuJoCo on ``threads`` threads, PPO on the CPU; "cuda": MuJoCo
+    # Warp worlds and PPO on the GPU. A resume may change it.
+    device: str = "cpu"
     fixed: FixedSettings = field(default_factory=FixedSettings)
     kept: KeptSettings = field(default_factory=KeptSettings)
     only_object: str | None = None  # train on the datasets of this object only
@@ -369,6 +374,7 @@ def carry_config(cfg: TrainConfig, prev: RunRecord, base: str) -> CarryEnvConfig
     try:
         return kind_config(cfg.kind, env_config(
             num_envs=cfg.envs, seed=cfg.seed, base=base, threads=cfg.threads,
+            backend=cfg.device,
             episode_s=prev.kept(None, "episode_s", k.episode_s, CarryEnvConfig.episode_s),
             curriculum={
                 "target_mass": cfg.mass_target,
@@ -425,6 +431,10 @@ def start_point(runner, env: CarryEnv, cfg: TrainConfig, env_cfg: CarryEnvConfig
 
 def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     """Train (or continue) one Stage-3 run; returns its final record."""
+    try:
+        check_device(cfg.device)
+    except BackendError as exc:
+        raise TrainError(str(exc)) from None
     out = Path(cfg.out)
     prev = previous_record(cfg)
     refs = object_references(cfg.datasets, only=cfg.only_object)
@@ -453,10 +463,14 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     if tuned:
         tracker_state = tracker_actor_state(base)
         ppo = dataclasses.replace(finetune_ppo(ppo, tracker_state), learning_rate=FINETUNE_LR)
-    # Simulation threads own the cores during rollouts; torch gets them for the update.
-    torch.set_num_threads(1)
-    runner = make_runner(env, ppo, out, zero_last_layer=(cfg.kind != "scratch" and not tuned))
-    update_with_threads(runner, cfg.threads)
+    cpu = cfg.device == "cpu"
+    if cpu:
+        # Simulation threads own the cores during rollouts; torch gets them for the update.
+        torch.set_num_threads(1)
+    runner = make_runner(env, ppo, out, zero_last_layer=(cfg.kind != "scratch" and not tuned),
+                         device=cfg.device)
+    if cpu:
+        update_with_threads(runner, cfg.threads)
     if tuned and not cfg.resume:
         load_tracker_actor(runner, tracker_state)
     start = start_point(runner, env, cfg, env_cfg, prev)

@@ -28,6 +28,7 @@ import torch
 
 from datagen.sim.locomotion import RobotState
 from datagen.sim.tracking_policy import policy_metadata
+from learning.backends import check_device
 from learning.errors import LearningError
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import Motion
@@ -41,10 +42,10 @@ from learning.ppo import (
 )
 from learning.replay import learning_curves
 from learning.run_record import RECORD_FILE, RunRecord
+from learning.sim_backend import BackendError
 from learning.track_env import TrackEnv, TrackEnvConfig, track_config
 
 log = logging.getLogger(__name__)
-DEVICES = ("cpu", "cuda")
 
 
 class TrainBaseError(LearningError):
@@ -205,10 +206,10 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
                device: str = "cpu", threads: int = 2, resume: bool = False, seed: int = 0,
                warm_start_iterations: int = 100, critic_warmup: int = 50, env_cfg: TrackEnvConfig | None = None,
                ppo: PPOConfig | None = None, progress=print) -> RunRecord:
-    if device not in DEVICES:
-        raise TrainBaseError(f"unknown device {device!r}; choose one of {', '.join(DEVICES)}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise TrainBaseError("--device cuda: no CUDA device is visible to torch here")
+    try:
+        check_device(device)
+    except BackendError as exc:
+        raise TrainBaseError(str(exc)) from None
     out = Path(out)
     if out.exists() and not resume and any(out.iterdir()):
         raise TrainBaseError(f"{out} already holds a run; pass --resume to continue it")

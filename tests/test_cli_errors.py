@@ -149,6 +149,21 @@ def test_learning_commands_refuse_a_folder_that_is_not_theirs(capsys, tmp_path, 
             "or one holding a haul object build")
 
 
+def test_cuda_training_without_a_gpu_is_refused_before_any_output(capsys, tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    ds = str(tmp_path / "ds")
+    for kind in ("residual", "scratch", "finetune", "base"):
+        refused(capsys, ["train", kind, "--dataset", ds, "--device", "cuda", "--out",
+                         str(tmp_path / "run")], tmp_path, "no CUDA device is visible")
+    refused(capsys, ["bench", "train", "--device", "cuda", "--json"], tmp_path,
+            "no CUDA device is visible")
+    refused(capsys, ["bench", "datagen", "--device", "cuda"], tmp_path,
+            "applies to haul bench train only")
+
+
 def test_unwritable_out_is_one_sentence(capsys, tmp_path, recipe):
     refused(capsys, ["generate", str(recipe), "--out", "/proc/x"], tmp_path, "cannot write")
     refused(capsys, ["dataset", "merge", "a", "b", "--out", "/proc/x/y"], tmp_path,

@@ -105,6 +105,24 @@ def test_a_resume_keeps_settings_unless_asked_and_records_what_it_changed():
     assert RunRecord(kind="residual").resume_changes(cfg) == []
 
 
+def test_a_record_without_a_backend_resumes_on_the_cpu_unchanged():
+    """Records written before the backend was a setting ran on native MuJoCo: a
+    resume on the CPU keeps it and records no change; one on the GPU says so."""
+    from learning.train import TrainConfig, carry_config
+
+    record = RunRecord.load(CHECKPOINTS / "residual_loco_5000")
+    assert "backend" not in record.env_config
+    resumed = carry_config(TrainConfig(kind="residual", dataset=Path("d"), out=Path("o"),
+                                       resume=True), record, "loco")
+    assert resumed.backend == "cpu"
+    assert not [c for c in record.resume_changes(resumed) if "backend" in c["change"]]
+    on_gpu = carry_config(TrainConfig(kind="residual", dataset=Path("d"), out=Path("o"),
+                                      resume=True, device="cuda"), record, "loco")
+    assert on_gpu.backend == "cuda"
+    assert {"iteration": 5000, "change": "resumed on the cuda backend (was cpu)"} in (
+        record.resume_changes(on_gpu))
+
+
 def test_unreadable_records_name_the_file(tmp_path):
     with pytest.raises(RunRecordError, match=str(tmp_path / "haul_run.json")):
         RunRecord.load(tmp_path)
@@ -131,3 +149,6 @@ def test_the_train_command_line_becomes_a_train_config():
     assert cfg.fixed.asked() == {"waist_scale": 0.25}
     assert (cfg.kept.episode_s, cfg.kept.grip_penalty, cfg.kept.max_path_error) == (30, 1, 1)
     assert cfg.kept.mass_replay is None and cfg.kept.curriculum_failure is None
+    assert cfg.device == "cpu"
+    gpu = build_parser().parse_args(["train", "residual", "--dataset", "d", "--device", "cuda"])
+    assert train_config(gpu, Path("runs/b")).device == "cuda"

@@ -77,7 +77,8 @@ def register(sub, rig_sub) -> None:
                    help="continue a run: the folder RUN, or --out when RUN is left out")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
-                   help="base: cuda trains on the GPU with MuJoCo Warp worlds")
+                   help="cuda: MuJoCo Warp worlds and PPO on the GPU (cpu: native MuJoCo "
+                   "on --threads threads); a resumed run may change it")
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("eval", help="evaluate a checkpoint at several masses")
     e.add_argument("checkpoint", help="a model_*.pt of a haul run, 'base' for the base alone, "
@@ -117,6 +118,8 @@ def register(sub, rig_sub) -> None:
     b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
     b.add_argument("--profile", action="store_true",
                    help="datagen: also profile one episode and print where its time goes")
+    b.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="train: cuda steps MuJoCo Warp worlds and runs PPO on the GPU")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
     tr = rig_sub.add_parser("track", help="replay a reference with an exported tracker ONNX")
@@ -142,13 +145,29 @@ def _print_doc(doc: dict, as_json: bool) -> None:
                 print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
 
 
+def _check_device(device: str) -> None:
+    """Refuse a training device this machine lacks, in one sentence."""
+    from learning.backends import check_device
+    from learning.sim_backend import BackendError
+
+    try:
+        check_device(device)
+    except BackendError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.device != "cpu" and args.what != "train":
+        raise CliError(f"--device {args.device} applies to haul bench train only; "
+                       f"haul bench {args.what} runs on the CPU")
     if args.what == "train":
         from learning.bench_train import bench_carry, bench_train
 
+        _check_device(args.device)
         doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
-                          envs=args.envs, threads=args.threads)
-        doc |= bench_carry(envs=args.carry_envs, threads=args.threads)
+                          envs=args.envs, threads=args.threads, backend=args.device)
+        doc |= bench_carry(dataset=Path(args.dataset) if args.dataset else None,
+                           envs=args.carry_envs, threads=args.threads, backend=args.device)
     elif args.what == "render":
         from datagen.demos.bench_render import bench_render
 
@@ -171,11 +190,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     args.resume = args.resume is not None
     from datagen.dataset.output_dir import check_output
 
+    _check_device(args.device)  # before anything is written
     check_output(out, kind="run", resume=args.resume)
     if args.kind == "base":
         return _train_base(args, out)
-    if args.device != "cpu":
-        raise CliError("Stage-3 training runs on the CPU backend only for now; use --device cpu")
     from learning.train import TrainError, train
 
     try:
@@ -197,7 +215,7 @@ def train_config(args: argparse.Namespace, out: Path):
         iterations=args.iterations, only_object=args.only_object,
         envs=args.envs or 32, mass_target=args.mass_target, base=args.base,
         resume=args.resume, init_from=Path(args.init_from) if args.init_from else None,
-        seed=args.seed, threads=args.threads,
+        seed=args.seed, threads=args.threads, device=args.device,
         fixed=FixedSettings(leg_scale=args.leg_scale, waist_scale=args.waist_scale,
                             arm_scale=args.arm_scale, path_boost=args.path_boost,
                             object_obs=args.object_obs,
