@@ -8,9 +8,13 @@ including contacts that float32 distances switch on for a substep, while each ra
 world by much more than that, so a field that silently failed to reach the
 Warp model would be caught.
 
+The tracking env and the carry env (its grip welds, a release in one world,
+per-world masses and a reset of one world) run the same code on both backends
+at the end.
+
 Cold, Warp compiles its CPU kernels on first use (~30 s on two busy cores; cached
 under ``WARP_CACHE_PATH`` or ~/.cache/warp; the rollout takes ~4 s warm), so the test
-is not marked slow.
+is not marked slow; the carry env's comparison takes about 22 s warm.
 """
 
 from __future__ import annotations
