@@ -215,12 +215,12 @@ def test_tracking_env_runs_the_same_code_on_warp(short_dataset):
 
 # -- the carry env ----------------------------------------------------------------------
 # Max |warp − native| measured on the scenario below (2-core x86 CPU, mujoco 3.11,
-# mujoco-warp 3.11.0, warp 1.19): qpos 3.9e-4, qvel 1.3e-2, body xpos 3.3e-4,
-# grip load 6.7e-3, actor and critic observations 2.9e-3, reward 6.5e-4; the
-# grip let go at the same check in both. A run from other reference frames
-# saw foot-contact toggles (see TOL above) kick qvel by up to 1.1 and the
-# observations (which hold angular velocities unscaled) by 0.11, hence the
-# looser velocity terms. What the tolerances must catch, measured: Warp without
+# mujoco-warp 3.11.0, warp 1.19): qpos 5.0e-4, qvel 0.13 (one foot-contact
+# toggle late in the run; 1.5e-2 before it), body xpos 2.3e-4, grip load 1.9e-3,
+# actor and critic observations 2.4e-2, reward 7.4e-4; the grip let go at the
+# same check in both. A run from other reference frames saw such toggles (see
+# TOL above) kick qvel by up to 1.1 and the observations (which hold angular
+# velocities unscaled) by 0.11, hence the looser velocity terms. What the tolerances must catch, measured: Warp without
 # the arms' bias feed-forward is off by 1.4 in qpos within 10 steps; refreshed
 # kinematics (instead of the native one-step-stale poses) move a falling
 # object's xpos by its velocity × 5 ms (≥ 4 mm here); world 2's 3 kg loads
