@@ -168,3 +168,30 @@ def test_offscreen_gl_is_chosen_after_mujoco_was_imported():
                          timeout=120, cwd=Path(__file__).resolve().parent.parent)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip() in ("egl", "osmesa")
+
+
+def test_held_renders_get_a_keyframe_each_and_decode_back(tmp_path):
+    import av
+
+    from datagen.dataset.video import encode_video, longest_hold
+    from datagen.dataset.writer import video_encoder
+
+    ramp = np.linspace(0, 1, 32)
+    renders = np.stack([np.stack(np.broadcast_arrays(
+        40 + 150 * ramp[:, None], 40 + 150 * ramp[None, :], np.full((32, 32), 40.0 * r + 30)),
+        axis=-1) for r in range(4)]).astype(np.uint8)  # smooth images, one colour each
+    images = np.repeat(renders, 5, axis=0)  # a 10-fps render held over 50-fps frames
+    assert longest_hold(images) == 5 and longest_hold(renders) == 1
+    path = tmp_path / "held.mp4"
+    encode_video(images, path, fps=50, encoder=video_encoder())
+    with av.open(str(path)) as f:
+        frames = list(f.decode(video=0))
+    assert len(frames) == len(images)
+    assert [i for i, fr in enumerate(frames) if fr.key_frame] == [0, 5, 10, 15]
+    decoded = np.stack([fr.to_ndarray(format="rgb24") for fr in frames]).astype(int)
+    # The held frames decode as their own render does, not as a neighbour's.
+    for r in range(4):
+        block = decoded[5 * r:5 * r + 5]
+        assert np.abs(block - block[0]).mean() < 1.0
+        err = [np.abs(block[0] - x.astype(int)).mean() for x in renders]
+        assert err[r] < 4.0 and int(np.argmin(err)) == r

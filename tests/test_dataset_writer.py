@@ -87,9 +87,15 @@ def test_video_shard_equals_lerobots_writer_and_decodes_with_delta_timestamps(tm
     assert_same_dataset(a, b, tables=3)
     info = json.loads((a / "meta" / "info.json").read_text())
     assert info["features"][video_key("head")]["info"]["video.codec"] == "h264"
-    for key in videos:
-        rel = f"videos/{key}/chunk-000/file-000.mp4"
-        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    rel = f"videos/{video_key('head')}/chunk-000/file-000.mp4"
+    assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    # The held stream is encoded with a keyframe per render instead of lerobot's
+    # fixed GOP of 2 (datagen.dataset.video.encode_video), so its bytes differ.
+    import av
+
+    with av.open(str(a / f"videos/{video_key('follow')}/chunk-000/file-000.mp4")) as f:
+        keys = [i for i, fr in enumerate(f.decode(video=0)) if fr.key_frame]
+    assert keys == list(range(0, n, 3))
 
     ds = LeRobotDataset("haul/ref", root=a, video_backend="pyav",
                         delta_timestamps={video_key("head"): [-0.04, -0.02, 0.0]})

@@ -175,7 +175,7 @@ def quiet_lerobot() -> None:
 
 def video_encoder():
     """lerobot's encoder settings for haul's camera streams: H.264 at lerobot's
-    GOP of 2 (any frame decodes from at most one keyframe back), preset
+    GOP of 2 (a stream of held renders gets a keyframe per render instead), preset
     ``ultrafast``. lerobot's default AV1 encoder took 0.9x the time of generating
     the episode for its two 224x224 streams; H.264 ultrafast a fifth of that
     (``haul bench render``)."""
@@ -222,7 +222,8 @@ def _write_episode(root: Path, *, repo_id: str, features: dict,
     layout, probed by lerobot (``update_video_info``). The result equals
     ``LeRobotDataset``'s file for file (tests/test_dataset_writer.py), but for
     the image stats of frames of ``video.STATS_THRESHOLD`` px and more, which
-    count every fourth pixel of each sampled frame."""
+    count every fourth pixel of each sampled frame, and for streams of held
+    renders, whose keyframes fall on the renders (``video.encode_video``)."""
     import pyarrow.parquet as pq
     from lerobot.datasets.compute_stats import compute_episode_stats
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
