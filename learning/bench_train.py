@@ -71,12 +71,15 @@ def rollout_and_train_rates(env, runner, *, envs: int, seconds: float,
     runner.learn(iterations)
     steps = iterations * runner.cfg["num_steps_per_env"] * envs
     train = steps / (time.perf_counter() - t0)
-    # TensorBoard's writer flushes from its own thread: close it before the
-    # caller removes the log folder under it.
+    return rollout, train
+
+
+def close_log(runner) -> None:
+    """Close the runner's TensorBoard writer: it flushes from its own thread, and
+    the caller removes the log folder under it."""
     writer = getattr(getattr(runner, "logger", None), "writer", None)
     if writer is not None and hasattr(writer, "close"):
         writer.close()
-    return rollout, train
 
 
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
@@ -99,6 +102,7 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
         update_with_threads(runner, threads)
         rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
                                                  iterations=iterations)
+        close_log(runner)
     env.close()
     torch.set_num_threads(torch_threads)
     return {
@@ -112,12 +116,15 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
 
 
 def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2,
-                iterations: int = 4, seconds: float = 3.0) -> dict:
+                iterations: int = 4, seconds: float = 3.0, profile: bool = False) -> dict:
     """Stage 3 (the residual carrying env on the locomotion prior) against bare
     ``mj_step`` on the carry scene: rollout and whole PPO iterations, as
     ``haul train residual`` runs them. Without ``dataset`` a short two-episode
-    reference set is generated first (not timed)."""
+    reference set is generated first (not timed). With ``profile``, ``iterations``
+    more iterations are timed part by part (``learning.carry_profile``) and
+    their shares reported as ``carry_profile_shares``."""
     from learning.carry_env import CarryEnv, env_config
+    from learning.carry_profile import profile_iterations
     from learning.motion import load_motions
     from learning.ppo import PPOConfig, make_runner, update_with_threads
     from learning.train import dataset_build
@@ -143,8 +150,13 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
             update_with_threads(runner, threads)
             rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
                                                      iterations=iterations)
+            shares = profile_iterations(env, runner, iterations) if profile else None
+            close_log(runner)
         env.close()
     torch.set_num_threads(torch_threads)
-    return {"carry_envs": envs, "carry_bare_mj_step_env_steps_per_s": bare,
-            "carry_rollout_env_steps_per_s": rollout, "carry_train_env_steps_per_s": train,
-            "carry_rollout_vs_bare": rollout / bare, "carry_train_vs_bare": train / bare}
+    doc = {"carry_envs": envs, "carry_bare_mj_step_env_steps_per_s": bare,
+           "carry_rollout_env_steps_per_s": rollout, "carry_train_env_steps_per_s": train,
+           "carry_rollout_vs_bare": rollout / bare, "carry_train_vs_bare": train / bare}
+    if shares is not None:
+        doc["carry_profile_shares"] = shares
+    return doc

@@ -39,9 +39,10 @@ from learning import carry_terms, terms
 from learning.backends import make_backend
 from learning.carry_terms import RewardConfig, TerminationLimits
 from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
-from learning.grasp import GripStrength, grip_check
+from learning.grasp import GripStrength, WeldWrenches, grip_check
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
+from learning.sim_backend import NativeBackend
 
 log = logging.getLogger(__name__)
 GRIP_GRACE_STEPS = 10
@@ -321,6 +322,12 @@ class CarryEnv:
         self.limits = TerminationLimits(
             max_object_error=cfg.max_object_error, max_object_rot_error=cfg.max_object_rot_error,
             min_pelvis_height=cfg.min_pelvis_height, max_path_error=cfg.max_path_error)
+        # The grip checks' weld reader, and which worlds they judge this step.
+        # The native backend runs them on its threads between physics steps;
+        # other backends step and check all worlds in turn.
+        self._weld_reader = WeldWrenches(mm, sc.weld_ids)
+        self._checked = np.zeros(n, dtype=bool)
+        self._world_checks = isinstance(self.sim, NativeBackend)
         lim = rig.joint_limits
         self.q_lo, self.q_hi = lim[:, 0], lim[:, 1]
         # Per-env episode state.
@@ -584,6 +591,12 @@ class CarryEnv:
         # an artifact of the reset, not of the policy.
         checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
         self.grip_load[:] = 0.0
+        if not self.record_wrench and self._world_checks:
+            # Each world's checks on the thread that steps it: one pass of the
+            # thread pool per control step instead of one per check and step.
+            self._checked = checked
+            self.sim.step(ctrl, DECIMATION, check=self._check_world, every=GRIP_CHECK_SUBSTEPS)
+            return
         if not self.record_wrench:
             for _ in range(DECIMATION // GRIP_CHECK_SUBSTEPS):
                 self.sim.step(ctrl, GRIP_CHECK_SUBSTEPS)
@@ -613,6 +626,20 @@ class CarryEnv:
             self.sim.set_eq_active(worlds, welds, holding[worlds] & ~let_go[worlds])
             self.dropped[worlds] = True
 
+    def _check_world(self, e: int, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """``_check_grip`` for world ``e`` alone, on its own ``MjData`` (called by
+        the native backend between physics steps; each world's rows are written
+        by one thread only)."""
+        welds = self.scene.weld_ids
+        wrench = self._weld_reader.magnitudes(data, data.site_xpos[self.scene.grasp_site_ids])
+        holding = data.eq_active[welds].astype(bool)
+        self._grip_over[e], load, let_go = grip_check(wrench, holding & self._checked[e],
+                                                      self._grip_over[e], self.cfg.grip)
+        self.grip_load[e] = np.maximum(self.grip_load[e], load)
+        if let_go.any():
+            data.eq_active[welds] = holding & ~let_go
+            self.dropped[e] = True
+
     def targets_for(self, action: np.ndarray) -> np.ndarray:
         """Joint targets for ``action`` (its first 29 numbers: the command
         corrections, when there are any, act through the base's next step)."""
@@ -635,11 +662,7 @@ class CarryEnv:
         self.last_action = a
         self.episode_length_buf += 1
         self._observe_state()
-        x = carry_terms.carry_inputs(self.state, self.ref_now, action=a, prev_action=prev,
-                                     joint_lo=self.q_lo, joint_hi=self.q_hi,
-                                     grip_load=self.grip_load.copy(), dropped=self.dropped)
-        reward = carry_terms.total_reward(carry_terms.reward_terms(x, self.cfg.reward))
-        term = carry_terms.termination_terms(x, self.limits)
+        x, reward, term = self._score(a, prev)
         terminated = np.any(np.stack(list(term.values())), axis=0)
         timeout = (self.episode_length_buf.numpy() >= self.max_episode_length) | self._ref_done()
         done = terminated | timeout
@@ -682,6 +705,17 @@ class CarryEnv:
         extras = {"time_outs": torch.as_tensor(timeout & ~terminated), "log": log_info}
         return (self.obs, torch.as_tensor(reward, dtype=torch.float32),
                 torch.as_tensor(done), extras)
+
+    def _score(self, action: np.ndarray, prev_action: np.ndarray
+               ) -> tuple[carry_terms.CarryInputs, np.ndarray, dict[str, np.ndarray]]:
+        """The step's term inputs, reward and termination terms, from the
+        observed state and its reference frame."""
+        x = carry_terms.carry_inputs(self.state, self.ref_now, action=action,
+                                     prev_action=prev_action, joint_lo=self.q_lo,
+                                     joint_hi=self.q_hi, grip_load=self.grip_load.copy(),
+                                     dropped=self.dropped)
+        reward = carry_terms.total_reward(carry_terms.reward_terms(x, self.cfg.reward))
+        return x, reward, carry_terms.termination_terms(x, self.limits)
 
     def close(self) -> None:
         self.sim.close()

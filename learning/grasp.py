@@ -56,48 +56,71 @@ def _free_dof(model: mujoco.MjModel, body: int) -> int:
     return int(model.jnt_dofadr[model.body_jntadr[body]])
 
 
-def weld_wrench_vectors(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
-                        about: np.ndarray | None = None) -> np.ndarray:
-    """(k, 6): force (N, world) and torque (N·m, world) each weld in ``eq_ids``
-    applies to its second body, a free body, the torque taken about the world
-    points ``about`` (k, 3) (default: that body's origin). Zero for inactive welds.
+class WeldWrenches:
+    """The wrenches of welds ``eq_ids`` on their second bodies, each a free body
+    (the held object), read from one ``MjData`` after a physics step.
 
-    Runs twice a control step for every env, so it reads the equality rows
-    (MuJoCo puts them first) and the object's six Jacobian columns only."""
-    out = np.zeros((len(eq_ids), 6))
-    ne, nv = data.ne, model.nv
-    if ne == 0:
+    The bodies and their degrees of freedom are looked up once, as the grip
+    checks read them twice a control step for every world. Only the model's
+    structure is read (sizes, equality objects, joints), never a randomized
+    field, so one reader serves every world of a scene."""
+
+    def __init__(self, model: mujoco.MjModel, eq_ids: np.ndarray) -> None:
+        self.eq_ids = [int(eq) for eq in np.asarray(eq_ids, dtype=int)]
+        self.bodies = [int(model.eq_obj2id[eq]) for eq in self.eq_ids]
+        self.dofs = [_free_dof(model, b) for b in self.bodies]
+        self.model = model
+        self.nv = model.nv
+        self.dense = not mujoco.mj_isSparse(model)
+
+    def vectors(self, data: mujoco.MjData, about: np.ndarray | None = None) -> np.ndarray:
+        """(k, 6): force (N, world) and torque (N·m, world) each weld applies to
+        its second body, the torque taken about the world points ``about`` (k, 3)
+        (default: that body's origin). Zero for inactive welds.
+
+        Reads the equality rows (MuJoCo puts them first) and the object's six
+        Jacobian columns only."""
+        out = np.zeros((len(self.eq_ids), 6))
+        ne, nv = data.ne, self.nv
+        if ne == 0:
+            return out
+        ids = data.efc_id[:ne]
+        lam = data.efc_force[:ne]
+        J = data.efc_J[:ne * nv].reshape(ne, nv) if self.dense else None
+        for i, (eq, body, dof) in enumerate(zip(self.eq_ids, self.bodies, self.dofs,
+                                                strict=True)):
+            rows = ids == eq
+            if rows.sum() < 6:
+                continue
+            if J is not None:
+                w = J[rows, dof:dof + 6].T @ lam[rows]
+            else:
+                full = np.zeros(data.nefc)
+                full[:ne][rows] = lam[rows]
+                q = np.zeros(nv)
+                mujoco.mj_mulJacTVec(self.model, data, q, full)
+                w = q[dof:dof + 6]
+            out[i, :3] = w[:3]
+            out[i, 3:] = data.xmat[body].reshape(3, 3) @ w[3:6]  # local -> world
+            if about is not None:
+                # r × f, written out: numpy's cross costs more than the rest here.
+                (rx, ry, rz), (fx, fy, fz) = data.xpos[body] - about[i], w[:3]
+                out[i, 3] += ry * fz - rz * fy
+                out[i, 4] += rz * fx - rx * fz
+                out[i, 5] += rx * fy - ry * fx
         return out
-    ids = data.efc_id[:ne]
-    lam = data.efc_force[:ne]
-    dense = not mujoco.mj_isSparse(model)
-    J = data.efc_J[:ne * nv].reshape(ne, nv) if dense else None
-    for i, eq in enumerate(eq_ids):
-        rows = ids == eq
-        if rows.sum() < 6:
-            continue
-        body = int(model.eq_obj2id[eq])
-        dof = _free_dof(model, body)
-        if dense:
-            w = J[rows, dof:dof + 6].T @ lam[rows]
-        else:
-            full = np.zeros(data.nefc)
-            full[:ne][rows] = lam[rows]
-            q = np.zeros(nv)
-            mujoco.mj_mulJacTVec(model, data, q, full)
-            w = q[dof:dof + 6]
-        out[i, :3] = w[:3]
-        out[i, 3:] = data.xmat[body].reshape(3, 3) @ w[3:6]  # local -> world
-        if about is not None:
-            out[i, 3:] += np.cross(data.xpos[body] - about[i], w[:3])
-    return out
+
+    def magnitudes(self, data: mujoco.MjData, about: np.ndarray | None = None) -> np.ndarray:
+        """(k, 2): the magnitudes of ``vectors`` (force N, torque N·m)."""
+        w = self.vectors(data, about)
+        return np.stack([np.linalg.norm(w[:, :3], axis=1), np.linalg.norm(w[:, 3:], axis=1)],
+                        axis=1)
 
 
 def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
                   about: np.ndarray | None = None) -> np.ndarray:
-    """(k, 2): the magnitudes of ``weld_wrench_vectors`` (force N, torque N·m)."""
-    w = weld_wrench_vectors(model, data, eq_ids, about)
-    return np.stack([np.linalg.norm(w[:, :3], axis=1), np.linalg.norm(w[:, 3:], axis=1)], axis=1)
+    """(k, 2): ``WeldWrenches.magnitudes`` of welds ``eq_ids`` (force N, torque N·m)."""
+    return WeldWrenches(model, eq_ids).magnitudes(data, about)
 
 
 def grip_check(wrench: np.ndarray, active: np.ndarray, over: np.ndarray,

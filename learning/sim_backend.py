@@ -15,6 +15,7 @@ State comes back as numpy arrays with a leading world axis (``SimState``).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
@@ -23,7 +24,7 @@ import mujoco
 import numpy as np
 
 from learning.errors import LearningError
-from learning.grasp import weld_wrench_vectors, weld_wrenches
+from learning.grasp import WeldWrenches
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +34,10 @@ RANDOMIZABLE_FIELDS = ("geom_friction", "geom_solref", "body_ipos", "body_mass")
 # Per-world fields the carry scene needs as well (the held object's inertia,
 # scaled with its mass, and the hand welds' relative poses); native only so far.
 CARRY_FIELDS = ("body_inertia", "eq_data")
+
+
+#: A per-world check between physics steps: (world, its model, its data).
+WorldCheck = Callable[[int, mujoco.MjModel, mujoco.MjData], None]
 
 
 class BackendError(LearningError):
@@ -150,6 +155,8 @@ class NativeBackend:
         self.root_body = root_body
         self.bias_dofs = None if bias_dofs is None else np.asarray(bias_dofs, dtype=int)
         self.refresh = refresh
+        self._check: WorldCheck | None = None
+        self._every = 1
         # Body id → column of ``contact`` (−1 for bodies not watched).
         self._contact_col = np.full(model.nbody, -1)
         self._contact_col[np.asarray(contact_bodies, dtype=int)] = np.arange(len(contact_bodies))
@@ -223,20 +230,26 @@ class NativeBackend:
 
     def weld_wrenches(self, eq_ids, about_sites, *, vectors: bool = False) -> np.ndarray:
         eq_ids, sites = np.asarray(eq_ids, dtype=int), np.asarray(about_sites, dtype=int)
-        out = np.zeros((self.num_envs, len(eq_ids), 6 if vectors else 2))
-        of = weld_wrench_vectors if vectors else weld_wrenches
-
-        def fill(ids: np.ndarray) -> None:
-            for e in ids:
-                d = self.datas[e]
-                out[e] = of(self.model_of(e), d, eq_ids, d.site_xpos[sites])
-        self._run(fill)
-        return out
+        reader = WeldWrenches(self.model, eq_ids)
+        of = reader.vectors if vectors else reader.magnitudes
+        # On this thread: the reads are short Python that holds the GIL, so a
+        # pass of the thread pool would only add its hand-offs.
+        return np.stack([of(d, d.site_xpos[sites]) for d in self.datas])
 
     # -- stepping -----------------------------------------------------------------------
-    def step(self, ctrl: np.ndarray, substeps: int) -> None:
+    def step(self, ctrl: np.ndarray, substeps: int, *, check: WorldCheck | None = None,
+             every: int = 1) -> None:
+        """As ``SimBackend.step``; with ``check``, also call ``check(e, model, data)``
+        for each world after each ``every`` of its physics steps, on the thread that
+        steps it. Worlds are independent, so this is the same as stepping all worlds
+        ``every`` steps at a time and checking them in between, without a pass of
+        the thread pool per check."""
+        if check is not None and (every < 1 or substeps % every):
+            raise BackendError(f"checks every {every} physics steps must divide the "
+                               f"{substeps} steps of a call")
         self._ctrl = ctrl
         self._substeps = substeps
+        self._check, self._every = check, every
         self._run(self._step_range)
 
     def _run(self, fn) -> None:
@@ -246,17 +259,19 @@ class NativeBackend:
             list(self.pool.map(fn, self._chunks))
 
     def _step_range(self, ids: np.ndarray) -> None:
-        bias = self.bias_dofs
+        bias, check, every = self.bias_dofs, self._check, self._every
         for e in ids:
             m, d = self.model_of(e), self.datas[e]
             d.ctrl[:] = self._ctrl[e]
-            for _ in range(self._substeps):
+            for k in range(self._substeps):
                 if bias is not None:
                     # The bias force of the last forward pass: the state one
                     # physics step ago, as a controller running at the physics
                     # rate would see it.
                     d.qfrc_applied[bias] = d.qfrc_bias[bias]
                 mujoco.mj_step(m, d)
+                if check is not None and (k + 1) % every == 0:
+                    check(e, m, d)
             if self.refresh:
                 # mj_step leaves positions one step ahead of the derived quantities;
                 # recompute kinematics and velocities so observations see one instant.

@@ -176,6 +176,38 @@ def test_grip_lets_go_of_a_heavy_object_and_other_worlds_carry_on(parts):
     light.close()
 
 
+def test_grip_checks_on_the_backend_threads_step_as_checks_between_passes(parts):
+    """The native backend's per-world grip checks (on its threads, between physics
+    steps) give the trajectories of stepping every world and checking them all
+    in between: weak grips and random residuals, so hands let go and worlds reset."""
+    from learning.grasp import GripStrength
+
+    motions, build = parts
+    envs = []
+    for world_checks in (True, False):
+        from learning.carry_env import CarryEnv, env_config
+
+        env = CarryEnv(motions, build, env_config(
+            num_envs=3, threads=2, grip=GripStrength(force=40.0, torque=4.0),
+            curriculum={"start": 2.0}))
+        env._world_checks = world_checks
+        envs.append(env)
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        a = torch.as_tensor(rng.normal(0.0, 0.5, (3, 29)), dtype=torch.float32)
+        (obs_a, rew_a, done_a, _), (obs_b, rew_b, done_b, _) = (e.step(a) for e in envs)
+        np.testing.assert_array_equal(obs_a["critic"].numpy(), obs_b["critic"].numpy())
+        np.testing.assert_array_equal(rew_a.numpy(), rew_b.numpy())
+        np.testing.assert_array_equal(done_a.numpy(), done_b.numpy())
+        np.testing.assert_array_equal(envs[0].grip_load, envs[1].grip_load)
+        np.testing.assert_array_equal(envs[0].sim.state().qpos, envs[1].sim.state().qpos)
+    ended = envs[0].ended_episodes
+    assert ended == envs[1].ended_episodes
+    assert any(ep["dropped"] for ep in ended)
+    for e in envs:
+        e.close()
+
+
 def test_ended_episodes_are_bounded(parts):
     from learning.carry_env import ENDED_KEPT
 
@@ -199,8 +231,16 @@ def test_reset_to_refuses_a_batch_of_the_wrong_size(parts):
 def test_bench_carry_reports_stage3_ratios_against_bare_physics(short_dataset):
     from learning.bench_train import bench_carry
 
-    doc = bench_carry(dataset=short_dataset, envs=4, threads=1, iterations=1, seconds=0.3)
+    doc = bench_carry(dataset=short_dataset, envs=4, threads=1, iterations=1, seconds=0.3,
+                      profile=True)
     assert doc["carry_bare_mj_step_env_steps_per_s"] > 0
+    # The profile's parts share the timed iterations' wall time among them.
+    shares = doc["carry_profile_shares"]
+    assert shares["total_s"] > 0
+    assert sum(v for k, v in shares.items() if k != "total_s") == pytest.approx(1.0)
+    for part in ("physics", "PPO update", "residual policy inference", "observation terms",
+                 "reward and termination terms", "locomotion-prior inference (onnxruntime)"):
+        assert shares[part] > 0, part
     assert 0 < doc["carry_rollout_vs_bare"] and 0 < doc["carry_train_vs_bare"]
     # A PPO iteration is a rollout plus an update: never faster than rollouts alone.
     assert doc["carry_train_env_steps_per_s"] <= doc["carry_rollout_env_steps_per_s"] * 1.5

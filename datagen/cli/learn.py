@@ -115,8 +115,12 @@ def register(sub, rig_sub) -> None:
     b.add_argument("--carry-envs", type=int, default=32,
                    help="train: parallel envs of the Stage-3 carrying env")
     b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
+    b.add_argument("--carry-dataset",
+                   help="train: the carrying env's references (default: two short episodes "
+                   "generated first, not timed)")
     b.add_argument("--profile", action="store_true",
-                   help="datagen: also profile one episode and print where its time goes")
+                   help="datagen: also profile one episode and print where its time goes; "
+                   "train: also time the carrying env's PPO iterations part by part")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
     tr = rig_sub.add_parser("track", help="replay a reference with an exported tracker ONNX")
@@ -148,7 +152,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
                           envs=args.envs, threads=args.threads)
-        doc |= bench_carry(envs=args.carry_envs, threads=args.threads)
+        doc |= bench_carry(dataset=Path(args.carry_dataset) if args.carry_dataset else None,
+                           envs=args.carry_envs, threads=args.threads, profile=args.profile)
     elif args.what == "render":
         from datagen.demos.bench_render import bench_render
 
