@@ -237,6 +237,11 @@ def main(argv: list[str] | None = None) -> int:
     # Before anything imports mujoco (building the parser does): haul renders
     # offscreen only, and mujoco reads MUJOCO_GL once.
     choose_gl()
+    # Before anything imports torch: its OpenMP threads otherwise spin at every
+    # barrier, and on a machine shared with other work (the simulation threads,
+    # another run) a two-thread PPO update then took 40-135 s instead of about
+    # 2 s. A value the user set is kept.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
