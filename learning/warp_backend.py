@@ -106,7 +106,7 @@ def _weld_wrench(eq_ids: wp.array(dtype=wp.int32), bodies: wp.array(dtype=wp.int
                  out: wp.array3d(dtype=wp.float32)):
     """out[w, i] = (force, torque about site i), world frame, that weld i applies
     to its second body (a free body): Jᵀλ of the weld's rows on that body's six
-    dofs (translation world-frame, rotation body-frame), as ``weld_wrench_vectors``."""
+    dofs (translation world-frame, rotation body-frame), as ``WeldWrenches.vectors``."""
     w, i = wp.tid()
     eq = eq_ids[i]
     dof = dofs[i]

@@ -123,8 +123,12 @@ def register(sub, rig_sub) -> None:
     b.add_argument("--carry-envs", type=int, default=32,
                    help="train: parallel envs of the Stage-3 carrying env")
     b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
+    b.add_argument("--carry-dataset",
+                   help="train: the carrying env's references (default: two short episodes "
+                   "generated first, not timed)")
     b.add_argument("--profile", action="store_true",
-                   help="datagen: also profile one episode and print where its time goes")
+                   help="datagen: also profile one episode and print where its time goes; "
+                   "train: also time the carrying env's PPO iterations part by part")
     b.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="train: cuda steps MuJoCo Warp worlds and runs PPO on the GPU")
     b.add_argument("--json", action="store_true")
@@ -173,8 +177,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         _check_device(args.device)
         doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
                           envs=args.envs, threads=args.threads, backend=args.device)
-        doc |= bench_carry(dataset=Path(args.dataset) if args.dataset else None,
-                           envs=args.carry_envs, threads=args.threads, backend=args.device)
+        doc |= bench_carry(dataset=Path(args.carry_dataset) if args.carry_dataset else None,
+                           envs=args.carry_envs, threads=args.threads, backend=args.device,
+                           profile=args.profile)
     elif args.what == "render":
         from datagen.demos.bench_render import bench_render
 
