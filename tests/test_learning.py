@@ -445,7 +445,7 @@ def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts,
     np.testing.assert_allclose(std_b, std_a, rtol=1e-6)
 
 
-def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path):
+def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path, capsys):
     # Training holds out the last 2 episodes for evaluation, so it has 3.
     ds = frame_dataset3
     run = tmp_path / "run"
@@ -459,14 +459,18 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path
     # A resume cannot change the residual's scale, its base's path correction,
     # its base or its kind; left out, the recorded ones hold.
     tracker = str(ROOT / "learning" / "checkpoints" / "base" / "policy.onnx")
+    # Refusals come before any simulation, so they run in this process.
+    from datagen.cli.main import main
+
+    args = base[3:]
     for flag, value in (("--waist-scale", "0.3"), ("--path-boost", "0.3"), ("--base", tracker)):
-        r = subprocess.run(base + ["--resume", flag, value], cwd=ROOT,
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 2 and flag[2:].replace("-", "_") in r.stderr, r.stderr[-3000:]
-    as_scratch = [a if a != "residual" else "scratch" for a in base]
-    r = subprocess.run(as_scratch + ["--resume"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 2 and "holds a residual run" in r.stderr, r.stderr[-3000:]
+        assert main(args + ["--resume", flag, value]) == 2
+        err = capsys.readouterr().err
+        assert flag[2:].replace("-", "_") in err, err[-3000:]
+    as_scratch = [a if a != "residual" else "scratch" for a in args]
+    assert main(as_scratch + ["--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a residual run" in err, err[-3000:]
     assert not (run / "model_4.pt").exists()
     r = subprocess.run(base + ["--resume", "--episode-s", "3", "--curriculum-failure", "0.3",
                                "--grip-penalty", "0.5", "--anchor-pos-weight", "0.25",
