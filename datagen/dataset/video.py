@@ -40,7 +40,8 @@ def encode_video(images: np.ndarray, path: Path, *, fps: int, encoder) -> None:
     if len(images) == 0:
         raise ValueError("a video needs at least one image")
     path.parent.mkdir(parents=True, exist_ok=True)
-    hold = longest_hold(images)
+    repeat = repeats(images)
+    hold = _longest_run(repeat)
     with av.open(str(path), "w") as out:
         options = encoder.get_codec_options(ENCODER_THREADS, as_strings=True)
         if hold > 1:
@@ -49,9 +50,8 @@ def encode_video(images: np.ndarray, path: Path, *, fps: int, encoder) -> None:
         stream.pix_fmt = encoder.pix_fmt
         stream.height, stream.width = images.shape[1:3]
         stream.time_base = Fraction(1, fps)
-        frame = None
         for i, image in enumerate(images):
-            fresh = frame is None or not np.array_equal(image, images[i - 1])
+            fresh = not repeat[i]
             if fresh:
                 frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(
                     format=encoder.pix_fmt)
@@ -61,12 +61,22 @@ def encode_video(images: np.ndarray, path: Path, *, fps: int, encoder) -> None:
         out.mux(stream.encode())
 
 
+def repeats(images: np.ndarray) -> np.ndarray:
+    """(T,) bool: each image equals the one before it (the first never does)."""
+    out = np.zeros(len(images), dtype=bool)
+    out[1:] = np.all(images[1:] == images[:-1], axis=tuple(range(1, images.ndim)))
+    return out
+
+
 def longest_hold(images: np.ndarray) -> int:
     """The longest run of equal consecutive images (1 when every image is new)."""
-    same = np.all(images[1:] == images[:-1], axis=tuple(range(1, images.ndim)))
+    return _longest_run(repeats(images))
+
+
+def _longest_run(repeat: np.ndarray) -> int:
     best = run = 1
-    for s in same:
-        run = run + 1 if s else 1
+    for r in repeat[1:]:
+        run = run + 1 if r else 1
         best = max(best, run)
     return best
 
