@@ -278,7 +278,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return _eval_lerobot(args)
     if args.checkpoint.endswith(".onnx"):
         return _eval_tracker(args)
-    from learning.evaluate import evaluate
     from learning.train import TrainError
 
     masses = _parse_masses(args.masses)
@@ -291,18 +290,26 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         Path("runs/eval") / f"{cp.parent.name}-{cp.stem}" if cp else Path("runs/base_eval"))
     _check_eval_outputs(args, out)
     try:
-        from learning.train import group_by_object, resolve_base
-
-        datasets = [Path(d) for d in args.dataset]
-        groups = group_by_object(datasets)
-        if len(groups) > 1:
-            return _eval_objects(args, cp, groups, masses, out)
-        res = evaluate(cp, dataset=datasets, masses=masses,
-                       episodes=args.episodes, batch=args.batch,
-                       max_s=args.seconds, base=resolve_base(args.base) if cp is None else None,
-                       rollouts=Path(args.rollouts) if args.rollouts else None)
+        return _evaluate_datasets(args, cp, masses, out)
     except TrainError as exc:
         raise CliError(str(exc)) from exc
+
+
+def _evaluate_datasets(args: argparse.Namespace, cp: Path | None, masses: list[float],
+                       out: Path, *, actor=None) -> int:
+    """``--dataset``'s evaluation by checkpoint ``cp`` (None: the base alone) or
+    ``actor``: one object's table, or one per object and a summary."""
+    from learning.evaluate import evaluate
+    from learning.train import group_by_object, resolve_base
+
+    datasets = [Path(d) for d in args.dataset]
+    groups = group_by_object(datasets)
+    if len(groups) > 1:
+        return _eval_objects(args, cp, groups, masses, out, actor=actor)
+    res = evaluate(cp, actor=actor, dataset=datasets, masses=masses, episodes=args.episodes,
+                   batch=args.batch, max_s=args.seconds,
+                   base=resolve_base(args.base) if cp is None and actor is None else None,
+                   rollouts=Path(args.rollouts) if args.rollouts else None)
     return _emit_eval(res, out, as_json=args.json)
 
 
@@ -338,7 +345,6 @@ def _eval_lerobot(args: argparse.Namespace) -> int:
 
     choose_gl()  # image policies render; before anything imports mujoco
     from learning.errors import LearningError
-    from learning.evaluate import evaluate
     from learning.lerobot_actor import LeRobotActor, policy_folder, policy_name
 
     masses = _parse_masses(args.masses)
@@ -351,22 +357,13 @@ def _eval_lerobot(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs/eval") / f"lerobot-{policy_name(folder)}"
     _check_eval_outputs(args, out)
     try:
-        from learning.train import group_by_object
-
-        datasets = [Path(d) for d in args.dataset]
-        groups = group_by_object(datasets)
         actor = LeRobotActor(folder)
         try:
-            if len(groups) > 1:
-                return _eval_objects(args, None, groups, masses, out, actor=actor)
-            res = evaluate(None, actor=actor, dataset=datasets, masses=masses,
-                           episodes=args.episodes, batch=args.batch, max_s=args.seconds,
-                           rollouts=Path(args.rollouts) if args.rollouts else None)
+            return _evaluate_datasets(args, None, masses, out, actor=actor)
         finally:
             actor.close()
     except LearningError as exc:
         raise CliError(str(exc)) from exc
-    return _emit_eval(res, out, as_json=args.json)
 
 
 def _eval_objects(args: argparse.Namespace, cp: Path | None, groups: dict,
