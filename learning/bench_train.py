@@ -2,7 +2,8 @@
 
 - bare: ``mj_step`` alone on N worlds of the tracking scene, on the same
   number of threads (each thread steps its own worlds), counted as env-steps
-  (4 physics steps each);
+  (4 physics steps each), in chunks interleaved with the loop's own (so a
+  passing load weighs on both sides of each ratio);
 - rollout: the environment's step (physics + observations + rewards +
   terminations + resets) driven by the policy's inference, as rsl-rl collects;
 - training: whole PPO iterations (rollout + update), as ``haul train base`` runs;
@@ -35,65 +36,78 @@ from learning.backends import check_device
 from learning.sim_backend import BACKENDS, BackendError
 
 
-def bare_env_steps_per_s(model: mujoco.MjModel, num_envs: int, threads: int, *,
-                         seconds: float = 3.0) -> float:
-    rig_like = [mujoco.MjData(model) for _ in range(num_envs)]
-    for d in rig_like:
-        mujoco.mj_resetData(model, d)
-        d.qpos[2] = 0.76
-        mujoco.mj_forward(model, d)
-    chunks = np.array_split(np.arange(num_envs), threads)
+class BareWorlds:
+    """Bare physics of ``num_envs`` worlds of ``model`` on ``backend``, stepped in
+    timed chunks (each env-step DECIMATION physics steps, standing start), so the
+    bench can interleave them with the training loop's own chunks: a machine's
+    load then weighs on both sides of a ratio alike."""
 
-    def run(ids) -> None:
+    def __init__(self, model: mujoco.MjModel, num_envs: int, threads: int, backend: str
+                 ) -> None:
+        self.num_envs = num_envs
+        self.steps = 0
+        self.wall_s = 0.0
+        self._warp = backend != "cpu"
+        if self._warp:
+            from learning.warp_backend import WarpBackend
+
+            self._sim = WarpBackend(model, num_envs, bodies=np.array([1]),
+                                    contact_bodies=np.zeros(0, int),
+                                    device="cuda" if backend == "cuda" else "cpu")
+            qpos = np.repeat(model.qpos0[None], num_envs, axis=0)
+            qpos[:, 2] = 0.76
+            self._sim.reset(np.arange(num_envs), qpos, np.zeros((num_envs, model.nv)),
+                            np.zeros((num_envs, model.nu)))
+            self._ctrl = np.zeros((num_envs, model.nu))
+            self._sim.step(self._ctrl, DECIMATION)  # captures the step's graph: not timed
+            self._sync()
+            return
+        self._model = model
+        self._datas = [mujoco.MjData(model) for _ in range(num_envs)]
+        for d in self._datas:
+            mujoco.mj_resetData(model, d)
+            d.qpos[2] = 0.76
+            mujoco.mj_forward(model, d)
+        self._chunks = np.array_split(np.arange(num_envs), threads)
+        self._pool = ThreadPoolExecutor(threads)
+
+    def _sync(self) -> None:
+        import warp as wp
+
+        wp.synchronize()
+
+    def _step_cpu(self, ids: np.ndarray) -> None:
         for e in ids:
             for _ in range(DECIMATION):
-                mujoco.mj_step(model, rig_like[e])
+                mujoco.mj_step(self._model, self._datas[e])
 
-    steps = 0
-    with ThreadPoolExecutor(threads) as pool:
+    def run(self, seconds: float) -> float:
+        """Step all worlds for about ``seconds``; returns the wall time spent."""
+        steps = 0
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            list(pool.map(run, chunks))
-            steps += num_envs
+            if self._warp:
+                self._sim.step(self._ctrl, DECIMATION)
+            else:
+                list(self._pool.map(self._step_cpu, self._chunks))
+            steps += self.num_envs
+        if self._warp:
+            self._sync()
         dt = time.perf_counter() - t0
-    return steps / dt
+        self.steps += steps
+        self.wall_s += dt
+        return dt
 
+    @property
+    def rate(self) -> float:
+        """Env-steps/s over all chunks run so far."""
+        return self.steps / self.wall_s
 
-def bare_warp_env_steps_per_s(model: mujoco.MjModel, num_envs: int, *, device: str = "cuda",
-                              seconds: float = 3.0) -> float:
-    """Env-steps/s of MuJoCo Warp stepping ``num_envs`` worlds on its ``device``,
-    DECIMATION physics steps a call (on CUDA one graph launch), standing start."""
-    import warp as wp
-
-    from learning.warp_backend import WarpBackend
-
-    sim = WarpBackend(model, num_envs, bodies=np.array([1]), contact_bodies=np.zeros(0, int),
-                      device=device)
-    qpos = np.repeat(model.qpos0[None], num_envs, axis=0)
-    qpos[:, 2] = 0.76
-    sim.reset(np.arange(num_envs), qpos, np.zeros((num_envs, model.nv)),
-              np.zeros((num_envs, model.nu)))
-    ctrl = np.zeros((num_envs, model.nu))
-    sim.step(ctrl, DECIMATION)  # captures the step's graph: not timed
-    wp.synchronize()
-    steps = 0
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        sim.step(ctrl, DECIMATION)
-        steps += num_envs
-    wp.synchronize()
-    dt = time.perf_counter() - t0
-    sim.close()
-    return steps / dt
-
-
-def bare_rate(model: mujoco.MjModel, num_envs: int, threads: int, backend: str, *,
-              seconds: float) -> float:
-    """Bare physics env-steps/s on ``backend``."""
-    if backend == "cpu":
-        return bare_env_steps_per_s(model, num_envs, threads, seconds=seconds)
-    return bare_warp_env_steps_per_s(model, num_envs, seconds=seconds,
-                                     device="cuda" if backend == "cuda" else "cpu")
+    def close(self) -> None:
+        if self._warp:
+            self._sim.close()
+        else:
+            self._pool.shutdown()
 
 
 def torch_device(backend: str) -> str:
@@ -104,27 +118,50 @@ def torch_device(backend: str) -> str:
     return check_device("cuda" if backend == "cuda" else "cpu")
 
 
-def rollout_and_train_rates(env, runner, *, envs: int, seconds: float,
-                            iterations: int) -> tuple[float, float]:
-    """Env-steps/s of the policy's rollouts (``seconds`` of them) and of whole PPO
-    iterations (``iterations`` of them) on ``env``."""
+def interleaved_rates(bare: BareWorlds, env, runner, *, envs: int, seconds: float,
+                      iterations: int, rounds: int = 3) -> tuple[float, float, float]:
+    """Env-steps/s of bare physics, of the policy's rollouts (``seconds`` of them)
+    and of whole PPO iterations (``iterations`` of them) on ``env``.
+
+    Bare chunks run between the rollout's ``rounds`` chunks and after every
+    iteration's update, each about as long as its neighbour, and every rate
+    is taken over all its chunks: a load that comes and goes during the bench
+    slows each side alike."""
     policy = runner.alg.get_policy()
     obs = env.get_observations()
-    n = 0
-    t0 = time.perf_counter()
+    chunk = seconds / rounds
+    n, roll_s = 0, 0.0
     with torch.inference_mode():
-        while time.perf_counter() - t0 < seconds:
-            obs, _, _, _ = env.step(policy(obs))
-            n += envs
-    rollout = n / (time.perf_counter() - t0)
+        for _ in range(rounds):
+            bare.run(chunk)
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < chunk:
+                obs, _, _, _ = env.step(policy(obs))
+                n += envs
+            roll_s += time.perf_counter() - t0
     # rsl-rl's learn() opens a TensorBoard writer and snapshots git state on
     # every call; one warm-up call keeps that out of the timed iterations.
     runner.learn(1)
-    t0 = time.perf_counter()
-    runner.learn(iterations)
+    update = runner.alg.update
+    last = [time.perf_counter()]
+    spent = [0.0]
+
+    def update_then_bare(*args, **kwargs):
+        out = update(*args, **kwargs)
+        now = time.perf_counter()
+        spent[0] += bare.run(now - last[0])
+        last[0] = time.perf_counter()
+        return out
+
+    runner.alg.update = update_then_bare
+    try:
+        t0 = last[0] = time.perf_counter()
+        runner.learn(iterations)
+        train_s = time.perf_counter() - t0 - spent[0]
+    finally:
+        runner.alg.update = update
     steps = iterations * runner.cfg["num_steps_per_env"] * envs
-    train = steps / (time.perf_counter() - t0)
-    return rollout, train
+    return bare.rate, n / roll_s, steps / train_s
 
 
 def close_log(runner) -> None:
@@ -149,15 +186,16 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     motions = load_motions(dataset) if dataset else [standing_motion()]
     env = TrackEnv(motions, track_config(num_envs=envs, threads=threads, backend=backend))
     model = RigBuilder(tracker_rig_config()).compile().model
-    bare = bare_rate(model, envs, threads, backend, seconds=seconds)
+    bare_worlds = BareWorlds(model, envs, threads, backend)
     ppo = base_ppo_config(warm=False)
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False, device=device)
         if backend == "cpu":
             update_with_threads(runner, threads)
-        rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
-                                                 iterations=iterations)
+        bare, rollout, train = interleaved_rates(bare_worlds, env, runner, envs=envs,
+                                                 seconds=seconds, iterations=iterations)
         close_log(runner)
+    bare_worlds.close()
     env.close()
     torch.set_num_threads(torch_threads)
     return {
@@ -201,7 +239,7 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
         env = CarryEnv(motions, dataset_build(dataset), env_config(num_envs=envs,
                                                                   threads=threads,
                                                                   backend=backend))
-        bare = bare_rate(env.scene.rig.model, envs, threads, backend, seconds=seconds)
+        bare_worlds = BareWorlds(env.scene.rig.model, envs, threads, backend)
         torch.set_num_threads(1)
         ppo = PPOConfig()
         with contextlib.redirect_stdout(None):
@@ -209,10 +247,11 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
                                  device=device)
             if backend == "cpu":
                 update_with_threads(runner, threads)
-            rollout, train = rollout_and_train_rates(env, runner, envs=envs, seconds=seconds,
-                                                     iterations=iterations)
+            bare, rollout, train = interleaved_rates(bare_worlds, env, runner, envs=envs,
+                                                     seconds=seconds, iterations=iterations)
             shares = profile_iterations(env, runner, iterations) if profile else None
             close_log(runner)
+        bare_worlds.close()
         env.close()
     torch.set_num_threads(torch_threads)
     doc = {"carry_envs": envs, "carry_backend": backend,

@@ -637,10 +637,16 @@ class CarryEnv:
         """``_check_grip`` for world ``e`` alone, on its own ``MjData`` (called by
         the native backend between physics steps; each world's rows are written
         by one thread only)."""
+        if not self._checked[e]:
+            # Nothing to judge: counts and loads stay as they are (``grip_check``
+            # of unchecked hands), so the wrench read is skipped.
+            return
         welds = self.scene.weld_ids
-        wrench = self._weld_reader.magnitudes(data, data.site_xpos[self.scene.grasp_site_ids])
         holding = data.eq_active[welds].astype(bool)
-        self._grip_over[e], load, let_go = grip_check(wrench, holding & self._checked[e],
+        if not holding.any():
+            return
+        wrench = self._weld_reader.magnitudes(data, data.site_xpos[self.scene.grasp_site_ids])
+        self._grip_over[e], load, let_go = grip_check(wrench, holding,
                                                       self._grip_over[e], self.cfg.grip)
         self.grip_load[e] = np.maximum(self.grip_load[e], load)
         if let_go.any():

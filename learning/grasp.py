@@ -48,6 +48,10 @@ class GripStrength:
                              f"got {self}")
 
 
+# Cyclic index rolls: (a × b)_i = a_{i+1} b_{i+2} − a_{i+2} b_{i+1}.
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
 def free_dof(model: mujoco.MjModel, body: int) -> int:
     if model.body_jntnum[body] != 1 or (
             model.jnt_type[model.body_jntadr[body]] != mujoco.mjtJoint.mjJNT_FREE):
@@ -66,9 +70,13 @@ class WeldWrenches:
     field, so one reader serves every world of a scene."""
 
     def __init__(self, model: mujoco.MjModel, eq_ids: np.ndarray) -> None:
-        self.eq_ids = [int(eq) for eq in np.asarray(eq_ids, dtype=int)]
-        self.bodies = [int(model.eq_obj2id[eq]) for eq in self.eq_ids]
-        self.dofs = [free_dof(model, b) for b in self.bodies]
+        self.eq_ids = np.asarray(eq_ids, dtype=int).ravel()
+        self.bodies = np.array([int(model.eq_obj2id[eq]) for eq in self.eq_ids], dtype=int)
+        self.dofs = np.array([free_dof(model, b) for b in self.bodies], dtype=int)
+        # Each weld's six Jacobian columns (its body's free dofs), for one gather.
+        self._cols = self.dofs[:, None] + np.arange(6)
+        # Both hands hold one object: one column slice and one rotation serve all.
+        self._shared = len(set(self.bodies.tolist())) == 1
         self.model = model
         self.nv = model.nv
         self.dense = not mujoco.mj_isSparse(model)
@@ -78,43 +86,47 @@ class WeldWrenches:
         its second body, the torque taken about the world points ``about`` (k, 3)
         (default: that body's origin). Zero for inactive welds.
 
-        Reads the equality rows (MuJoCo puts them first) and the object's six
-        Jacobian columns only."""
-        out = np.zeros((len(self.eq_ids), 6))
+        Reads the equality rows (MuJoCo puts them first) and the objects' six
+        Jacobian columns only, all welds at once (an inactive weld has no rows, so
+        its wrench is zero): the grip checks call this twice
+        a control step for every world, so its numpy calls are counted."""
+        k = len(self.eq_ids)
         ne, nv = data.ne, self.nv
         if ne == 0:
-            return out
-        ids = data.efc_id[:ne]
-        lam = data.efc_force[:ne]
-        J = data.efc_J[:ne * nv].reshape(ne, nv) if self.dense else None
-        for i, (eq, body, dof) in enumerate(zip(self.eq_ids, self.bodies, self.dofs,
-                                                strict=True)):
-            rows = ids == eq
-            if rows.sum() < 6:
-                continue
-            if J is not None:
-                w = J[rows, dof:dof + 6].T @ lam[rows]
-            else:
+            return np.zeros((k, 6))
+        # (k, ne): each weld's multipliers on its own rows, zero elsewhere.
+        lam = np.where(data.efc_id[:ne] == self.eq_ids[:, None], data.efc_force[:ne], 0.0)
+        if self.dense and self._shared:
+            d0 = self.dofs[0]
+            w = lam @ data.efc_J[:ne * nv].reshape(ne, nv)[:, d0:d0 + 6]
+        elif self.dense:
+            J = data.efc_J[:ne * nv].reshape(ne, nv)
+            w = np.einsum("kn,nkj->kj", lam, J[:, self._cols])
+        else:
+            w = np.empty((k, 6))
+            for i in range(k):
                 full = np.zeros(data.nefc)
-                full[:ne][rows] = lam[rows]
+                full[:ne] = lam[i]
                 q = np.zeros(nv)
                 mujoco.mj_mulJacTVec(self.model, data, q, full)
-                w = q[dof:dof + 6]
-            out[i, :3] = w[:3]
-            out[i, 3:] = data.xmat[body].reshape(3, 3) @ w[3:6]  # local -> world
-            if about is not None:
-                # r × f, written out: numpy's cross costs more than the rest here.
-                (rx, ry, rz), (fx, fy, fz) = data.xpos[body] - about[i], w[:3]
-                out[i, 3] += ry * fz - rz * fy
-                out[i, 4] += rz * fx - rx * fz
-                out[i, 5] += rx * fy - ry * fx
-        return out
+                w[i] = q[self._cols[i]]
+        f = w[:, :3]
+        if self._shared:
+            b = self.bodies[0]
+            t = w[:, 3:] @ data.xmat[b].reshape(3, 3).T
+            r = None if about is None else data.xpos[b] - about
+        else:
+            t = np.einsum("kij,kj->ki", data.xmat[self.bodies].reshape(k, 3, 3), w[:, 3:])
+            r = None if about is None else data.xpos[self.bodies] - about
+        if r is not None:
+            # r × f by index rolls: numpy's cross costs more than the rest here.
+            t += r[:, _NEXT] * f[:, _PREV] - r[:, _PREV] * f[:, _NEXT]
+        return np.concatenate([f, t], axis=1)
 
     def magnitudes(self, data: mujoco.MjData, about: np.ndarray | None = None) -> np.ndarray:
         """(k, 2): the magnitudes of ``vectors`` (force N, torque N·m)."""
-        w = self.vectors(data, about)
-        return np.stack([np.linalg.norm(w[:, :3], axis=1), np.linalg.norm(w[:, 3:], axis=1)],
-                        axis=1)
+        w = self.vectors(data, about).reshape(-1, 2, 3)
+        return np.sqrt(np.einsum("kij,kij->ki", w, w))
 
 
 def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,

@@ -293,6 +293,8 @@ class NativeBackend:
         self._cvel[e] = d.cvel[self.bodies]
         self._com[e] = d.subtree_com[self.root_body]
         b.actuator_force[e] = d.actuator_force
+        if not self._ncontact:
+            return
         row = b.contact[e]
         row[:] = False
         if d.ncon:
