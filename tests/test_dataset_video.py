@@ -170,28 +170,136 @@ def test_offscreen_gl_is_chosen_after_mujoco_was_imported():
     assert res.stdout.strip() in ("egl", "osmesa")
 
 
-def test_held_renders_get_a_keyframe_each_and_decode_back(tmp_path):
+def _smooth_renders(n: int, size: int = 32) -> np.ndarray:
+    """(n, size, size, 3) uint8: smooth gradients, one blue level each."""
+    ramp = np.linspace(0, 1, size)
+    return np.stack([np.stack(np.broadcast_arrays(
+        40 + 150 * ramp[:, None], 40 + 150 * ramp[None, :], np.full((size, size), 40.0 * r + 30)),
+        axis=-1) for r in range(n)]).astype(np.uint8)
+
+
+def _decode(path: Path) -> tuple[np.ndarray, list[int], list[float]]:
+    """(images, keyframe indices, frame times in s) of a video file."""
     import av
 
+    with av.open(str(path)) as f:
+        frames = list(f.decode(video=0))
+    return (np.stack([fr.to_ndarray(format="rgb24") for fr in frames]),
+            [i for i, fr in enumerate(frames) if fr.key_frame], [float(fr.time) for fr in frames])
+
+
+def test_held_renders_get_a_keyframe_each_and_decode_back(tmp_path):
     from datagen.dataset.video import encode_video, longest_hold
     from datagen.dataset.writer import video_encoder
 
-    ramp = np.linspace(0, 1, 32)
-    renders = np.stack([np.stack(np.broadcast_arrays(
-        40 + 150 * ramp[:, None], 40 + 150 * ramp[None, :], np.full((32, 32), 40.0 * r + 30)),
-        axis=-1) for r in range(4)]).astype(np.uint8)  # smooth images, one colour each
+    renders = _smooth_renders(4)
     images = np.repeat(renders, 5, axis=0)  # a 10-fps render held over 50-fps frames
     assert longest_hold(images) == 5 and longest_hold(renders) == 1
     path = tmp_path / "held.mp4"
     encode_video(images, path, fps=50, encoder=video_encoder())
-    with av.open(str(path)) as f:
-        frames = list(f.decode(video=0))
-    assert len(frames) == len(images)
-    assert [i for i, fr in enumerate(frames) if fr.key_frame] == [0, 5, 10, 15]
-    decoded = np.stack([fr.to_ndarray(format="rgb24") for fr in frames]).astype(int)
-    # The held frames decode as their own render does, not as a neighbour's.
+    decoded, keys, times = _decode(path)
+    assert len(decoded) == len(images) and keys == [0, 5, 10, 15]
+    np.testing.assert_allclose(times, np.arange(len(images)) / 50)
+    decoded = decoded.astype(int)
+    # The held frames decode as exactly their own render's keyframe, not a neighbour.
     for r in range(4):
         block = decoded[5 * r:5 * r + 5]
-        assert np.abs(block - block[0]).mean() < 1.0
+        assert (block == block[0]).all()
         err = [np.abs(block[0] - x.astype(int)).mean() for x in renders]
         assert err[r] < 4.0 and int(np.argmin(err)) == r
+
+
+@pytest.mark.parametrize("extra", [{}, {"x264-params": "keyint=3"}],
+                         ids=["ultrafast", "frame-num-wraps"])
+def test_skipped_held_frames_decode_as_their_render(tmp_path, extra):
+    """Skip pictures after x264's renders decode as exact copies, also where a
+    hold outlasts frame_num's range (16 with a short keyframe interval)."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    from datagen.dataset.h264 import parse_parameter_sets
+    from datagen.dataset.video import HeldImages, encode_video
+
+    enc = RGBEncoderConfig(vcodec="h264", g=2, crf=23, preset="ultrafast", extra_options=extra)
+    held = HeldImages(_smooth_renders(3, 48), np.repeat([0, 1, 2], [40, 3, 1]))
+    path = tmp_path / "held.mp4"
+    encode_video(held, path, fps=50, encoder=enc)
+    decoded, keys, times = _decode(path)
+    assert len(decoded) == 44 and keys == [0, 40, 43]
+    np.testing.assert_allclose(times, np.arange(44) / 50)
+    fresh = np.flatnonzero(held.fresh)
+    assert (decoded == decoded[fresh[np.searchsorted(fresh, np.arange(44), "right") - 1]]).all()
+    assert np.abs(decoded[fresh].astype(int) - held.renders).mean() < 4.0
+    import av
+
+    with av.open(str(path)) as f:
+        params = parse_parameter_sets(f.streams.video[0].codec_context.extradata)
+    assert params.macroblocks == 9 and 2**params.log2_max_frame_num < 40
+
+
+@pytest.mark.parametrize("preset, extra, why", [
+    ("ultrafast", {"x264-params": "cabac=1"}, "CABAC"),
+    ("medium", {}, "picture order count type 0"),  # B-frames
+])
+def test_held_frames_of_an_encoder_without_skips_are_encoded(tmp_path, preset, extra, why):
+    """A CABAC stream or one with B-frames (x264's default preset) cannot take
+    these skip pictures: its held frames go through the encoder, and decode
+    just the same."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    from datagen.dataset.h264 import Unsupported
+    from datagen.dataset.video import HeldImages, _encode_skipping, encode_video
+
+    enc = RGBEncoderConfig(vcodec="h264", g=2, crf=23, preset=preset, extra_options=extra)
+    held = HeldImages(_smooth_renders(2), np.repeat([0, 1], 6))
+    options = enc.get_codec_options(1, as_strings=True)
+    with pytest.raises(Unsupported, match=why):
+        _encode_skipping(held, tmp_path / "a.mp4", fps=50, encoder=enc, options=options)
+    encode_video(held, tmp_path / "b.mp4", fps=50, encoder=enc)
+    decoded, keys, _ = _decode(tmp_path / "b.mp4")
+    assert len(decoded) == 12 and keys == [0, 6]
+    assert np.abs(decoded[7:].astype(int) - decoded[6]).mean() < 1.0
+
+
+def test_held_images_stand_for_the_full_stream():
+    from datagen.dataset.video import HeldImages
+
+    renders = _smooth_renders(3, 8)
+    images = renders[[0, 0, 1, 1, 1, 2]]
+    held = HeldImages.of(images)
+    assert len(held) == 6 and held.shape == images.shape and len(held.renders) == 3
+    np.testing.assert_array_equal(held.fresh, [1, 0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(held.frames(), images)
+    assert held.longest_hold() == 3 and HeldImages.of(held) is held
+    with pytest.raises(ValueError, match="outside the 3 renders"):
+        HeldImages(renders, np.array([0, 3]))
+    with pytest.raises(ValueError, match="uint8"):
+        HeldImages.of(images.astype(float))
+
+
+def test_counted_image_stats_match_lerobots(tmp_path):
+    """Stats of 224-px renders, counted by value, against lerobot's histograms of
+    the same sampled pixels."""
+    from lerobot.datasets.compute_stats import get_feature_stats, sample_indices
+
+    from datagen.dataset.video import HeldImages, image_stats
+
+    rng = np.random.default_rng(3)
+    renders = rng.integers(0, 256, size=(6, 224, 224, 3), dtype=np.uint8)
+    renders[..., 2] //= 3  # channels of their own ranges
+    held = HeldImages(renders, np.repeat(np.arange(6), [1, 50, 20, 30, 5, 94]))
+    got = image_stats(held)
+    picked = renders[held.index[sample_indices(len(held))]][:, ::4, ::4].transpose(0, 3, 1, 2)
+    want = get_feature_stats(picked, axis=(0, 2, 3), keepdims=True)
+    assert got.keys() == want.keys()
+    np.testing.assert_array_equal(got["count"], want["count"])
+    for k in ("min", "max"):
+        np.testing.assert_allclose(got[k], np.squeeze(want[k], 0) / 255.0, rtol=1e-6, err_msg=k)
+    # lerobot sums in float32 (off by ~1e-4 here); the counts are exact.
+    exact = picked.transpose(1, 0, 2, 3).reshape(3, -1).astype(np.float64) / 255.0
+    np.testing.assert_allclose(got["mean"].ravel(), exact.mean(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(got["std"].ravel(), exact.std(axis=1), rtol=1e-9)
+    np.testing.assert_allclose(got["mean"], np.squeeze(want["mean"], 0) / 255.0, atol=1e-3)
+    for k in (k for k in want if k.startswith("q")):
+        np.testing.assert_allclose(got[k], np.squeeze(want[k], 0) / 255.0, atol=1.01 / 255,
+                                   err_msg=k)
+        assert got[k].shape == (3, 1, 1)

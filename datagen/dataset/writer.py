@@ -188,8 +188,8 @@ def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray],
                 extra_features: dict | None = None, videos: dict | None = None) -> None:
     """Write one episode as a complete LeRobot dataset at ``shard_dir`` (atomically).
 
-    ``videos``: ``{feature key: uint8 array (T, H, W, 3)}``, one image per frame,
-    for the ``video`` features among ``extra_features``."""
+    ``videos``: ``{feature key: uint8 array (T, H, W, 3) or video.HeldImages}``,
+    one image per frame, for the ``video`` features among ``extra_features``."""
     quiet_lerobot()
     tmp = shard_dir.with_name(shard_dir.name + ".tmp")
     if tmp.exists():
@@ -222,8 +222,9 @@ def _write_episode(root: Path, *, repo_id: str, features: dict,
     layout, probed by lerobot (``update_video_info``). The result equals
     ``LeRobotDataset``'s file for file (tests/test_dataset_writer.py), but for
     the image stats of frames of ``video.STATS_THRESHOLD`` px and more, which
-    count every fourth pixel of each sampled frame, and for streams of held
-    renders, whose keyframes fall on the renders (``video.encode_video``)."""
+    count each channel's values over the sampled frames, and for streams of
+    held renders, whose keyframes fall on the renders and whose held frames are
+    skip pictures (``video.encode_video``)."""
     import pyarrow.parquet as pq
     from lerobot.datasets.compute_stats import compute_episode_stats
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata

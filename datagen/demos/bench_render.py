@@ -4,8 +4,9 @@ One bench episode is generated and written (the same work ``haul generate`` does
 for it), its recorded states are rendered by each camera alone, and the episode
 is written again with both streams held at each candidate video fps. From those,
 measured in one process and moment, the share of generation time the cameras
-take at each fps: rendering scales with the fps; encoding writes one image per
-data frame at any fps, cheaper where images are held.
+take at each fps: rendering scales with the fps, and so does encoding, which
+codes each render and writes a held frame as a ready-made skip picture; the
+image stats cost the same at any fps.
 
 Costs are CPU seconds of this process (all its threads): on a shared machine a
 process waits for a core for as long again as it computes, and the wall clock
@@ -38,6 +39,7 @@ def _cpu(fn) -> tuple[float, float]:
 def bench_render(*, width: int = 224, height: int = 224, sample: int = 150) -> dict:
     """Images per CPU-second per camera, the encode cost, and the share of
     generation time the default cameras take at each fps in ``FPS_CHOICES``."""
+    from datagen.dataset.video import HeldImages
     from datagen.dataset.writer import write_shard
     from datagen.demos.bench import BENCH_RECIPE
     from datagen.demos.episode import EpisodeRunner, plan_episode
@@ -45,7 +47,7 @@ def bench_render(*, width: int = 224, height: int = 224, sample: int = 150) -> d
     from datagen.demos.render import (
         Renderer,
         build_render_scene,
-        render_episode,
+        render_held,
         render_indices,
         video_features,
         video_key,
@@ -79,8 +81,8 @@ def bench_render(*, width: int = 224, height: int = 224, sample: int = 150) -> d
 
             cpu, wall = _cpu(run)
             per_camera[cam], per_camera_wall[cam] = len(pick) / cpu, len(pick) / wall
-    images, _ = render_episode(scene, root_pose=root, joint_pos=joints, object_pose=obj,
-                               cameras=VIDEO_CAMERAS, width=width, height=height, fps=50.0)
+    every, _ = render_held(scene, root_pose=root, joint_pos=joints, object_pose=obj,
+                           cameras=VIDEO_CAMERAS, width=width, height=height, fps=50.0)
     extra = video_features(VIDEO_CAMERAS, width=width, height=height)
     per_pair_s = sum(1.0 / per_camera[c] for c in VIDEO_CAMERAS)  # one image of each
     with tempfile.TemporaryDirectory() as tmp:
@@ -94,10 +96,13 @@ def bench_render(*, width: int = 224, height: int = 224, sample: int = 150) -> d
         generation_cpu = sim_cpu + write_cpu
         table = {}
         for fps in FPS_CHOICES:
-            idx = render_indices(n, data_fps=50.0, video_fps=fps)
-            held = {video_key(c): images[c][idx] for c in VIDEO_CAMERAS}
+            # The streams as render_for_recipe hands them to the writer.
+            rendered, index = np.unique(render_indices(n, data_fps=50.0, video_fps=fps),
+                                        return_inverse=True)
+            held = {video_key(c): HeldImages(every[c].renders[rendered], index)
+                    for c in VIDEO_CAMERAS}
             cpu, _ = write(f"v{fps:g}", held)
-            render_cpu = len(np.unique(idx)) * per_pair_s
+            render_cpu = len(rendered) * per_pair_s
             encode_cpu = max(cpu - write_cpu, 0.0)
             cost = render_cpu + encode_cpu
             table[f"{fps:g}"] = {"render_cpu_s": render_cpu, "encode_cpu_s": encode_cpu,
@@ -119,6 +124,6 @@ def bench_render(*, width: int = 224, height: int = 224, sample: int = 150) -> d
         "share_bound": RENDER_SHARE_BOUND,
         "highest_fps_within_bound": ok[0] if ok else None,
         "note": "share = (render at that fps + encode) / (episode + write + render + encode), "
-                "CPU seconds of one process; encoding writes one image per data frame at any "
-                "fps, held between renders",
+                "CPU seconds of one process; encoding codes each render and writes each held "
+                "frame as a skip picture",
     }

@@ -21,6 +21,9 @@ video fps: each rendered image is then *held* for the dataset frames until the
 next render (frame ``i`` shows the state at the latest render time ≤ its
 timestamp), so the stored video has one image per data frame and LeRobot's
 timestamp lookup stays exact, while only ``fps`` images a second are rendered.
+:func:`render_held` returns each camera as its renders and the render each
+frame shows (``HeldImages``); the writer skips the held frames rather than
+encoding them.
 """
 
 from __future__ import annotations
@@ -41,6 +44,8 @@ choose_gl()  # before mujoco is imported: it reads MUJOCO_GL once, then
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from datagen.dataset.video import HeldImages  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -305,40 +310,48 @@ def render_indices(n_frames: int, *, data_fps: float, video_fps: float) -> np.nd
     return np.minimum(np.round(k * data_fps).astype(int), n_frames - 1)
 
 
+def render_held(scene: RenderScene, *, root_pose: np.ndarray, joint_pos: np.ndarray,
+                object_pose: np.ndarray | None = None, cameras: Sequence[str] = CAMERAS,
+                width: int = 224, height: int = 224, fps: float = 10.0,
+                data_fps: float = 50.0) -> tuple[dict[str, HeldImages], dict]:
+    """Render every camera at ``fps`` for an episode's recorded states.
+
+    Returns ``({camera: HeldImages}, stats)``: each camera's renders, and for
+    each data frame the render it shows (held between renders when
+    ``fps < data_fps``)."""
+    for c in cameras:
+        if c not in CAMERAS:
+            raise RenderError(f"unknown camera {c!r}; cameras: {', '.join(CAMERAS)}")
+    idx = render_indices(len(root_pose), data_fps=data_fps, video_fps=fps)
+    # The data frames rendered, and for each data frame its render.
+    rendered, index = np.unique(idx, return_inverse=True)
+    heading = _smoothed_heading(np.asarray(root_pose)[:, 3:7], data_fps)
+    out = {c: np.empty((len(rendered), height, width, 3), dtype=np.uint8) for c in cameras}
+    t0 = time.perf_counter()
+    with Renderer(scene, width=width, height=height) as r:
+        for j, k in enumerate(rendered):
+            r.set_state(root_pose[k], joint_pos[k],
+                        None if object_pose is None else object_pose[k])
+            for c in cameras:
+                out[c][j] = r.render(c, heading=float(heading[k]))
+    wall = time.perf_counter() - t0
+    images = len(rendered) * len(cameras)
+    stats = {"images_rendered": images, "render_wall_s": wall,
+             "images_per_s": images / wall if wall > 0 else float("inf"),
+             "faces_before": scene.faces_before, "faces_after": scene.faces_after}
+    return {c: HeldImages(out[c], index) for c in cameras}, stats
+
+
 def render_episode(scene: RenderScene, *, root_pose: np.ndarray, joint_pos: np.ndarray,
                    object_pose: np.ndarray | None = None, cameras: Sequence[str] = CAMERAS,
                    width: int = 224, height: int = 224, fps: float = 10.0,
                    data_fps: float = 50.0) -> tuple[dict[str, np.ndarray], dict]:
-    """Render every camera for an episode's recorded states.
-
-    Returns ``({camera: uint8 array (T, H, W, 3)}, stats)``: one image per data
-    frame (held between renders when ``fps < data_fps``)."""
-    for c in cameras:
-        if c not in CAMERAS:
-            raise RenderError(f"unknown camera {c!r}; cameras: {', '.join(CAMERAS)}")
-    n = len(root_pose)
-    idx = render_indices(n, data_fps=data_fps, video_fps=fps)
-    heading = _smoothed_heading(np.asarray(root_pose)[:, 3:7], data_fps)
-    out = {c: np.empty((n, height, width, 3), dtype=np.uint8) for c in cameras}
-    rendered = 0
-    t0 = time.perf_counter()
-    with Renderer(scene, width=width, height=height) as r:
-        last = -1
-        for i in range(n):
-            k = int(idx[i])
-            if k != last:
-                r.set_state(root_pose[k], joint_pos[k],
-                            None if object_pose is None else object_pose[k])
-                imgs = {c: r.render(c, heading=float(heading[k])) for c in cameras}
-                rendered += len(cameras)
-                last = k
-            for c in cameras:
-                out[c][i] = imgs[c]
-    wall = time.perf_counter() - t0
-    stats = {"images_rendered": rendered, "render_wall_s": wall,
-             "images_per_s": rendered / wall if wall > 0 else float("inf"),
-             "faces_before": scene.faces_before, "faces_after": scene.faces_after}
-    return out, stats
+    """:func:`render_held` as one image per data frame: ``({camera: uint8 array
+    (T, H, W, 3)}, stats)``."""
+    held, stats = render_held(scene, root_pose=root_pose, joint_pos=joint_pos,
+                              object_pose=object_pose, cameras=cameras, width=width,
+                              height=height, fps=fps, data_fps=data_fps)
+    return {c: h.frames() for c, h in held.items()}, stats
 
 
 def video_key(camera: str) -> str:
@@ -357,11 +370,11 @@ def render_for_recipe(spec, frames: dict, build, *, stands: Sequence[dict] = (),
 
     Returns ``(videos, extra_features, stats)`` for ``write_shard``."""
     scene = build_render_scene(build, stands=stands)
-    imgs, stats = render_episode(
+    held, stats = render_held(
         scene, root_pose=np.asarray(frames["root_pose"]), joint_pos=np.asarray(frames["joint_pos"]),
         object_pose=np.asarray(frames["object_pose"]), cameras=spec.cameras, width=spec.width,
         height=spec.height, fps=spec.fps, data_fps=data_fps)
     log.info("rendered %d images in %.1f s (%.0f/s)", stats["images_rendered"],
              stats["render_wall_s"], stats["images_per_s"])
-    videos = {video_key(c): v for c, v in imgs.items()}
+    videos = {video_key(c): v for c, v in held.items()}
     return videos, video_features(spec.cameras, width=spec.width, height=spec.height), stats
