@@ -6,8 +6,10 @@ episode runner and can be re-run on any finished dataset.
 
 The G1's visual meshes (≈ 393k faces) render at ≈ 9 frames/s at 224×224 on a
 CPU rasterizer (Mesa llvmpipe). The render model therefore replaces every mesh
-with a vertex-clustered copy (a few thousand faces for the whole robot) and
-turns off shadows, reflections, the skybox and multisampling.
+with a vertex-clustered copy (about 12k faces for the whole robot) and turns off
+shadows, reflections, the skybox and multisampling. On llvmpipe an image's cost
+is then about half the robot's triangles and half fixed (clearing, the textured
+floor, reading the pixels back).
 
 Cameras:
 
@@ -50,9 +52,15 @@ from datagen.dataset.video import HeldImages  # noqa: E402
 log = logging.getLogger(__name__)
 
 HEAD_CAMERA = "haul_head"
-# Vertex-clustering cell (m) for the render meshes: 1.2 cm keeps the G1's
-# silhouette at 224 px (a pixel is ≈ 1 cm at the follow camera's distance).
-DECIMATE_CELL = 0.012
+# Vertex-clustering cells (m) for the render meshes. The follow camera sees the
+# whole G1 from 2.6 m, where a pixel is ≈ 1 cm at 224 px: 2-cm cells keep its
+# silhouette and pose, at 40 % of the triangles of 1.2-cm cells, whose images
+# cost 1.5x as much. The head camera sees the forearms and hands from 0.3-0.5 m
+# (a pixel ≈ 3 mm): the meshes named with ``NEAR_MESHES`` keep 1.2-cm cells, a
+# tenth of the robot's triangles.
+DECIMATE_CELL = 0.02
+NEAR_CELL = 0.012
+NEAR_MESHES = ("elbow", "wrist", "hand")
 FOLLOW_DISTANCE = 2.6
 FOLLOW_ELEVATION = -18.0
 FOLLOW_AZIMUTH = 150.0  # degrees from the robot's heading (behind, to its left)
@@ -117,8 +125,10 @@ def _mesh_path(spec: mujoco.MjSpec, mesh, base: Path) -> Path:
 
 
 def simplify_spec_meshes(spec: mujoco.MjSpec, *, base: Path, cell: float = DECIMATE_CELL,
+                         near_cell: float = NEAR_CELL, near: Sequence[str] = NEAR_MESHES,
                          min_faces: int = 500) -> tuple[int, int]:
-    """Replace the spec's file meshes with decimated vertex/face arrays.
+    """Replace the spec's file meshes with decimated vertex/face arrays: on
+    ``near_cell`` where the mesh's name holds a word of ``near``, else on ``cell``.
 
     Returns (faces before, faces after) over the meshes that were replaced."""
     before = after = 0
@@ -133,7 +143,8 @@ def simplify_spec_meshes(spec: mujoco.MjSpec, *, base: Path, cell: float = DECIM
         full = trimesh.load(str(path), force="mesh", process=False)
         if len(full.faces) < min_faces:
             continue
-        v, f = _decimated_file(str(path), cell)
+        v, f = _decimated_file(str(path),
+                               near_cell if any(w in mesh.name for w in near) else cell)
         if len(f) < 4:
             continue
         before += len(full.faces)
