@@ -16,6 +16,7 @@ beside them.
 
 from __future__ import annotations
 
+import gc
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +32,10 @@ RENDER_SHARE_BOUND = 0.25
 
 def _cpu(fn) -> tuple[float, float]:
     """(CPU s, wall s) of ``fn()``."""
+    # A full collection owed to earlier garbage walks every object of torch,
+    # lerobot and datasets (≈ 0.2 CPU-s): collected here, it is not charged to
+    # whichever step it would fall in.
+    gc.collect()
     c0, w0 = time.process_time(), time.perf_counter()
     fn()
     return time.process_time() - c0, time.perf_counter() - w0
