@@ -11,9 +11,11 @@ into the kinematic plan.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 from dataclasses import dataclass
 
+import daqp
 import mink
 import mujoco
 import numpy as np
@@ -78,14 +80,27 @@ class BimanualIK:
         self.limits: list = [mink.ConfigurationLimit(m)]
         arm_names = [g1.JOINT_NAMES[i] for i in g1.ARM_JOINTS]
         self.limits.append(mink.VelocityLimit(m, {n: self.cfg.max_joint_speed for n in arm_names}))
+        self._collision: mink.CollisionAvoidanceLimit | None = None
         if self.cfg.collision_avoidance:
             pairs = [([g for g in ARM_GEOMS if g.startswith(s)], list(BODY_GEOMS))
                      for s in ("left", "right")]
-            self.limits.append(mink.CollisionAvoidanceLimit(
+            self._collision = mink.CollisionAvoidanceLimit(
                 m, geom_pairs=pairs,
                 minimum_distance_from_collisions=self.cfg.min_collision_distance,
                 collision_detection_distance=self.cfg.min_collision_distance + 0.05,
-            ))
+            )
+            self.limits.append(self._collision)
+        # The arm joints' position limits and step bound as boxes on the arm
+        # step (what mink's ConfigurationLimit and VelocityLimit rows say).
+        self._pos_gain = self.limits[0].gain
+        # Column and qpos indexing of the arms as slices where they are one
+        # block (the G1's are): views instead of copies, every step.
+        self._acols = _as_slice(self._arm_dofs)
+        self._aq = _as_slice(self.arm_qpos)
+        self._no_rows = np.zeros((0, len(self._arm_dofs)))
+        self._arm_lo = self.limits[0].lower[self.arm_qpos]
+        self._arm_hi = self.limits[0].upper[self.arm_qpos]
+        self._step_max = np.full(len(self.arm_qpos), self.cfg.max_joint_speed * dt)
         self.arm_q = g1.DEFAULT_JOINT_POS[list(g1.ARM_JOINTS)].copy()
         self._palm_sites = {side: m.site(site).id
                             for side, site in zip(("left", "right"), g1.PALM_SITES, strict=True)}
@@ -118,43 +133,78 @@ class BimanualIK:
             self._posture_q = True
         for side, T in targets.items():
             self.tasks[side].set_target(mink.SE3.from_matrix(T))
-        tasks = [*self.tasks.values(), self.posture]
         for _ in range(iterations or self.cfg.iterations):
             try:
-                vel = self._solve_arms(tasks, self.limits)
+                vel = self._solve_arms(collisions=True)
             except mink.NoSolutionFound:
                 # Infeasible limits (an arm already inside the avoidance margin):
                 # solve with the joint limits alone for this step.
                 self.infeasible_steps += 1
-                vel = self._solve_arms(tasks, self.limits[:2])
+                vel = self._solve_arms(collisions=False)
             self.configuration.integrate_inplace(vel, self.dt)
         self.arm_q = self.configuration.q[self.arm_qpos].copy()
         return self.arm_q.copy()
 
-    def _solve_arms(self, tasks: list, limits: list) -> np.ndarray:
-        """mink's differential IK step with every non-arm dof frozen, solved in
-        the arm dofs alone.
+    def _solve_arms(self, *, collisions: bool) -> np.ndarray:
+        """mink's differential IK step (``mink.build_ik`` of the palm tasks, the
+        posture task and the limits) with every non-arm dof frozen, assembled
+        and solved in the 14 arm dofs alone.
 
-        The same quadratic program as ``mink.solve_ik`` with ``self.constraints``
-        (the freezing equalities pin the other dofs' step to zero), reduced to
-        the 14 unknowns that can move: a 14-variable QP instead of a
-        41-variable one with 27 equalities, the same solution."""
-        problem = mink.build_ik(self.configuration, tasks, self.dt,
-                                damping=self.cfg.damping, limits=limits)
-        a = self._arm_dofs
+        Freezing pins the other dofs' step to zero, so only the arm columns of
+        the tasks' Jacobians matter: the objective is built from those columns
+        directly, and the joint-position and velocity limits of the arm
+        joints, both boxes on the step, go to the solver as one pair of
+        bounds. The same program as the full 41-dof one, at a fraction of
+        its assembly cost (``tests/test_ik.py`` compares the two)."""
+        a, aq = self._acols, self._aq
+        n = len(self._arm_dofs)
+        cfg = self.configuration
+        (wl, el, mul), (wr, er, mur) = (t.compute_qp_residual(cfg) for t in self.tasks.values())
+        W = np.concatenate((wl[:, a], wr[:, a]))
+        H = W.T @ W
+        c = -(np.concatenate((el, er)) @ W)
+        # The posture task on the arm dofs (hinges: q - target; its Jacobian
+        # is the identity, its Levenberg-Marquardt term mink's default 0).
+        w = self.cfg.posture_cost
+        q_arm = cfg.q[aq]
+        H.flat[::n + 1] += w * w + self.cfg.damping + mul + mur
+        c += (w * w * self.posture.gain) * (q_arm - self.posture.target_q[aq])
+        ub = np.minimum(self._pos_gain * (self._arm_hi - q_arm), self._step_max)
+        lb = np.maximum(self._pos_gain * (self._arm_lo - q_arm), -self._step_max)
         G = h = None
-        if problem.G is not None:
-            G = problem.G[:, a]
-            # Rows on frozen dofs only (their joint limits) constrain nothing now.
-            rows = np.any(G != 0.0, axis=1)
-            G, h = G[rows], problem.h[rows]
-        reduced = qpsolvers.Problem(problem.P[np.ix_(a, a)], problem.q[a], G, h)
-        result = qpsolvers.solve_problem(reduced, solver=self.cfg.solver)
-        if not result.found:
-            raise mink.NoSolutionFound(self.cfg.solver)
-        vel = np.zeros(self.configuration.model.nv)
-        vel[a] = result.x / self.dt
+        if collisions and self._collision is not None:
+            ineq = self._collision.compute_qp_inequalities(cfg, self.dt)
+            if not ineq.inactive:
+                G = ineq.G[:, a]
+                rows = np.any(G != 0.0, axis=1)
+                G, h = G[rows], ineq.h[rows]
+        x = self._qp(H, c, G, h, lb, ub)
+        vel = np.zeros(cfg.model.nv)
+        vel[a] = x / self.dt
         return vel
+
+    def _qp(self, H: np.ndarray, c: np.ndarray, G: np.ndarray | None, h: np.ndarray | None,
+            lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """min ½xᵀHx + cᵀx, Gx <= h, lb <= x <= ub; daqp called directly (the
+        per-step path: qpsolvers' problem checks cost as much as the solve)."""
+        if self.cfg.solver != "daqp":
+            result = qpsolvers.solve_problem(qpsolvers.Problem(H, c, G, h, lb=lb, ub=ub),
+                                             solver=self.cfg.solver)
+            if not result.found:
+                raise mink.NoSolutionFound(self.cfg.solver)
+            return result.x
+        if G is None or not len(G):
+            A, upper, lower = self._no_rows, ub, lb
+        else:
+            A = G
+            upper = np.concatenate((ub, h))
+            lower = np.concatenate((lb, np.full(len(h), -1e30)))
+        # daqp takes the first len(c) bounds as bounds on x, the rest as A's rows.
+        x, _, exitflag, _ = daqp.solve(H, c, A, upper, lower,
+                                       np.zeros(len(upper), dtype=ctypes.c_int))
+        if exitflag <= 0:
+            raise mink.NoSolutionFound(self.cfg.solver)
+        return x
 
     def palm_poses(self) -> dict[str, np.ndarray]:
         """Palm-site world poses of the IK's own configuration (4x4)."""
@@ -168,13 +218,22 @@ class BimanualIK:
         # The configuration's own kinematics are current after each solve
         # (mink updates them as it integrates): read the sites' poses there.
         data = self.configuration.data
-        pe, oe = 0.0, 0.0
-        for side, T in targets.items():
-            sid = self._palm_sites[side]
-            pe = max(pe, float(np.linalg.norm(data.site_xpos[sid] - T[:3, 3])))
-            R = data.site_xmat[sid].reshape(3, 3).T @ T[:3, :3]
-            oe = max(oe, float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-        return pe, oe
+        sides = list(targets)
+        sids = [self._palm_sites[s] for s in sides]
+        T = np.stack([targets[s] for s in sides])
+        pe = np.sqrt(((data.site_xpos[sids] - T[:, :3, 3]) ** 2).sum(axis=1)).max()
+        # trace(Rᵀ T) without the product: the elementwise sum of R and T.
+        tr = (data.site_xmat[sids].reshape(-1, 3, 3) * T[:, :3, :3]).sum(axis=(1, 2))
+        oe = np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)).max()
+        return float(pe), float(oe)
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as a slice when it is one ascending block, else unchanged."""
+    idx = np.asarray(idx)
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 def pose_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
