@@ -32,6 +32,17 @@ class RobotState:
     root_lin_vel: np.ndarray | None = None  # (N, 3) world
 
 
+def projected_gravity(quat: np.ndarray) -> np.ndarray:
+    """World down (0, 0, -1) in the body frames of unit quaternions (N, 4): minus
+    the third row of each rotation matrix, without a general rotation's work."""
+    w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+    out = np.empty((len(quat), 3))
+    out[:, 0] = 2.0 * (w * y - x * z)
+    out[:, 1] = -2.0 * (w * x + y * z)
+    out[:, 2] = 2.0 * (x * x + y * y) - 1.0
+    return out
+
+
 def batched_session(path, input_name: str, output_name: str):
     """An onnxruntime session of the ONNX MLP at ``path`` with the batch dimension
     of ``input_name`` and ``output_name`` made symbolic, so N envs run in one call
@@ -51,6 +62,11 @@ def batched_session(path, input_name: str, output_name: str):
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
+    # One small MLP a call: no parallel execution, and no idle thread spinning
+    # for work on cores the simulation (or another worker) needs.
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
     return ort.InferenceSession(
         model.SerializeToString(), sess_options=opts, providers=["CPUExecutionProvider"]
     )
@@ -85,6 +101,10 @@ class LocomotionPolicy:
             [ranges.get("lin_vel_x", (0, np.inf))[1], ranges.get("lin_vel_y", (0, np.inf))[1],
              ranges.get("ang_vel_yaw", (0, np.inf))[1]]
         )
+        # Each observation term's columns and scale, in the config's order.
+        cols = self.config.obs_slices()
+        self._layout = [(t.name, cols[t.name], float(t.scale)) for t in self.config.obs]
+        self._obs_dim = self.config.obs_dim
         self.reset()
 
     def reset(self, env_ids: np.ndarray | None = None) -> None:
@@ -133,7 +153,7 @@ class LocomotionPolicy:
                 f"vx {self._cmd_lo[0]}..{self._cmd_hi[0]}, vy {self._cmd_lo[1]}..{self._cmd_hi[1]}"
                 f", yaw rate {self._cmd_lo[2]}..{self._cmd_hi[2]}"
             )
-        self.command = clipped.copy()
+        self.command = clipped  # np.clip made a new array: none of the caller's
         return self.command
 
     def _update_phase(self) -> None:
@@ -151,42 +171,39 @@ class LocomotionPolicy:
         self.standing = still
 
     def observe(self, state: RobotState) -> np.ndarray:
-        cfg = self.config
-        q_off = state.joint_pos - cfg.default_pose
-        qd = state.joint_vel
-        if self.arm_mask:
-            q_off = q_off * self._mask
-            qd = qd * self._mask
-        gravity = quat_rotate_inverse(state.root_quat, np.array([0.0, 0.0, -1.0]))
-        parts = []
-        for term in cfg.obs:
-            name = term.name
-            if name == "actions":
-                v = self.last_action
-            elif name == "base_ang_vel":
-                v = state.root_ang_vel
-            elif name == "base_lin_vel":
-                if state.root_lin_vel is None:
-                    raise PolicyConfigError("policy observes base_lin_vel but none was given")
-                v = quat_rotate_inverse(state.root_quat, state.root_lin_vel)
-            elif name == "command_ang_vel":
-                v = self.command[:, 2:3]
-            elif name == "command_lin_vel":
-                v = self.command[:, :2]
-            elif name == "cos_phase":
-                v = np.cos(self.phase)
-            elif name == "sin_phase":
-                v = np.sin(self.phase)
-            elif name == "dof_pos":
-                v = q_off
-            elif name == "dof_vel":
-                v = qd
-            elif name == "projected_gravity":
-                v = gravity
-            else:  # pragma: no cover - guarded by the config loader
-                raise PolicyConfigError(f"unknown observation term {name!r}")
-            parts.append(np.asarray(v, dtype=float) * term.scale)
-        return np.concatenate(parts, axis=1).astype(np.float32)
+        """The policy's observation (N, obs dim), float32: each term written,
+        scaled, into its columns (the per-step path: no list of parts to join)."""
+        n = len(state.joint_pos)
+        obs = np.empty((n, self._obs_dim), dtype=np.float32)
+        for name, sl, scale in self._layout:
+            obs[:, sl] = self._term(name, state) * scale
+        return obs
+
+    def _term(self, name: str, state: RobotState) -> np.ndarray:
+        if name == "actions":
+            return self.last_action
+        if name == "base_ang_vel":
+            return state.root_ang_vel
+        if name == "base_lin_vel":
+            if state.root_lin_vel is None:
+                raise PolicyConfigError("policy observes base_lin_vel but none was given")
+            return quat_rotate_inverse(state.root_quat, state.root_lin_vel)
+        if name == "command_ang_vel":
+            return self.command[:, 2:3]
+        if name == "command_lin_vel":
+            return self.command[:, :2]
+        if name == "cos_phase":
+            return np.cos(self.phase)
+        if name == "sin_phase":
+            return np.sin(self.phase)
+        if name == "dof_pos":
+            q_off = state.joint_pos - self.config.default_pose
+            return q_off * self._mask if self.arm_mask else q_off
+        if name == "dof_vel":
+            return state.joint_vel * self._mask if self.arm_mask else state.joint_vel
+        if name == "projected_gravity":
+            return projected_gravity(state.root_quat)
+        raise PolicyConfigError(f"unknown observation term {name!r}")  # pragma: no cover
 
     def infer(self, obs: np.ndarray) -> np.ndarray:
         out = self._session.run([self.config.output_name], {self.config.input_name: obs})[0]
