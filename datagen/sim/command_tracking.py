@@ -71,58 +71,66 @@ class CommandTracker:
         With ``ref_pose`` (N, 3: x, y, yaw, world) and ``root_pos`` the tracker
         also steers back onto a reference path, heading included."""
         g = self.gains
-        desired = np.broadcast_to(np.asarray(desired, float), (self.num_envs, 3))
+        n = self.num_envs
+        desired = np.asarray(desired, float)
+        if desired.shape != (n, 3):
+            desired = np.broadcast_to(desired, (n, 3))
         yaw = yaw_of(root_quat)
-        first = ~self.initialized
-        self.heading_ref[first] = yaw[first]
-        self.initialized[:] = True
+        if not self.initialized.all():
+            first = ~self.initialized
+            self.heading_ref[first] = yaw[first]
+            self.initialized[:] = True
         # World xy into the heading frame: a planar rotation by -yaw (what
         # rotating by the inverse yaw quaternion does, without its 3-D work).
         c, s = np.cos(yaw), np.sin(yaw)
 
-        def to_heading(v: np.ndarray) -> np.ndarray:
-            out = np.empty((len(v), 2))
-            out[:, 0] = c * v[:, 0] + s * v[:, 1]
-            out[:, 1] = c * v[:, 1] - s * v[:, 0]
+        def to_heading(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            out = np.empty((n, 2))
+            out[:, 0] = c * x + s * y
+            out[:, 1] = c * y - s * x
             return out
 
-        v_head = to_heading(np.asarray(root_lin_vel_world, float))
+        v = np.asarray(root_lin_vel_world, float)
+        v_head = to_heading(v[:, 0], v[:, 1])
         alpha = self.dt / max(g.filter_s, self.dt)
         self.v_filt += alpha * (v_head - self.v_filt)
-        moving = np.linalg.norm(desired[:, :2], axis=1) > 1e-3
+        moving = np.hypot(desired[:, 0], desired[:, 1]) > 1e-3
         err = desired[:, :2] - self.v_filt
-        self.boost = np.where(
-            moving[:, None],
-            np.clip(self.boost + g.ki_lin * err * self.dt, -g.max_boost, g.max_boost),
-            0.0,
-        )
+        boost = self.boost + g.ki_lin * err * self.dt
+        np.clip(boost, -g.max_boost, g.max_boost, out=boost)
+        boost[~moving] = 0.0
+        self.boost = boost
         self.heading_ref = wrap_angle(self.heading_ref + desired[:, 2] * self.dt)
         still = ~moving & (np.abs(desired[:, 2]) < 1e-3)
-        lin = desired[:, :2] + self.boost
+        lin = desired[:, :2] + boost
         if ref_pose is not None:
             # Following a path: PI on the position error replaces the speed
             # integral (the policy over-walks slow commands and under-walks
             # fast ones, so the bias is not a constant gain).
-            ref_pose = np.broadcast_to(np.asarray(ref_pose, float), (self.num_envs, 3))
+            ref_pose = np.asarray(ref_pose, float)
+            if ref_pose.shape != (n, 3):
+                ref_pose = np.broadcast_to(ref_pose, (n, 3))
             self.heading_ref = ref_pose[:, 2].copy()
-            e_world = np.zeros((self.num_envs, 2))
             if root_pos is not None:
-                e_world[:] = ref_pose[:, :2] - np.asarray(root_pos)[:, :2]
-            e_head = to_heading(e_world)
-            self.boost = np.clip(self.boost + g.ki_pos * e_head * self.dt,
-                                 -g.max_pos_boost, g.max_pos_boost)
-            small = np.linalg.norm(e_head, axis=1) < g.stand_deadband
-            self.boost[still & small] *= 0.9
-            corr = np.clip(g.kp_pos * e_head + self.boost, -g.max_pos_boost, g.max_pos_boost)
+                root_pos = np.asarray(root_pos)
+                e_head = to_heading(ref_pose[:, 0] - root_pos[:, 0],
+                                    ref_pose[:, 1] - root_pos[:, 1])
+            else:
+                e_head = np.zeros((n, 2))
+            boost += g.ki_pos * e_head * self.dt
+            np.clip(boost, -g.max_pos_boost, g.max_pos_boost, out=boost)
+            small = np.hypot(e_head[:, 0], e_head[:, 1]) < g.stand_deadband
+            boost[still & small] *= 0.9
+            corr = g.kp_pos * e_head + boost
+            np.clip(corr, -g.max_pos_boost, g.max_pos_boost, out=corr)
             lin = desired[:, :2] + corr
             # Standing, small errors are left alone: stepping to fix a
             # centimetre would make the feet shuffle.
             still &= small
         yaw_err = wrap_angle(self.heading_ref - yaw)
-        yaw_cmd = desired[:, 2] + np.clip(g.kp_yaw * yaw_err, -g.max_yaw_boost, g.max_yaw_boost)
-        yaw_cmd = np.where(still, 0.0, yaw_cmd)
-        lin = np.where(still[:, None], 0.0, lin)
-        out = np.empty((self.num_envs, 3))
+        out = np.empty((n, 3))
         out[:, :2] = lin
-        out[:, 2] = yaw_cmd
+        out[:, 2] = desired[:, 2] + np.clip(g.kp_yaw * yaw_err, -g.max_yaw_boost,
+                                            g.max_yaw_boost)
+        out[still] = 0.0
         return out

@@ -15,6 +15,8 @@ quaternions made from matrices have ``w >= 0``.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -129,12 +131,16 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
 
 def yaw_of(q: np.ndarray) -> np.ndarray:
     """Heading angle (rotation about world z) of body quaternions."""
-    w, x, y, z = np.moveaxis(q, -1, 0)
+    q = np.asarray(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def yaw_quat(yaw: np.ndarray | float) -> np.ndarray:
     """Quaternions of rotations by ``yaw`` (rad) about world z."""
+    if np.ndim(yaw) == 0:  # the per-step path: one heading
+        half = 0.5 * float(yaw)
+        return np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
     yaw = np.asarray(yaw, dtype=float)
     zeros = np.zeros_like(yaw)
     return np.stack([np.cos(yaw / 2), zeros, zeros, np.sin(yaw / 2)], axis=-1)
