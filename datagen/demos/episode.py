@@ -8,6 +8,7 @@ weld constraints. Every control step (50 Hz) is recorded.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -298,17 +299,29 @@ class Schedule:
         self.pose = np.array(pose, float)
         self.phase = np.array(phase, dtype=np.int16)
 
+    @property
+    def phase(self) -> np.ndarray:
+        return self._phase
+
+    @phase.setter
+    def phase(self, value: np.ndarray) -> None:
+        self._phase = value
+        # Each row's phase run, found once per edit rather than searched for
+        # at every step (the schedule is thousands of rows long).
+        cuts = np.flatnonzero(np.diff(value)) + 1
+        lengths = np.diff(np.concatenate(([0], cuts, [len(value)])))
+        self._starts = np.repeat(np.concatenate(([0], cuts)), lengths).tolist()
+        self._ends = np.repeat(np.concatenate((cuts, [len(value)])), lengths).tolist()
+
     def __len__(self) -> int:
-        return len(self.phase)
+        return len(self._phase)
 
     def run_end(self, k: int) -> int:
         """One past the last row of the phase run holding row ``k``."""
-        later = np.flatnonzero(self.phase[k:] != self.phase[k])
-        return k + int(later[0]) if len(later) else len(self)
+        return self._ends[k]
 
     def run_start(self, k: int) -> int:
-        earlier = np.flatnonzero(self.phase[:k + 1] != self.phase[k])
-        return int(earlier[-1]) + 1 if len(earlier) else 0
+        return self._starts[k]
 
     def progress(self, k: int) -> float:
         """The fraction of row ``k``'s phase run done by the end of the row."""
@@ -394,6 +407,8 @@ class EpisodeRunner:
         # One ONNX session per process: creating it costs most of a second.
         self.loco = LocomotionPolicy(self.policy_cfg, num_envs=1, arm_mask=True)
         self.effort_limit = g1.actuator_constants().effort_limit.copy()
+        # (object build and racks, the scene, its pristine weld data): see _scene_for.
+        self._scene: tuple[tuple, Scene, np.ndarray] | None = None
 
     def run(self, ep: EpisodePlan, build) -> EpisodeResult:
         t_wall = time.perf_counter()
@@ -588,9 +603,7 @@ class EpisodeRunner:
         else:
             hp, hq = _heading_pose(*ep.reference.pose[0])
             obj_pos, obj_quat = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
-        scene = build_scene(build, config=self.rig_config, object_pos=obj_pos,
-                            object_quat=obj_quat, stands=ep.stands,
-                            floor_friction=ep.floor_friction, mass=MASSLESS_KG)
+        scene = self._scene_for(ep, build, obj_pos, obj_quat)
         rig = scene.rig
         m = rig.model
         d = mujoco.MjData(m)
@@ -613,6 +626,25 @@ class EpisodeRunner:
             self._grasp_at_start(sim, obj_pos, obj_quat)
         sim.ik.set_posture(d.qpos.copy())
         return sim
+
+    def _scene_for(self, ep: EpisodePlan, build, obj_pos: np.ndarray,
+                   obj_quat: np.ndarray) -> Scene:
+        """The episode's scene. Compiling one costs about 0.1 s, so the last
+        episode's is used again when it has the same object build and racks:
+        its floor friction is set anew and its hand welds' data restored (the
+        object's start pose is the episode's qpos; a free body's model pose is
+        only a default for it)."""
+        key = (build.build_hash, json.dumps([st.to_dict() for st in ep.stands]))
+        if self._scene is not None and self._scene[0] == key:
+            _, scene, eq_data = self._scene
+            scene.rig.model.eq_data[:] = eq_data
+            scene.rig.set_floor_friction(ep.floor_friction)
+            return scene
+        scene = build_scene(build, config=self.rig_config, object_pos=obj_pos,
+                            object_quat=obj_quat, stands=ep.stands,
+                            floor_friction=ep.floor_friction, mass=MASSLESS_KG)
+        self._scene = (key, scene, scene.rig.model.eq_data.copy())
+        return scene
 
     def _grasp_at_start(self, sim: _EpisodeSim, obj_pos: np.ndarray,
                         obj_quat: np.ndarray) -> None:

@@ -142,12 +142,11 @@ class RigBuilder:
         """Set the ground's friction. The feet carry contact priority (as in
         mjlab), so their friction is what a foot-floor contact uses: it is
         scaled by the same factor relative to the nominal floor friction of 1."""
-        if not mu > 0:
-            raise RigError(f"floor friction must be > 0, got {mu}")
-        self.spec.geom("floor").friction = [mu, 0.005, 0.0001]
+        floor, foot = _frictions(self.config, mu)
+        self.spec.geom("floor").friction = floor
         for geom in self.spec.geoms:
             if _FOOT_GEOM.match(geom.name):
-                geom.friction = [self.config.foot_friction * mu, 0.005, 0.0001]
+                geom.friction = foot
 
     def add_site(
         self, body: str, name: str, *, pos=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0), size=0.01
@@ -192,6 +191,14 @@ class RigBuilder:
                    object_bodies=tuple(self._object_bodies))
 
 
+def _frictions(config: RigConfig, mu: float) -> tuple[list[float], list[float]]:
+    """(floor, foot) friction rows (sliding, torsional, rolling) for a ground of
+    sliding friction ``mu``."""
+    if not mu > 0:
+        raise RigError(f"floor friction must be > 0, got {mu}")
+    return [mu, 0.005, 0.0001], [config.foot_friction * mu, 0.005, 0.0001]
+
+
 @dataclass
 class Rig:
     """A compiled G1 scene with haul's joint-order index arrays."""
@@ -218,6 +225,8 @@ class Rig:
         self.hand_ids = np.array([m.body(b).id for b in g1.HAND_BODIES])
         self.palm_site_ids = np.array([m.site(s).id for s in g1.PALM_SITES])
         self.floor_geom = m.geom("floor").id
+        self.foot_geoms = np.array([g for g in range(m.ngeom) if _FOOT_GEOM.match(m.geom(g).name)],
+                                   dtype=int)
         lo = m.jnt_range[[m.joint(j).id for j in g1.JOINT_NAMES]]
         self.joint_limits = lo.copy()
         self.effort_limit = -m.actuator_forcerange[self.ctrl_idx, 0].copy()
@@ -226,6 +235,14 @@ class Rig:
         self.robot_body_ids = np.array(
             [i for i in range(m.nbody) if i != 0 and m.body(i).rootid[0] == self.pelvis_id]
         )
+
+    def set_floor_friction(self, mu: float) -> None:
+        """``RigBuilder.set_floor_friction`` on the compiled model: contacts read
+        their friction from the model at each step, so this equals compiling
+        with ``mu``."""
+        floor, foot = _frictions(self.config, mu)
+        self.model.geom_friction[self.floor_geom] = floor
+        self.model.geom_friction[self.foot_geoms] = foot
 
     # -- state helpers -------------------------------------------------------
     def make_data(self) -> mujoco.MjData:
