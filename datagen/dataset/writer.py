@@ -184,6 +184,22 @@ def video_encoder():
     return RGBEncoderConfig(vcodec="h264", g=2, crf=23, preset="ultrafast")
 
 
+def load_backends() -> None:
+    """Import what writing a shard loads lazily (lerobot, Hugging Face datasets,
+    pyarrow, PyAV): seconds of a process's first shard, which ``haul generate``
+    pays when a worker starts rather than inside its first episode."""
+    import lerobot.datasets.compute_stats  # noqa: F401
+    import lerobot.datasets.dataset_metadata  # noqa: F401
+    import lerobot.datasets.feature_utils  # noqa: F401
+    import lerobot.datasets.io_utils  # noqa: F401
+    import lerobot.datasets.video_utils  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
+
+    import datagen.dataset.video  # noqa: F401
+
+    quiet_lerobot()
+
+
 def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray], task: str,
                 extra_features: dict | None = None, videos: dict | None = None) -> None:
     """Write one episode as a complete LeRobot dataset at ``shard_dir`` (atomically).

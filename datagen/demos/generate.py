@@ -182,10 +182,34 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
     return info
 
 
-def _pool_init() -> None:
+def warm_up(recipe: Recipe, recipe_name: str, policy=None) -> None:
+    """A worker's one-time costs, paid before its first attempt: the imports of
+    simulation, writing and rendering, the episode runner (its ONNX session),
+    and with cameras an offscreen GL context. A worker takes many attempts, so
+    these are start-up, not a share of each episode."""
+    from datagen.demos.gl import check_gl, choose_gl
+
+    choose_gl()
+    try:
+        from datagen.dataset.writer import load_backends
+
+        load_backends()
+        _worker_state(recipe, recipe_name, policy)
+        if recipe.video is not None:
+            import datagen.demos.render  # noqa: F401
+
+            check_gl()
+    except Exception as exc:  # noqa: BLE001 - the attempt itself reports what is wrong
+        # A failure here would break the pool with no word of its cause; the
+        # first attempt meets the same fault and fails with it, as before.
+        log.debug("worker warm-up stopped: %s", exc)
+
+
+def _pool_init(recipe: Recipe, recipe_name: str, policy=None) -> None:
     # Each worker runs single-threaded; parallelism is across processes.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     logging.getLogger().setLevel(logging.WARNING)
+    warm_up(recipe, recipe_name, policy)
 
 
 # -- main side --------------------------------------------------------------------
@@ -258,14 +282,19 @@ class _Executor:
     flight with ``BrokenProcessPool``; :meth:`restart` replaces the workers so
     those attempts can be submitted again."""
 
-    def __init__(self, workers: int | None, ray_address: str | None) -> None:
+    def __init__(self, workers: int | None, ray_address: str | None,
+                 init: tuple = ()) -> None:
+        """``init``: ``warm_up``'s arguments, for each local worker as it starts."""
         self.kind = "ray" if ray_address else ("pool" if (workers or 1) > 1 else "serial")
         self.workers = workers or 1
         self._pool = None
+        self._init = init
         self._children: set = set()
         self._owns_ray = False
         if self.kind == "pool":
             self._pool = self._new_pool()
+        elif self.kind == "serial" and init:
+            warm_up(*init)
         elif self.kind == "ray":
             # Ray would otherwise re-create `uv run`'s environment in every
             # worker (and fail offline); the cluster's Python already has haul.
@@ -295,7 +324,7 @@ class _Executor:
         # ends only the processes this pool started.
         self._children = set(mp.active_children())
         return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_pool_init)
+                                   initializer=_pool_init, initargs=self._init)
 
     def submit(self, *args):
         if self.kind == "serial":
@@ -599,7 +628,7 @@ def generate(
     t0 = time.perf_counter()
     # Connected before anything is written: a cluster that does not answer
     # leaves no work folder behind.
-    executor = _Executor(workers, ray_address)
+    executor = _Executor(workers, ray_address, init=(recipe, recipe.name, policy))
     workers = executor.workers
     try:
         (work / "shards").mkdir(parents=True, exist_ok=True)
