@@ -46,3 +46,10 @@ def test_arm_program_matches_minks_full_program(offset):
         ik.solve(data.qpos, targets)
     arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
     assert not np.any(np.delete(ours, arm_dofs))
+
+
+def test_palm_targets_are_minks_own_se3():
+    from datagen.sim.ik import _se3, pose_matrix
+
+    T = pose_matrix(np.array([0.3, -0.2, 0.9]), np.array([0.2, 0.5, -0.7, 0.4]) / np.sqrt(0.94))
+    np.testing.assert_array_equal(_se3(T).wxyz_xyz, mink.SE3.from_matrix(T).wxyz_xyz)

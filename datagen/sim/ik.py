@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import math
 from dataclasses import dataclass
 
 import daqp
@@ -90,14 +91,14 @@ class BimanualIK:
                 collision_detection_distance=self.cfg.min_collision_distance + 0.05,
             )
             self.limits.append(self._collision)
-        # The arm joints' position limits and step bound as boxes on the arm
-        # step (what mink's ConfigurationLimit and VelocityLimit rows say).
-        self._pos_gain = self.limits[0].gain
         # Column and qpos indexing of the arms as slices where they are one
         # block (the G1's are): views instead of copies, every step.
         self._acols = _as_slice(self._arm_dofs)
         self._aq = _as_slice(self.arm_qpos)
         self._no_rows = np.zeros((0, len(self._arm_dofs)))
+        # The arm joints' position limits and step bound as boxes on the arm
+        # step (what mink's ConfigurationLimit and VelocityLimit rows say).
+        self._pos_gain = self.limits[0].gain
         self._arm_lo = self.limits[0].lower[self.arm_qpos]
         self._arm_hi = self.limits[0].upper[self.arm_qpos]
         self._step_max = np.full(len(self.arm_qpos), self.cfg.max_joint_speed * dt)
@@ -132,7 +133,7 @@ class BimanualIK:
             self.posture.set_target(q)
             self._posture_q = True
         for side, T in targets.items():
-            self.tasks[side].set_target(mink.SE3.from_matrix(T))
+            self.tasks[side].set_target(_se3(T))
         for _ in range(iterations or self.cfg.iterations):
             try:
                 vel = self._solve_arms(collisions=True)
@@ -159,7 +160,7 @@ class BimanualIK:
         a, aq = self._acols, self._aq
         n = len(self._arm_dofs)
         cfg = self.configuration
-        (wl, el, mul), (wr, er, mur) = (t.compute_qp_residual(cfg) for t in self.tasks.values())
+        (wl, el, mu_l), (wr, er, mu_r) = (t.compute_qp_residual(cfg) for t in self.tasks.values())
         W = np.concatenate((wl[:, a], wr[:, a]))
         H = W.T @ W
         c = -(np.concatenate((el, er)) @ W)
@@ -167,7 +168,7 @@ class BimanualIK:
         # is the identity, its Levenberg-Marquardt term mink's default 0).
         w = self.cfg.posture_cost
         q_arm = cfg.q[aq]
-        H.flat[::n + 1] += w * w + self.cfg.damping + mul + mur
+        H.flat[::n + 1] += w * w + self.cfg.damping + mu_l + mu_r
         c += (w * w * self.posture.gain) * (q_arm - self.posture.target_q[aq])
         ub = np.minimum(self._pos_gain * (self._arm_hi - q_arm), self._step_max)
         lb = np.maximum(self._pos_gain * (self._arm_lo - q_arm), -self._step_max)
@@ -218,14 +219,24 @@ class BimanualIK:
         # The configuration's own kinematics are current after each solve
         # (mink updates them as it integrates): read the sites' poses there.
         data = self.configuration.data
-        sides = list(targets)
-        sids = [self._palm_sites[s] for s in sides]
-        T = np.stack([targets[s] for s in sides])
-        pe = np.sqrt(((data.site_xpos[sids] - T[:, :3, 3]) ** 2).sum(axis=1)).max()
-        # trace(Rᵀ T) without the product: the elementwise sum of R and T.
-        tr = (data.site_xmat[sids].reshape(-1, 3, 3) * T[:, :3, :3]).sum(axis=(1, 2))
-        oe = np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)).max()
-        return float(pe), float(oe)
+        pe, oe = 0.0, 0.0
+        for side, T in targets.items():
+            sid = self._palm_sites[side]
+            dp = data.site_xpos[sid] - T[:3, 3]
+            pe = max(pe, math.sqrt(float(dp @ dp)))
+            # trace(Rᵀ T) without the product: the elementwise sum of R and T.
+            tr = float(data.site_xmat[sid] @ T[:3, :3].ravel())
+            oe = max(oe, math.acos(min(1.0, max(-1.0, (tr - 1) / 2))))
+        return pe, oe
+
+
+def _se3(T: np.ndarray) -> mink.SE3:
+    """``mink.SE3.from_matrix(T)`` (the same mju_mat2Quat quaternion) without
+    its intermediate SO3 objects."""
+    wxyz_xyz = np.empty(7)
+    mujoco.mju_mat2Quat(wxyz_xyz[:4], T[:3, :3].ravel())
+    wxyz_xyz[4:] = T[:3, 3]
+    return mink.SE3(wxyz_xyz=wxyz_xyz)
 
 
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
