@@ -145,15 +145,17 @@ class LocomotionPolicy:
 
     def set_command(self, command: np.ndarray, *, strict: bool = False) -> np.ndarray:
         """Set (vx, vy, yaw_rate) per env, clamped to the policy's ranges."""
-        cmd = np.broadcast_to(np.asarray(command, dtype=float), (self.num_envs, 3))
-        clipped = np.clip(cmd, self._cmd_lo, self._cmd_hi)
+        cmd = np.asarray(command, dtype=float)
+        if cmd.shape != (self.num_envs, 3):
+            cmd = np.broadcast_to(cmd, (self.num_envs, 3))
+        clipped = np.minimum(np.maximum(cmd, self._cmd_lo), self._cmd_hi)
         if strict and not np.allclose(clipped, cmd):
             raise PolicyConfigError(
                 f"command {cmd[0].tolist()} is outside the policy's ranges "
                 f"vx {self._cmd_lo[0]}..{self._cmd_hi[0]}, vy {self._cmd_lo[1]}..{self._cmd_hi[1]}"
                 f", yaw rate {self._cmd_lo[2]}..{self._cmd_hi[2]}"
             )
-        self.command = clipped  # np.clip made a new array: none of the caller's
+        self.command = clipped  # a new array: none of the caller's
         return self.command
 
     def _update_phase(self) -> None:
@@ -207,7 +209,9 @@ class LocomotionPolicy:
 
     def infer(self, obs: np.ndarray) -> np.ndarray:
         out = self._session.run([self.config.output_name], {self.config.input_name: obs})[0]
-        return np.clip(out.astype(float), -self.config.action_clip, self.config.action_clip)
+        out = out.astype(float)
+        lim = self.config.action_clip
+        return np.minimum(np.maximum(out, -lim, out=out), lim, out=out)
 
     def act(self, state: RobotState) -> np.ndarray:
         """One control step: joint position targets (N, 29); advances the gait phase."""

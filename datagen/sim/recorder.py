@@ -131,9 +131,9 @@ class EpisodeRecorder:
         self.wrist_pose[k, :, 3:] = d.xquat[rig.hand_ids]
         self.weld_rel[k] = m.eq_data[scene.weld_ids, 3:10]
         self.weld_active[k] = d.eq_active[scene.weld_ids]
-        for i, fid in enumerate(rig.foot_ids):
-            self.foot_poses[k, 7 * i:7 * i + 3] = d.xpos[fid]
-            self.foot_poses[k, 7 * i + 3:7 * i + 7] = d.xquat[fid]
+        feet_k = self.foot_poses[k].reshape(2, 7)  # a view: (foot, pos + quat)
+        feet_k[:, :3] = d.xpos[rig.foot_ids]
+        feet_k[:, 3:] = d.xquat[rig.foot_ids]
         feet, pen, obj_floor = contacts.read(d)
         self.contacts[k] = feet
         self.penetration[k] = pen

@@ -260,10 +260,10 @@ class Rig:
         mujoco.mj_forward(self.model, data)
 
     def joint_pos(self, data: mujoco.MjData) -> np.ndarray:
-        return data.qpos[self.qpos_adr].copy()
+        return data.qpos[self.qpos_adr]  # fancy indexing: already a copy
 
     def joint_vel(self, data: mujoco.MjData) -> np.ndarray:
-        return data.qvel[self.qvel_adr].copy()
+        return data.qvel[self.qvel_adr]  # fancy indexing: already a copy
 
     def root_pose(self, data: mujoco.MjData) -> np.ndarray:
         a = self.root_qpos_adr
@@ -282,4 +282,4 @@ class Rig:
         data.ctrl[self.ctrl_idx] = targets
 
     def joint_torques(self, data: mujoco.MjData) -> np.ndarray:
-        return data.actuator_force[self.ctrl_idx].copy()
+        return data.actuator_force[self.ctrl_idx]  # fancy indexing: already a copy
