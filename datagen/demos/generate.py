@@ -206,8 +206,12 @@ def warm_up(recipe: Recipe, recipe_name: str, policy=None) -> None:
 
 
 def _pool_init(recipe: Recipe, recipe_name: str, policy=None) -> None:
-    # Each worker runs single-threaded; parallelism is across processes.
+    # Each worker runs single-threaded; parallelism is across processes. That
+    # includes Mesa's software rasterizer (llvmpipe, under EGL without a GPU),
+    # which otherwise starts a thread per core in every worker; set before
+    # the warm-up opens the first GL context.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     logging.getLogger().setLevel(logging.WARNING)
     warm_up(recipe, recipe_name, policy)
 
