@@ -121,8 +121,10 @@ def test_validate_reports_deleted_video(video_dataset, tmp_path):
     assert checks["files"]["status"] == "fail"
 
 
-def test_render_rate_is_affordable(short_dataset):
-    """The decimated scene renders far faster than the ≈ 9 frames/s of the full meshes."""
+def test_render_scene_is_decimated_and_renders_every_frame(short_dataset):
+    """The render scene keeps a tenth of the full meshes' faces at most (their
+    speed is ``haul bench render``'s, not a test's) and still draws each
+    frame: the robot in the follow camera's view is not the empty floor."""
     from objects.build import load_build
 
     ds = open_dataset(short_dataset)
@@ -131,12 +133,17 @@ def test_render_rate_is_affordable(short_dataset):
     scene = build_render_scene(load_build(next((short_dataset / "meta" / "objects")
                                                .iterdir())))
     assert scene.faces_after < scene.faces_before / 10
-    _, stats = render_episode(scene, root_pose=a["observation.root_pose"][:60],
-                              joint_pos=a["observation.state"][:60],
-                              object_pose=a["observation.object_pose"][:60],
-                              cameras=("follow",), width=224, height=224, fps=50)
-    # ≥ 30 frames/s is the target on one core; a loaded CI machine gets slack.
-    assert stats["images_per_s"] > 20, stats
+    images, stats = render_episode(scene, root_pose=a["observation.root_pose"][:10],
+                                   joint_pos=a["observation.state"][:10],
+                                   object_pose=a["observation.object_pose"][:10],
+                                   cameras=("follow",), width=64, height=64, fps=50)
+    follow = np.asarray(images["follow"])
+    assert follow.shape[0] == 10 and follow.shape[1:] == (64, 64, 3)
+    assert stats["images_per_s"] > 0
+    # The centre of a follow view is the robot, unlike its floor-only corners.
+    centre = follow[:, 24:40, 24:40].astype(float)
+    corner = follow[:, :8, :8].astype(float)
+    assert np.abs(centre.mean(axis=(1, 2)) - corner.mean(axis=(1, 2))).max() > 5
 
 
 @pytest.mark.slow
