@@ -151,9 +151,12 @@ class NativeBackend:
         self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
         # name -> (index, per-world values (n, ...)) of randomized fields.
         self._fields: dict[str, tuple[object, np.ndarray]] = {}
+        self._field_views: list[list[tuple[np.ndarray, object, np.ndarray]]] = [
+            [] for _ in self.thread_models]
         self.bodies = np.asarray(bodies, dtype=int)
         self.root_body = root_body
         self.bias_dofs = None if bias_dofs is None else np.asarray(bias_dofs, dtype=int)
+        self._bias_pairs: list[tuple[np.ndarray, np.ndarray, object]] | None = None
         self.refresh = refresh
         self._check: WorldCheck | None = None
         self._every = 1
@@ -172,16 +175,25 @@ class NativeBackend:
             actuator_force=np.zeros((n, model.nu)))
         self._cvel = np.zeros((n, B, 6))
         self._com = np.zeros((n, 3))
+        if self.bias_dofs is not None:
+            self._bias_pairs = [_bias_views(d, self.bias_dofs) for d in self.datas]
         for e in range(n):
             mujoco.mj_forward(self.model_of(e), self.datas[e])
         self._run(self._gather_range)
 
     def model_of(self, e: int) -> mujoco.MjModel:
         """World ``e``'s model: its thread's model with its own randomized fields."""
-        m = self.thread_models[self._owner[e]]
-        for name, (index, vals) in self._fields.items():
-            getattr(m, name)[index] = vals[e]
-        return m
+        t = self._owner[e]
+        for array, index, vals in self._field_views[t]:
+            array[index] = vals[e]
+        return self.thread_models[t]
+
+    def _refresh_views(self) -> None:
+        # An MjModel's arrays never move, so each thread model's randomized
+        # arrays are looked up once, not at every world's every step.
+        self._field_views = [[(getattr(m, name), index, vals)
+                              for name, (index, vals) in self._fields.items()]
+                             for m in self.thread_models]
 
     # -- model fields ---------------------------------------------------------------
     def set_model_field(self, ids, name, index, values) -> None:
@@ -196,6 +208,7 @@ class NativeBackend:
             base = np.asarray(getattr(self.model, name)[index]).copy()
             self._fields[key] = (index, np.repeat(base[None], self.num_envs, axis=0))
         self._fields[key][1][np.asarray(ids, dtype=int)] = values
+        self._refresh_views()
 
     # -- state writes -----------------------------------------------------------------
     def reset(self, ids, qpos, qvel, ctrl) -> None:
@@ -259,16 +272,17 @@ class NativeBackend:
             list(self.pool.map(fn, self._chunks))
 
     def _step_range(self, ids: np.ndarray) -> None:
-        bias, check, every = self.bias_dofs, self._check, self._every
+        pairs, check, every = self._bias_pairs, self._check, self._every
         for e in ids:
             m, d = self.model_of(e), self.datas[e]
             d.ctrl[:] = self._ctrl[e]
             for k in range(self._substeps):
-                if bias is not None:
+                if pairs is not None:
                     # The bias force of the last forward pass: the state one
                     # physics step ago, as a controller running at the physics
                     # rate would see it.
-                    d.qfrc_applied[bias] = d.qfrc_bias[bias]
+                    applied, bias, idx = pairs[e]
+                    applied[idx] = bias[idx]
                 mujoco.mj_step(m, d)
                 if check is not None and (k + 1) % every == 0:
                     check(e, m, d)
@@ -311,6 +325,16 @@ class NativeBackend:
         if self.pool is not None:
             self.pool.shutdown()
             self.pool = None
+
+
+def _bias_views(d: mujoco.MjData, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray, object]:
+    """(qfrc_applied, qfrc_bias, index) of ``dofs`` in ``d``: slices of the two
+    arrays when the dofs are one run (an arm's are), so the feed-forward write of
+    every physics step needs no fancy indexing."""
+    lo, hi = int(dofs.min()), int(dofs.max()) + 1
+    if np.array_equal(dofs, np.arange(lo, hi)):
+        return d.qfrc_applied[lo:hi], d.qfrc_bias[lo:hi], slice(None)
+    return d.qfrc_applied, d.qfrc_bias, dofs
 
 
 def _same_index(a, b) -> bool:
