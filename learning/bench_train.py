@@ -1,9 +1,11 @@
 """``haul bench train``: training throughput against bare physics, in one run.
 
-- bare: ``mj_step`` alone on N worlds of the tracking scene, on the same
-  number of threads (each thread steps its own worlds), counted as env-steps
-  (4 physics steps each), in chunks interleaved with the loop's own (so a
-  passing load weighs on both sides of each ratio);
+- bare: ``mj_step`` alone on copies of the env's own N worlds, taken at the
+  start of each chunk, on the same number of threads (each thread steps its
+  own worlds), counted as env-steps (4 physics steps each), in chunks
+  interleaved with the loop's own (so a passing load weighs on both sides of
+  each ratio, and bare physics steps the states the env steps: a robot left
+  to fall and lie still costs less per step the longer it lies);
 - rollout: the environment's step (physics + observations + rewards +
   terminations + resets) driven by the policy's inference, as rsl-rl collects;
 - training: whole PPO iterations (rollout + update), as ``haul train base`` runs;
@@ -22,6 +24,7 @@ Ratios are the figures to compare across machines; absolute rates are noisy.
 from __future__ import annotations
 
 import contextlib
+import copy
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -33,7 +36,7 @@ import torch
 
 from datagen.sim.rig import DECIMATION, RigBuilder
 from learning.backends import check_device
-from learning.sim_backend import BACKENDS, BackendError
+from learning.sim_backend import BACKENDS, BackendError, NativeBackend
 
 
 class BareWorlds:
@@ -42,9 +45,14 @@ class BareWorlds:
     bench can interleave them with the training loop's own chunks: a machine's
     load then weighs on both sides of a ratio alike."""
 
-    def __init__(self, model: mujoco.MjModel, num_envs: int, threads: int, backend: str
-                 ) -> None:
+    def __init__(self, model: mujoco.MjModel, num_envs: int, threads: int, backend: str, *,
+                 like: object | None = None) -> None:
+        """``like``: a native backend whose worlds each chunk starts from (copies of
+        their current states), so bare physics runs the very workload the env
+        does (walking, welded, in contact) rather than a robot that has come
+        to rest, whose steps cost less the longer the bench runs."""
         self.num_envs = num_envs
+        self._like = like if isinstance(like, NativeBackend) else None
         self.steps = 0
         self.wall_s = 0.0
         self._warp = backend != "cpu"
@@ -83,6 +91,9 @@ class BareWorlds:
 
     def run(self, seconds: float) -> float:
         """Step all worlds for about ``seconds``; returns the wall time spent."""
+        if self._like is not None:
+            self._model = self._like.model
+            self._datas = [copy.copy(d) for d in self._like.datas]
         steps = 0
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds:
@@ -186,7 +197,7 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     motions = load_motions(dataset) if dataset else [standing_motion()]
     env = TrackEnv(motions, track_config(num_envs=envs, threads=threads, backend=backend))
     model = RigBuilder(tracker_rig_config()).compile().model
-    bare_worlds = BareWorlds(model, envs, threads, backend)
+    bare_worlds = BareWorlds(model, envs, threads, backend, like=env.sim)
     ppo = base_ppo_config(warm=False)
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False, device=device)
@@ -239,7 +250,7 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
         env = CarryEnv(motions, dataset_build(dataset), env_config(num_envs=envs,
                                                                   threads=threads,
                                                                   backend=backend))
-        bare_worlds = BareWorlds(env.scene.rig.model, envs, threads, backend)
+        bare_worlds = BareWorlds(env.scene.rig.model, envs, threads, backend, like=env.sim)
         torch.set_num_threads(1)
         ppo = PPOConfig()
         with contextlib.redirect_stdout(None):
