@@ -160,3 +160,27 @@ def test_environment_state_is_the_object_in_the_heading_frame():
     np.testing.assert_allclose(es[:, 7:10], [[0.3, 0, 0]] * 2, atol=1e-12)
     np.testing.assert_allclose(es[:, 10:13], [[0, 0, 0.5]] * 2, atol=1e-12)
     np.testing.assert_array_equal(es[:, 13], [1.0, 0.0])
+
+
+def test_arrow_table_is_the_table_datasets_builds():
+    """The frame table built from numpy columns is ``datasets``' own, schema and
+    metadata included, for the plain and the heavy-demo features; a column of
+    another kind hands the build back to ``datasets``."""
+    from lerobot.datasets.feature_utils import get_hf_features_from_features
+
+    import datasets
+    from datagen.dataset.writer import arrow_table
+
+    rng = np.random.default_rng(0)
+    for heavy in (False, True):
+        hf = get_hf_features_from_features(
+            {k: v for k, v in features(heavy=heavy).items() if v["dtype"] != "video"})
+        columns = {k: (rng.normal(size=(50, f.length)) if hasattr(f, "length")
+                       else np.arange(50).astype(f.dtype)) for k, f in hf.items()}
+        ours = arrow_table(columns, hf)
+        theirs = datasets.Dataset.from_dict(columns, features=hf,
+                                            split="train").with_format("arrow")[:]
+        assert ours.schema.equals(theirs.schema, check_metadata=True)
+        assert ours.equals(theirs)
+    text = datasets.Features({"note": datasets.Value("string")})
+    assert arrow_table({"note": np.array(["a", "b"])}, text) is None

@@ -223,6 +223,37 @@ def write_shard(shard_dir: Path, *, repo_id: str, frames: dict[str, np.ndarray],
     os.replace(tmp, shard_dir)
 
 
+def arrow_table(columns: dict[str, np.ndarray], hf_features):
+    """The frame table as arrow straight from numpy columns, under the schema
+    (and its Hugging Face metadata) of ``hf_features``; None when a column is
+    of a kind this does not build (the caller goes through ``datasets`` then).
+
+    ``datasets.Dataset.from_dict`` walks the arrays row by row, about 0.6 s an
+    episode of 3,700 frames; this is about a millisecond, and the table is the
+    same (tests/test_dataset_writer.py)."""
+    import pyarrow as pa
+
+    schema = hf_features.arrow_schema
+    arrays = []
+    for field in schema:
+        v, t = np.asarray(columns[field.name]), field.type
+        if pa.types.is_fixed_size_list(t) and v.ndim == 2 and v.shape[1] == t.list_size \
+                and _numeric(t.value_type):
+            flat = v.ravel().astype(t.value_type.to_pandas_dtype())
+            arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(flat), t.list_size))
+        elif v.ndim == 1 and _numeric(t):
+            arrays.append(pa.array(v.astype(t.to_pandas_dtype())))
+        else:
+            return None
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _numeric(t) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t)
+
+
 def _write_episode(root: Path, *, repo_id: str, features: dict,
                    arrays: dict[str, np.ndarray], task: str, videos: dict) -> None:
     """Through lerobot's metadata writer, with the frames written as one table
@@ -270,11 +301,13 @@ def _write_episode(root: Path, *, repo_id: str, features: dict,
     episode = {key: values[key] for key in meta.features if key not in videos}
     stats = compute_episode_stats(episode, meta.features)
     hf_features = get_hf_features_from_features(meta.features)
-    table = datasets.Dataset.from_dict({k: episode[k] for k in hf_features},
-                                       features=hf_features, split="train")
+    arrow = arrow_table(episode, hf_features)
+    if arrow is None:
+        arrow = datasets.Dataset.from_dict({k: episode[k] for k in hf_features},
+                                           features=hf_features,
+                                           split="train").with_format("arrow")[:]
     path = root / meta.data_path.format(chunk_index=0, file_index=0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrow = table.with_format("arrow")[:]
     with pq.ParquetWriter(path, schema=arrow.schema, compression="snappy",
                           use_dictionary=True) as writer:
         writer.write_table(arrow)
