@@ -334,3 +334,15 @@ def test_check_output_lets_a_command_rewrite_or_resume_its_own_folder(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     assert check_output(empty, kind="dataset") == empty.resolve()
+
+
+def test_carry_goals_may_start_with_a_minus_sign():
+    """``--to -2.5,1`` is a goal behind and to the left, not an unknown option."""
+    from datagen.cli.main import attach_signed_values, build_parser
+
+    argv = ["carry", "cp.pt", "--object", "walk_board", "--mass", "3", "--to", "-2.5,1",
+            "--to", "-.5,-3,90", "--to", "2,-1", "--json"]
+    args = build_parser().parse_args(attach_signed_values(argv))
+    assert args.to == ["-2.5,1", "-.5,-3,90", "2,-1"]
+    assert args.mass == 3.0 and args.json
+    assert attach_signed_values(["carry", "--to"]) == ["carry", "--to"]

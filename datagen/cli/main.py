@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -231,6 +232,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Options whose values are numbers that may start with a minus sign: argparse takes
+# "-2.5,1" for an option, so ``--to -2.5,1`` would fail where ``--to 2.5,1`` works.
+SIGNED_VALUE_OPTIONS = ("--to",)
+_SIGNED = re.compile(r"^-\.?\d")
+
+
+def attach_signed_values(argv: list[str]) -> list[str]:
+    """``argv`` with each ``--to -X,Y`` written ``--to=-X,Y``, which argparse reads
+    as the option's value."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in SIGNED_VALUE_OPTIONS and i + 1 < len(argv) and _SIGNED.match(argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one ``haul`` command and return its exit code.
 
@@ -248,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     # 2 s. A value the user set is kept.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(attach_signed_values(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
