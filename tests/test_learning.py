@@ -579,3 +579,52 @@ def test_tiny_tracker_finetune_trains_and_evaluates(frame_dataset3, tmp_path):
     assert (tmp_path / "runs" / "eval" / "ft-model_2" / "results.json").is_file()
     assert not (run / "eval").exists()
 
+
+
+TWO_OBJECTS = """
+<mujoco>
+  <option gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="hand_a" pos="0 0 1"/>
+    <body name="hand_b" pos="1 0 1"/>
+    <body name="a" pos="0.1 0 1"><freejoint/><geom type="box" size="0.1 0.05 0.02" mass="2"/></body>
+    <body name="b" pos="1.1 0.2 1"><freejoint/><geom type="box" size="0.2 0.05 0.02" mass="3"/></body>
+  </worldbody>
+  <equality>
+    <weld body1="hand_a" body2="a"/>
+    <weld body1="hand_b" body2="b"/>
+  </equality>
+</mujoco>
+"""
+
+
+@pytest.mark.parametrize("jacobian", ["dense", "sparse"])
+def test_weld_wrenches_of_two_objects_are_each_welds_own(jacobian):
+    """Welds on two different objects, read in one pass (dense and sparse
+    Jacobians), agree with each weld's Jᵀλ taken alone; held still, each
+    object's weld force carries its weight."""
+    import mujoco
+
+    from learning.grasp import WeldWrenches
+
+    m = mujoco.MjModel.from_xml_string(TWO_OBJECTS)
+    m.opt.jacobian = (mujoco.mjtJacobian.mjJAC_DENSE if jacobian == "dense"
+                      else mujoco.mjtJacobian.mjJAC_SPARSE)
+    d = mujoco.MjData(m)
+    for _ in range(400):
+        mujoco.mj_step(m, d)
+    reader = WeldWrenches(m, np.array([0, 1]))
+    about = np.array([[0.0, 0.0, 1.0], [1.0, 0.1, 1.0]])
+    got = reader.vectors(d, about)
+    for i, body in enumerate((m.body("a").id, m.body("b").id)):
+        lam = np.where(d.efc_id[:d.nefc] == i, d.efc_force[:d.nefc], 0.0)
+        q = np.zeros(m.nv)
+        mujoco.mj_mulJacTVec(m, d, q, lam)
+        dof = m.jnt_dofadr[m.body_jntadr[body]]
+        f = q[dof:dof + 3]
+        t = d.xmat[body].reshape(3, 3) @ q[dof + 3:dof + 6] + np.cross(d.xpos[body] - about[i], f)
+        np.testing.assert_allclose(got[i], np.r_[f, t], atol=1e-9)
+        assert f[2] == pytest.approx(m.body_subtreemass[body] * 9.81, rel=1e-2)
+    mags = reader.magnitudes(d, about)
+    np.testing.assert_allclose(mags, np.stack([np.linalg.norm(got[:, :3], axis=1),
+                                               np.linalg.norm(got[:, 3:], axis=1)], axis=1))
