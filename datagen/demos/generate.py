@@ -13,6 +13,7 @@ number of workers, so serial, ``--workers`` and Ray runs agree.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import hashlib
 import json
 import logging
@@ -214,6 +215,10 @@ def _pool_init(recipe: Recipe, recipe_name: str, policy=None) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "0")
     logging.getLogger().setLevel(logging.WARNING)
     warm_up(recipe, recipe_name, policy)
+    # The warm-up's objects (torch, lerobot, datasets: about 400k of them) live
+    # as long as the worker; frozen, the collector stops walking them, and a
+    # full collection during an episode no longer costs about 0.2 CPU-s.
+    gc.freeze()
 
 
 # -- main side --------------------------------------------------------------------
