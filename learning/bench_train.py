@@ -34,14 +34,14 @@ import mujoco
 import numpy as np
 import torch
 
-from datagen.sim.rig import DECIMATION, RigBuilder
+from datagen.sim.rig import DECIMATION
 from learning.backends import check_device
 from learning.sim_backend import BACKENDS, BackendError, NativeBackend
 
 
 class BareWorlds:
     """Bare physics of ``num_envs`` worlds of ``model`` on ``backend``, stepped in
-    timed chunks (each env-step DECIMATION physics steps, standing start), so the
+    timed chunks (each env-step DECIMATION physics steps), so the
     bench can interleave them with the training loop's own chunks: a machine's
     load then weighs on both sides of a ratio alike."""
 
@@ -71,7 +71,9 @@ class BareWorlds:
             self._sync()
             return
         self._model = model
-        self._datas = [mujoco.MjData(model) for _ in range(num_envs)]
+        # With ``like``, each chunk copies its worlds (``run``); without, a standing start.
+        self._datas = [] if self._like is not None else [mujoco.MjData(model)
+                                                           for _ in range(num_envs)]
         for d in self._datas:
             mujoco.mj_resetData(model, d)
             d.qpos[2] = 0.76
@@ -187,7 +189,7 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
                 iterations: int = 8, seconds: float = 3.0, backend: str = "cpu") -> dict:
     from learning.motion import load_motions, standing_motion
     from learning.ppo import make_runner, update_with_threads
-    from learning.track_env import TrackEnv, track_config, tracker_rig_config
+    from learning.track_env import TrackEnv, track_config
     from learning.train_base import base_ppo_config
 
     device = torch_device(backend)
@@ -196,8 +198,7 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     torch.set_num_threads(1)
     motions = load_motions(dataset) if dataset else [standing_motion()]
     env = TrackEnv(motions, track_config(num_envs=envs, threads=threads, backend=backend))
-    model = RigBuilder(tracker_rig_config()).compile().model
-    bare_worlds = BareWorlds(model, envs, threads, backend, like=env.sim)
+    bare_worlds = BareWorlds(env.rig.model, envs, threads, backend, like=env.sim)
     ppo = base_ppo_config(warm=False)
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False, device=device)

@@ -151,8 +151,10 @@ class NativeBackend:
         self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
         # name -> (index, per-world values (n, ...)) of randomized fields.
         self._fields: dict[str, tuple[object, np.ndarray]] = {}
-        self._field_views: list[list[tuple[np.ndarray, object, np.ndarray]]] = [
-            [] for _ in self.thread_models]
+        self._field_views: list[list[tuple[np.ndarray, object, np.ndarray]]] = []
+        self._refresh_views()
+        # Weld readers by the welds they read: the lookups are the model's structure.
+        self._readers: dict[tuple[int, ...], WeldWrenches] = {}
         self.bodies = np.asarray(bodies, dtype=int)
         self.root_body = root_body
         self.bias_dofs = None if bias_dofs is None else np.asarray(bias_dofs, dtype=int)
@@ -243,7 +245,10 @@ class NativeBackend:
 
     def weld_wrenches(self, eq_ids, about_sites, *, vectors: bool = False) -> np.ndarray:
         eq_ids, sites = np.asarray(eq_ids, dtype=int), np.asarray(about_sites, dtype=int)
-        reader = WeldWrenches(self.model, eq_ids)
+        key = tuple(eq_ids.tolist())
+        reader = self._readers.get(key)
+        if reader is None:
+            reader = self._readers[key] = WeldWrenches(self.model, eq_ids)
         of = reader.vectors if vectors else reader.magnitudes
         # On this thread: the reads are short Python that holds the GIL, so a
         # pass of the thread pool would only add its hand-offs.
