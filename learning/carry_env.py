@@ -588,22 +588,38 @@ class CarryEnv:
         return self.obs
 
     # -- stepping ----------------------------------------------------------------------
-    def physics(self, targets: np.ndarray) -> None:
-        """One control step of physics toward joint ``targets`` (n, 29), the grip
-        checked every GRIP_CHECK_SUBSTEPS physics steps."""
-        ctrl = np.zeros((self.num_envs, self.rig.model.nu))
-        ctrl[:, self.rig.ctrl_idx] = targets
+    def world_checked_physics(self, targets: np.ndarray) -> np.ndarray | None:
+        """The actuator controls for ``targets`` (n, 29) when this env's control
+        step is a native-backend step with each world's grip checked on its own
+        thread (``_check_world`` every GRIP_CHECK_SUBSTEPS), ready to be stepped,
+        alone or with other envs' worlds (``sim_backend.step_together``); None when
+        it is not (other backends, recorded wrenches): then call ``physics``."""
+        if self.record_wrench or not self._world_checks:
+            return None
         # The first 0.2 s after a reset are exempt: the episode starts from a
         # massless demo's state, and the arms' sag under the sudden load is
         # an artifact of the reset, not of the policy.
-        checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
+        self._checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
         self.grip_load[:] = 0.0
-        if not self.record_wrench and self._world_checks:
+        return self._ctrl_for(targets)
+
+    def _ctrl_for(self, targets: np.ndarray) -> np.ndarray:
+        ctrl = np.zeros((self.num_envs, self.rig.model.nu))
+        ctrl[:, self.rig.ctrl_idx] = targets
+        return ctrl
+
+    def physics(self, targets: np.ndarray) -> None:
+        """One control step of physics toward joint ``targets`` (n, 29), the grip
+        checked every GRIP_CHECK_SUBSTEPS physics steps."""
+        ctrl = self.world_checked_physics(targets)
+        if ctrl is not None:
             # Each world's checks on the thread that steps it: one pass of the
             # thread pool per control step instead of one per check and step.
-            self._checked = checked
             self.sim.step(ctrl, DECIMATION, check=self._check_world, every=GRIP_CHECK_SUBSTEPS)
             return
+        ctrl = self._ctrl_for(targets)
+        checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
+        self.grip_load[:] = 0.0
         if not self.record_wrench:
             for _ in range(DECIMATION // GRIP_CHECK_SUBSTEPS):
                 self.sim.step(ctrl, GRIP_CHECK_SUBSTEPS)
@@ -664,11 +680,23 @@ class CarryEnv:
         return g1.DEFAULT_JOINT_POS + 0.25 * action
 
     def step(self, actions: torch.Tensor):
+        a, prev = self.begin_step(actions)
+        self.physics(self.applied_targets)
+        return self.end_step(a, prev)
+
+    def begin_step(self, actions: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """``step`` up to its physics: the clipped action and the last one, with
+        ``applied_targets`` set. ``physics(applied_targets)`` (or a joint pass)
+        then ``end_step`` finish it; ``MultiCarryEnv`` steps its objects' worlds
+        between the two."""
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -10, 10)
         prev = self.last_action.copy()
         # Kept for recorders: the joint targets this step sent to the actuators.
         self.applied_targets = self.targets_for(a)
-        self.physics(self.applied_targets)
+        return a, prev
+
+    def end_step(self, a: np.ndarray, prev: np.ndarray):
+        """``step`` after its physics (see ``begin_step``); returns what ``step`` does."""
         if self.cfg.command_residual:
             self.command_offset = a[:, g1.NUM_JOINTS:] * np.asarray(self.cfg.command_scale)
             a = a[:, :g1.NUM_JOINTS]

@@ -15,8 +15,15 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from learning.carry_env import CarryEnv, CarryEnvConfig, MassCurriculum
+from learning.carry_env import (
+    DECIMATION,
+    GRIP_CHECK_SUBSTEPS,
+    CarryEnv,
+    CarryEnvConfig,
+    MassCurriculum,
+)
 from learning.errors import LearningError
+from learning.sim_backend import step_together
 
 
 def split_envs(total: int, parts: int) -> list[int]:
@@ -84,8 +91,10 @@ class MultiCarryEnv:
         return self.obs
 
     def step(self, actions: torch.Tensor):
-        outs = [e.step(actions[lo:hi]) for e, lo, hi
-                in zip(self.envs, self.bounds[:-1], self.bounds[1:], strict=True)]
+        begun = [e.begin_step(actions[lo:hi]) for e, lo, hi
+                 in zip(self.envs, self.bounds[:-1], self.bounds[1:], strict=True)]
+        self._physics()
+        outs = [e.end_step(a, prev) for e, (a, prev) in zip(self.envs, begun, strict=True)]
         self.obs = self._stack([o[0] for o in outs])
         reward = torch.cat([o[1] for o in outs])
         done = torch.cat([o[2] for o in outs])
@@ -101,6 +110,18 @@ class MultiCarryEnv:
                     log[f"/carry/failure_rate/{name}"] = v
         log.update({k: float(np.mean(v)) for k, v in seen.items()})
         return self.obs, reward, done, {"time_outs": time_outs, "log": log}
+
+    def _physics(self) -> None:
+        """Every object's control step of physics: on the native backend all
+        worlds in one pass of one thread pool (a few worlds of each of seven
+        scenes made seven hand-offs, each waiting on its slowest world)."""
+        ctrls = [e.world_checked_physics(e.applied_targets) for e in self.envs]
+        if any(c is None for c in ctrls):
+            for e in self.envs:
+                e.physics(e.applied_targets)
+            return
+        step_together([e.sim for e in self.envs], ctrls, DECIMATION,
+                      checks=[e._check_world for e in self.envs], every=GRIP_CHECK_SUBSTEPS)
 
     def close(self) -> None:
         for e in self.envs:

@@ -262,13 +262,17 @@ class NativeBackend:
         steps it. Worlds are independent, so this is the same as stepping all worlds
         ``every`` steps at a time and checking them in between, without a pass of
         the thread pool per check."""
+        self._prepare_step(ctrl, substeps, check, every)
+        self._run(self._step_range)
+
+    def _prepare_step(self, ctrl: np.ndarray, substeps: int, check: WorldCheck | None,
+                      every: int) -> None:
         if check is not None and (every < 1 or substeps % every):
             raise BackendError(f"checks every {every} physics steps must divide the "
                                f"{substeps} steps of a call")
         self._ctrl = ctrl
         self._substeps = substeps
         self._check, self._every = check, every
-        self._run(self._step_range)
 
     def _run(self, fn) -> None:
         if self.pool is None:
@@ -330,6 +334,30 @@ class NativeBackend:
         if self.pool is not None:
             self.pool.shutdown()
             self.pool = None
+
+
+def step_together(backends: list[NativeBackend], ctrls: list[np.ndarray], substeps: int, *,
+                  checks: list[WorldCheck | None], every: int = 1) -> None:
+    """``NativeBackend.step`` of several backends in one pass of the first one's
+    thread pool: each pool thread steps the same share of every backend's worlds
+    (their thread models are each used by one task), so a few worlds of each of
+    many scenes cost one hand-off instead of one per scene. Each world steps
+    exactly as its own backend's ``step`` would step it."""
+    for b, ctrl, check in zip(backends, ctrls, checks, strict=True):
+        b._prepare_step(ctrl, substeps, check, every)
+    tasks = [[(b, b._chunks[t]) for b in backends if t < len(b._chunks)]
+             for t in range(max(len(b._chunks) for b in backends))]
+
+    def run(task: list[tuple[NativeBackend, np.ndarray]]) -> None:
+        for b, ids in task:
+            b._step_range(ids)
+
+    pool = backends[0].pool
+    if pool is None or len(tasks) == 1:
+        for task in tasks:
+            run(task)
+    else:
+        list(pool.map(run, tasks))
 
 
 def _bias_views(d: mujoco.MjData, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray, object]:

@@ -79,6 +79,48 @@ def test_command_residual_moves_the_locomotion_command(parts):
     assert np.allclose(b.get_observations()["actor"][:, -3].numpy(), -1.0)
 
 
+def test_objects_stepped_in_one_pass_match_each_stepped_alone(frame_dataset3, tube_dataset3):
+    """MultiCarryEnv steps every object's worlds in one pass of one thread pool;
+    each world must end exactly where its own env's step would have put it."""
+    from learning.carry_env import env_config
+    from learning.multi_carry import MultiCarryEnv
+    from learning.train import object_references
+
+    refs = object_references([frame_dataset3, tube_dataset3])
+    objects = [(r.name, r.motions, r.build) for r in refs]
+
+    def make() -> MultiCarryEnv:
+        return MultiCarryEnv(objects, env_config(num_envs=6, threads=2, object_obs=True,
+                                                 command_residual=True, seed=5))
+
+    joint, alone = make(), make()
+
+    def each_alone() -> None:
+        for e in alone.envs:
+            e.physics(e.applied_targets)
+
+    alone._physics = each_alone
+    gen = torch.Generator().manual_seed(0)
+    loads = []
+    for _ in range(30):
+        act = 0.5 * torch.randn(6, joint.num_actions, generator=gen)
+        oj, rj, dj, _ = joint.step(act)
+        oa, ra, da, _ = alone.step(act)
+        torch.testing.assert_close(oj["critic"], oa["critic"], rtol=0, atol=0)
+        torch.testing.assert_close(rj, ra, rtol=0, atol=0)
+        assert torch.equal(dj, da)
+        for ej, ea in zip(joint.envs, alone.envs, strict=True):
+            np.testing.assert_array_equal(ej.grip_load, ea.grip_load)
+            loads.append(ej.grip_load.max())
+    assert max(loads) > 0  # the grip checks ran on the pool's threads
+    for ej, ea in zip(joint.envs, alone.envs, strict=True):
+        for dj_, da_ in zip(ej.sim.datas, ea.sim.datas, strict=True):
+            np.testing.assert_array_equal(dj_.qpos, da_.qpos)
+            np.testing.assert_array_equal(dj_.eq_active, da_.eq_active)
+    joint.close()
+    alone.close()
+
+
 def _cli(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "datagen.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
