@@ -69,6 +69,7 @@ def test_bench_datagen_reports_ratios():
     doc = json.loads(r.stdout)
     assert doc["loop_cost_vs_bare"] > 1.0 and doc["loop_cost_vs_own_physics"] > 1.0
     assert doc["speedup_2_workers"] > 0 and doc["speedup_2_workers_with_startup"] > 0
+    assert 0.5 < doc["bare_physics_speedup_2_processes"] < 2.5
     assert doc["startup_s_1_worker"] > 0 and doc["startup_s_2_workers"] > 0
     assert doc["generate_episodes"] == 2 and doc["generate_sim_s"] > 2 * 50
     assert doc["cpu_s_per_episode_2_workers"] > 0 and doc["core_share_per_worker_2_workers"] > 0

@@ -83,12 +83,13 @@ _HEAVY_METHOD = (
     "`observation.reference_*` the reference it followed.")
 
 
-def card_text(root: Path, *, repo_id: str | None = None) -> str:
+def card_text(root: Path, *, repo_id: str | None = None, ds: HaulDataset | None = None) -> str:
+    """``ds``: the dataset at ``root`` when already open (its metadata is read once)."""
     from datagen.dataset.validate import dataset_info, placement_text
     from datagen.dataset.writer import FEATURES, STAGING_SUFFIX, feature_table, is_heavy
 
-    ds = open_dataset(root)
-    doc = dataset_info(root)
+    ds = ds or open_dataset(root)
+    doc = dataset_info(ds)
     repo = repo_id or ds.repo_id
     tags = "\n".join(f"- {t}" for t in TAGS)
     n_frames = doc["frames"]
@@ -303,9 +304,10 @@ def write_card(root: Path, *, repo_id: str | None = None) -> Path:
     from datagen.dataset.card_figure import write_figure2
 
     root = Path(root)
-    write_figure2(open_dataset(root))
+    ds = open_dataset(root)
+    write_figure2(ds)
     path = root / "README.md"
     tmp = path.with_name("README.md.tmp")
-    tmp.write_text(card_text(root, repo_id=repo_id))
+    tmp.write_text(card_text(root, repo_id=repo_id, ds=ds))
     tmp.replace(path)
     return path

@@ -76,9 +76,10 @@ def placement_text(p: dict[str, float]) -> str:
             f"p95 {100 * p['p95']:.1f} cm ({p['episodes']} episodes)")
 
 
-def dataset_info(path: str | Path) -> dict:
-    """Summary of a dataset: sizes, objects, masses, tasks, gate figures, versions."""
-    ds = open_dataset(path)
+def dataset_info(path: str | Path | HaulDataset) -> dict:
+    """Summary of a dataset (a folder, or one already open): sizes, objects,
+    masses, tasks, gate figures, versions."""
+    ds = path if isinstance(path, HaulDataset) else open_dataset(path)
     he = ds.haul_episodes
     tasks = sorted({t for e in ds.episodes for t in (e.get("tasks") or [])})
     objects: dict[str, dict] = {}

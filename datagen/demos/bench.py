@@ -35,6 +35,32 @@ speed_scale = [1.0, 1.0]
 """
 
 
+def _bare_rate(model: mujoco.MjModel, qpos, steps: int) -> float:
+    """mj_step calls per second of ``model`` from ``qpos``, in this process."""
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_forward(model, d)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, d)
+    return steps / (time.perf_counter() - t0)
+
+
+def parallel_ceiling(model: mujoco.MjModel, qpos, *, workers: int, steps: int = 4000) -> float:
+    """What ``workers`` processes stepping bare physics at once deliver against
+    one alone: the most ``haul generate`` can gain from as many workers here.
+    Under ``workers`` when cores share a physical core or its memory bandwidth
+    (on this machine, two processes each step slower than one does alone)."""
+    import multiprocessing as mp
+
+    one = _bare_rate(model, qpos, steps)
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers) as pool:
+        pool.starmap(_bare_rate, [(model, qpos, 200)] * workers)  # imports, warm-up
+        rates = pool.starmap(_bare_rate, [(model, qpos, steps)] * workers)
+    return sum(rates) / one
+
+
 def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False) -> dict:
     """Stage-1 figures: one bench episode's loop against bare physics (and
     against its own physics steps), the writer, and ``haul generate`` of
@@ -60,6 +86,7 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
     for _ in range(n):
         mujoco.mj_step(scene.rig.model, d)
     bare = n / (time.perf_counter() - t0)
+    ceiling = parallel_ceiling(scene.rig.model, d.qpos.copy(), workers=workers)
     res = runner.run(ep, build)
     loop = res.physics_steps / res.wall_s
     breakdown = None
@@ -97,6 +124,7 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
         "startup_s_1_worker": runs[1].startup_s,
         f"startup_s_{workers}_workers": runs[workers].startup_s,
         f"speedup_{workers}_workers": steady[1] / steady[workers],
+        f"bare_physics_speedup_{workers}_processes": ceiling,
         f"speedup_{workers}_workers_with_startup": runs[1].wall_s / runs[workers].wall_s,
         # Equal CPU seconds an episode on 1 and N workers: no parallel overhead in
         # the code; a core share per worker under 1 is what the machine gave.
@@ -112,7 +140,9 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
                 "mj_step calls (walking, welded). generate: default-recipe episodes; "
                 "speedup excludes each run's start-up (until its first worker began its "
                 "first attempt: process start, imports, runner, object build), reported "
-                "as startup_s; walls include checkpoints, not the final aggregation",
+                "as startup_s; walls include checkpoints, not the final aggregation. "
+                "bare_physics_speedup: bare physics in that many processes at once "
+                "against one, the machine's own ceiling for the workers' speedup",
     }
     if breakdown is not None:
         doc["profile_episode_shares"] = breakdown

@@ -43,6 +43,9 @@ class GenerateError(DemoError):
     """Generation cannot start or continue as asked."""
 
 
+# Seconds between partial-dataset publishes at least (see ``generate``).
+CHECKPOINT_MIN_S = 60.0
+
 def work_dir(out: Path) -> Path:
     return out.parent / f".{out.name}.haul-work"
 
@@ -599,12 +602,19 @@ def generate(
     resume: bool = False,
     progress: bool = True,
     checkpoint_every: int | None = None,
+    checkpoint_min_s: float = CHECKPOINT_MIN_S,
     policy=None,
 ) -> Summary:
     """``policy``: a carrying policy (``learning.heavy_demos.load_carrying_policy``)
     for heavy-payload demonstrations: each episode's object is carried at its
     sampled mass along the Stage-1 reference, and the simulated trajectory is
-    what is recorded."""
+    what is recorded. A loadable partial dataset is published every
+    ``checkpoint_every`` accepted episodes (a tenth of the run by default): the
+    first as soon as one episode is in, the later ones at most once per
+    ``checkpoint_min_s`` seconds: each publish aggregates every
+    shard so far and writes the card (seconds of the main process, which would
+    otherwise take a core from the workers after every episode of a short run).
+    A killed run loses nothing either way: ``--resume`` continues from its shards."""
     from datagen.dataset.output_dir import OutputError, check_writable
     from datagen.dataset.writer import recover
 
@@ -662,6 +672,7 @@ def generate(
                    dynamic_ncols=True, disable=False)
     frames_new = 0
     published = -1
+    last_publish = 0.0
 
     def accepted_sorted() -> list[dict]:
         return [results[a] for a in sorted(results) if results[a]["accepted"]][:target]
@@ -740,11 +751,14 @@ def generate(
                 executor.cancel(list(inflight.values()))
                 inflight.clear()
                 break
-            if n - published >= checkpoint_every and n < target:
+            if (n - published >= checkpoint_every and n < target
+                    and (published < 0
+                         or time.perf_counter() - last_publish >= checkpoint_min_s)):
                 # Keep a loadable dataset of the complete episodes so far.
                 publish(recipe, out, work, accepted_sorted(), target=target,
                         stats={"partial": True}, policy=policy_doc)
                 published = n
+                last_publish = time.perf_counter()
     except OSError as exc:
         raise _write_failed(out, work, exc) from None
     finally:

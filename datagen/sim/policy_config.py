@@ -27,6 +27,8 @@ joint order and command ranges are read from the ONNX metadata when present.
 
 from __future__ import annotations
 
+import copy
+import functools
 import json
 import tomllib
 from dataclasses import dataclass, field
@@ -126,6 +128,16 @@ def _holosoma_obs_terms() -> tuple[ObsTerm, ...]:
 
 
 def read_onnx_metadata(path: Path) -> dict[str, object]:
+    """The custom metadata of the ONNX file at ``path``, JSON values decoded.
+    Kept per file version: reading it loads a whole onnxruntime session (about
+    a second), and every env, runner and dataset card asks for the built-in
+    policy's."""
+    st = Path(path).stat()
+    return copy.deepcopy(_onnx_metadata(str(Path(path).resolve()), st.st_mtime_ns, st.st_size))
+
+
+@functools.lru_cache(maxsize=16)
+def _onnx_metadata(path: str, mtime_ns: int, size: int) -> dict[str, object]:
     import onnxruntime as ort
 
     try:
