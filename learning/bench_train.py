@@ -47,12 +47,15 @@ class BareWorlds:
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, threads: int, backend: str, *,
                  like: object | None = None) -> None:
-        """``like``: a native backend whose worlds each chunk starts from (copies of
-        their current states), so bare physics runs the very workload the env
-        does (walking, welded, in contact) rather than a robot that has come
-        to rest, whose steps cost less the longer the bench runs."""
+        """``like``: a native backend (or a list of them, one per object of a
+        multi-object env) whose worlds each chunk starts from (copies of their
+        current states, each with its own scene's model), so bare physics runs
+        the very workload the env does (walking, welded, in contact) rather than
+        a robot that has come to rest, whose steps cost less the longer the
+        bench runs."""
         self.num_envs = num_envs
-        self._like = like if isinstance(like, NativeBackend) else None
+        likes = like if isinstance(like, list) else [like]
+        self._like = likes if all(isinstance(b, NativeBackend) for b in likes) else None
         self.steps = 0
         self.wall_s = 0.0
         self._warp = backend != "cpu"
@@ -70,10 +73,10 @@ class BareWorlds:
             self._sim.step(self._ctrl, DECIMATION)  # captures the step's graph: not timed
             self._sync()
             return
-        self._model = model
         # With ``like``, each chunk copies its worlds (``run``); without, a standing start.
         self._datas = [] if self._like is not None else [mujoco.MjData(model)
                                                            for _ in range(num_envs)]
+        self._models = [model] * len(self._datas)
         for d in self._datas:
             mujoco.mj_resetData(model, d)
             d.qpos[2] = 0.76
@@ -88,14 +91,15 @@ class BareWorlds:
 
     def _step_cpu(self, ids: np.ndarray) -> None:
         for e in ids:
+            m, d = self._models[e], self._datas[e]
             for _ in range(DECIMATION):
-                mujoco.mj_step(self._model, self._datas[e])
+                mujoco.mj_step(m, d)
 
     def run(self, seconds: float) -> float:
         """Step all worlds for about ``seconds``; returns the wall time spent."""
         if self._like is not None:
-            self._model = self._like.model
-            self._datas = [copy.copy(d) for d in self._like.datas]
+            self._models = [b.model for b in self._like for _ in b.datas]
+            self._datas = [copy.copy(d) for b in self._like for d in b.datas]
         steps = 0
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds:
@@ -220,21 +224,23 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     }
 
 
-def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2,
+def bench_carry(*, dataset: Path | list[Path] | None = None, envs: int = 32, threads: int = 2,
                 iterations: int = 4, seconds: float = 3.0, backend: str = "cpu",
                 profile: bool = False) -> dict:
     """Stage 3 (the residual carrying env on the locomotion prior) against bare
     physics of the carry scene on ``backend``: rollout and whole PPO
     iterations, as ``haul train residual`` runs them. Without ``dataset`` a
-    short two-episode reference set is generated first (not timed). With
-    ``profile``, ``iterations`` more iterations are timed part by part
+    short two-episode reference set is generated first (not timed). Datasets of
+    several objects bench the object-conditioned env over all of them (one
+    scene per object, as the catalog's training runs). With ``profile``,
+    ``iterations`` more iterations are timed part by part
     (``learning.carry_profile``) and their shares reported as
     ``carry_profile_shares``."""
     from learning.carry_env import CarryEnv, env_config
     from learning.carry_profile import profile_iterations
-    from learning.motion import load_motions
+    from learning.multi_carry import MultiCarryEnv
     from learning.ppo import PPOConfig, make_runner, update_with_threads
-    from learning.train import dataset_build
+    from learning.train import object_references
 
     device = torch_device(backend)
     torch_threads = torch.get_num_threads()
@@ -247,11 +253,18 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
             dataset = Path(tmp) / "refs"
             generate(parse_recipe(BENCH_RECIPE, name="bench_carry"), out=dataset, workers=1,
                      progress=False)
-        motions = load_motions(dataset)
-        env = CarryEnv(motions, dataset_build(dataset), env_config(num_envs=envs,
-                                                                  threads=threads,
-                                                                  backend=backend))
-        bare_worlds = BareWorlds(env.scene.rig.model, envs, threads, backend, like=env.sim)
+        datasets = list(dataset) if isinstance(dataset, list | tuple) else [dataset]
+        # Every episode a reference (none held out): the bench trains on nothing.
+        refs = object_references(datasets, held_out=0)
+        cfg = env_config(num_envs=envs, threads=threads, backend=backend,
+                         object_obs=len(refs) > 1)
+        if len(refs) > 1:
+            env = MultiCarryEnv([(r.name, r.motions, r.build) for r in refs], cfg)
+            scene_model, like = env.envs[0].scene.rig.model, [e.sim for e in env.envs]
+        else:
+            env = CarryEnv(refs[0].motions, refs[0].build, cfg)
+            scene_model, like = env.scene.rig.model, env.sim
+        bare_worlds = BareWorlds(scene_model, envs, threads, backend, like=like)
         torch.set_num_threads(1)
         ppo = PPOConfig()
         with contextlib.redirect_stdout(None):
@@ -266,7 +279,7 @@ def bench_carry(*, dataset: Path | None = None, envs: int = 32, threads: int = 2
         bare_worlds.close()
         env.close()
     torch.set_num_threads(torch_threads)
-    doc = {"carry_envs": envs, "carry_backend": backend,
+    doc = {"carry_envs": envs, "carry_backend": backend, "carry_objects": [r.name for r in refs],
            "carry_bare_mj_step_env_steps_per_s": bare,
            "carry_rollout_env_steps_per_s": rollout, "carry_train_env_steps_per_s": train,
            "carry_rollout_vs_bare": rollout / bare, "carry_train_vs_bare": train / bare}

@@ -86,6 +86,8 @@ def instrument(env, runner) -> PartTimer:
     subs = getattr(env, "envs", None)
     if subs is not None:
         timer.wrap(env, "step", "stacking the objects' envs")
+        # All objects' worlds step in one pass there, not in each backend's step.
+        timer.wrap(env, "_physics", "physics")
     for sub in subs or [env]:
         owners = {"env": sub, "sim": sub.sim, "prior": sub.prior, "loco": sub.prior.loco}
         for name, owner, method in ENV_PARTS:

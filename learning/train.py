@@ -85,6 +85,8 @@ def split_episodes(dataset: Path, *, held_out: int = 2) -> tuple[list[int], list
     except DatasetError as exc:
         raise TrainError(f"{dataset} is not a haul dataset: {exc}") from None
     idx = [d["episode_index"] for d in docs]
+    if held_out == 0:
+        return idx, []
     if len(idx) <= held_out:
         raise TrainError(f"{dataset} has {len(idx)} episodes; need more than {held_out} so "
                          "some can be held out for evaluation")
@@ -308,10 +310,10 @@ def group_by_object(datasets: list[Path]) -> dict[str, tuple[object, list[Path]]
     return out
 
 
-def object_references(datasets: list[Path], *, only: str | None = None
+def object_references(datasets: list[Path], *, only: str | None = None, held_out: int = 2
                       ) -> list[ObjectReferences]:
     """The training references grouped by object (in the datasets' order), or of
-    object ``only``; each dataset's last two episodes are held out."""
+    object ``only``; each dataset's last ``held_out`` episodes are held out."""
     groups = group_by_object(datasets)
     if only is not None:
         if only not in groups:
@@ -322,7 +324,7 @@ def object_references(datasets: list[Path], *, only: str | None = None
     for name, (build, group) in groups.items():
         r = ObjectReferences(name, build, [], group, {}, {})
         for ds in group:
-            train_eps, held = split_episodes(ds)
+            train_eps, held = split_episodes(ds, held_out=held_out)
             r.motions += load_motions(ds, episodes=train_eps)
             key = str(ds.resolve())
             r.train_episodes[key], r.held_out[key] = train_eps, held

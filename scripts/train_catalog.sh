@@ -2,7 +2,8 @@
 # The object-conditioned carrying policy over the whole catalog, on this CPU.
 # References: 6 accepted episodes of each kind's recipe (seed 0; training holds out
 # the last two of each), made once. Training runs in the background and resumes
-# where it stopped: run this script again after an interruption.
+# where it stopped: run this script again after an interruption. The torso's path
+# reward weighs 2 from iteration 2,890 (0.5 before; the run's schedule records it).
 #   bash scripts/train_catalog.sh [ITERATIONS]   (default 6000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,5 +14,5 @@ resume=()
 [ -f "$RUN/haul_run.json" ] && resume=(--resume)
 exec uv run haul train residual "${CATALOG_DATA[@]}" --object-obs --command-residual \
   --envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8 \
-  --grip-penalty 1 --anchor-pos-weight 0.5 --curriculum-failure 0.5 --max-path-error 1.0 \
+  --grip-penalty 1 --anchor-pos-weight 2 --curriculum-failure 0.5 --max-path-error 1.0 \
   --iterations "${1:-6000}" --out "$RUN" "${resume[@]}"

@@ -246,3 +246,14 @@ def test_bench_carry_reports_stage3_ratios_against_bare_physics(short_dataset):
     assert 0 < doc["carry_rollout_vs_bare"] and 0 < doc["carry_train_vs_bare"]
     # A PPO iteration is a rollout plus an update: never faster than rollouts alone.
     assert doc["carry_train_env_steps_per_s"] <= doc["carry_rollout_env_steps_per_s"] * 1.5
+
+
+def test_bench_carry_over_two_objects_steps_each_scene(frame_dataset3, tube_dataset3):
+    from learning.bench_train import bench_carry
+
+    doc = bench_carry(dataset=[frame_dataset3, tube_dataset3], envs=4, threads=2, iterations=1,
+                      seconds=0.3, profile=True)
+    assert doc["carry_objects"] == ["scaffold_frame", "scaffold_tube"]
+    assert doc["carry_bare_mj_step_env_steps_per_s"] > 0 and doc["carry_train_vs_bare"] > 0
+    # The objects' worlds step in the env's one joint pass: physics is charged to it.
+    assert doc["carry_profile_shares"]["physics"] > 0.05

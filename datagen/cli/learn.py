@@ -123,9 +123,10 @@ def register(sub, rig_sub) -> None:
     b.add_argument("--carry-envs", type=int, default=32,
                    help="train: parallel envs of the Stage-3 carrying env")
     b.add_argument("--dataset", help="train: reference motions (default: a standing reference)")
-    b.add_argument("--carry-dataset",
+    b.add_argument("--carry-dataset", action="append",
                    help="train: the carrying env's references (default: two short episodes "
-                   "generated first, not timed)")
+                   "generated first, not timed); repeat it with datasets of other objects "
+                   "to bench the object-conditioned env over all of them")
     b.add_argument("--profile", action="store_true",
                    help="datagen: also profile one episode and print where its time goes; "
                    "train: also time the carrying env's PPO iterations part by part")
@@ -177,7 +178,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         _check_device(args.device)
         doc = bench_train(dataset=Path(args.dataset) if args.dataset else None,
                           envs=args.envs, threads=args.threads, backend=args.device)
-        doc |= bench_carry(dataset=Path(args.carry_dataset) if args.carry_dataset else None,
+        doc |= bench_carry(dataset=[Path(d) for d in args.carry_dataset]
+                           if args.carry_dataset else None,
                            envs=args.carry_envs, threads=args.threads, backend=args.device,
                            profile=args.profile)
     elif args.what == "render":
