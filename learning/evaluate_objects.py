@@ -5,7 +5,8 @@ Each object's datasets are evaluated as ``learning.evaluate.evaluate`` does for 
 object (same trials, same table); the summary averages the objects' rates per
 mass, and its breaking mass is the lightest of theirs. Where holding an object
 still at a mass already takes more than the grip's strength
-(``learning.descriptor.static_grip_load``), that mass's row says so with the
+(``learning.descriptor.static_grip_load``) or an arm motor's effort limit in the
+references' carry pose (``learning.arm_load``), that mass's row says so with the
 figure: no policy can carry it, however it walks.
 """
 
@@ -14,6 +15,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
+from learning.arm_load import static_arm_load
 from learning.descriptor import build_descriptor, static_grip_load
 from learning.evaluate import as_json, ends_table, evaluate, figure, strip, table
 from learning.grasp import GripStrength
@@ -29,6 +33,18 @@ def grip_limits(build, masses: list[float], grip: GripStrength) -> dict[str, str
             for m in masses if m > load.max_mass}
 
 
+def arm_limits(build, datasets: list[Path], masses: list[float]) -> tuple[dict[str, str], float]:
+    """Per mass beyond what the arm motors hold still in the references' carry pose
+    (``learning.arm_load``, over 12 frames of the last reference), the sentence that
+    says why; and that heaviest mass."""
+    from learning.motion import load_motions
+
+    mo = load_motions(datasets[0])[-1]
+    frames = [mo.at(int(t)) for t in np.linspace(0, mo.length - 1, 12)]
+    load = static_arm_load(build, frames)
+    return {str(m): load.explain(m) for m in masses if m > load.max_mass}, load.max_mass
+
+
 def evaluate_objects(checkpoint: Path | None, *,
                      groups: dict[str, tuple[object, list[Path]]], masses: list[float],
                      **kw) -> dict:
@@ -38,7 +54,11 @@ def evaluate_objects(checkpoint: Path | None, *,
     for name, (build, group) in groups.items():
         res = evaluate(checkpoint, dataset=group, masses=masses, **kw)
         res["object"] = name
-        for m, why in grip_limits(build, masses, GripStrength()).items():
+        beyond_arms, res["arm_max_mass"] = arm_limits(build, group, masses)
+        beyond = grip_limits(build, masses, GripStrength())
+        for m, why in beyond_arms.items():
+            beyond[m] = f"{beyond[m]}; {why}" if m in beyond else why
+        for m, why in beyond.items():
             res["masses"][m]["beyond_grip"] = why
         per[name] = res
     return {"objects": per, "summary": summary(per)}
