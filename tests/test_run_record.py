@@ -152,3 +152,19 @@ def test_the_train_command_line_becomes_a_train_config():
     assert cfg.device == "cpu"
     gpu = build_parser().parse_args(["train", "residual", "--dataset", "d", "--device", "cuda"])
     assert train_config(gpu, Path("runs/b")).device == "cuda"
+
+
+def test_the_catalog_record_names_its_objects_and_its_schedule():
+    folder = CHECKPOINTS / "residual_catalog_3880"
+    for record in (RunRecord.load(folder), RunRecord.of_checkpoint(folder / "model_3880.pt")):
+        assert (record.kind, record.iterations, record.env_steps) == ("residual", 3880,
+                                                                      7_822_080)
+        assert [o["name"] for o in record.extra["objects"]] == [
+            "scaffold_frame", "cross_brace", "walk_board", "scaffold_tube", "ladder",
+            "pipe_with_fitting", "plywood_sheet"]
+        assert record.env_config["object_obs"] and record.env_config["command_residual"]
+        # The torso-path reward changed on a resume, and the schedule says when.
+        assert record.env_config["reward"]["anchor_pos_weight"] == 2.0
+        assert {"iteration": 2890, "change": "resumed with reward anchor_pos_weight 0.5 -> 2.0"} \
+            in record.schedule_changes
+        assert record.curriculum.range == (4.0, 5.0)
