@@ -35,24 +35,25 @@ class ArmLoad:
     effort: np.ndarray  # (len(ARM_JOINTS),) N m, the joints' effort limits
     hand_force_per_kg: np.ndarray  # (2,) N/kg, left and right hand's vertical share
 
+    def _masses(self) -> np.ndarray:
+        """Per arm joint, the mass whose static torque reaches its effort limit."""
+        with np.errstate(divide="ignore"):
+            return np.where(self.torque_per_kg > 0, self.effort / self.torque_per_kg, np.inf)
+
     @property
     def max_mass(self) -> float:
         """The heaviest object the arms hold still at this pose (kg; inf if none binds)."""
-        with np.errstate(divide="ignore"):
-            per = np.where(self.torque_per_kg > 0, self.effort / self.torque_per_kg, np.inf)
-        return float(per.min())
+        return float(self._masses().min())
 
     @property
     def limiting_joint(self) -> str:
-        with np.errstate(divide="ignore"):
-            per = np.where(self.torque_per_kg > 0, self.effort / self.torque_per_kg, np.inf)
-        return g1.JOINT_NAMES[ARMS[int(np.argmin(per))]]
+        return g1.JOINT_NAMES[ARMS[int(np.argmin(self._masses()))]]
 
     def explain(self, mass: float) -> str:
         """One sentence on why ``mass`` is beyond the arms (empty when it is not)."""
         if mass <= self.max_mass:
             return ""
-        j = ARMS.index(g1.JOINT_NAMES.index(self.limiting_joint))
+        j = int(np.argmin(self._masses()))
         need = mass * float(self.torque_per_kg[j])
         return (f"holding it still at {mass:g} kg takes {need:.1f} N·m of "
                 f"{self.limiting_joint}, past its {self.effort[j]:.0f} N·m effort limit "

@@ -596,12 +596,16 @@ class CarryEnv:
         it is not (other backends, recorded wrenches): then call ``physics``."""
         if self.record_wrench or not self._world_checks:
             return None
+        self._checked = self._start_physics()
+        return self._ctrl_for(targets)
+
+    def _start_physics(self) -> np.ndarray:
+        """Clear the control step's grip loads; the worlds whose grip is judged."""
+        self.grip_load[:] = 0.0
         # The first 0.2 s after a reset are exempt: the episode starts from a
         # massless demo's state, and the arms' sag under the sudden load is
         # an artifact of the reset, not of the policy.
-        self._checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
-        self.grip_load[:] = 0.0
-        return self._ctrl_for(targets)
+        return self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
 
     def _ctrl_for(self, targets: np.ndarray) -> np.ndarray:
         ctrl = np.zeros((self.num_envs, self.rig.model.nu))
@@ -618,8 +622,7 @@ class CarryEnv:
             self.sim.step(ctrl, DECIMATION, check=self._check_world, every=GRIP_CHECK_SUBSTEPS)
             return
         ctrl = self._ctrl_for(targets)
-        checked = self.episode_length_buf.numpy() >= GRIP_GRACE_STEPS
-        self.grip_load[:] = 0.0
+        checked = self._start_physics()
         if not self.record_wrench:
             for _ in range(DECIMATION // GRIP_CHECK_SUBSTEPS):
                 self.sim.step(ctrl, GRIP_CHECK_SUBSTEPS)

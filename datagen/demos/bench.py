@@ -35,10 +35,12 @@ speed_scale = [1.0, 1.0]
 """
 
 
-def _bare_rate(model: mujoco.MjModel, qpos, steps: int) -> float:
-    """mj_step calls per second of ``model`` from ``qpos``, in this process."""
+def _bare_rate(model: mujoco.MjModel, qpos, ctrl, steps: int) -> float:
+    """mj_step calls per second of ``model`` from ``qpos`` held at ``ctrl``, in this
+    process."""
     d = mujoco.MjData(model)
     d.qpos[:] = qpos
+    d.ctrl[:] = ctrl
     mujoco.mj_forward(model, d)
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -46,18 +48,18 @@ def _bare_rate(model: mujoco.MjModel, qpos, steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def parallel_ceiling(model: mujoco.MjModel, qpos, *, workers: int, steps: int = 4000) -> float:
+def parallel_ceiling(model: mujoco.MjModel, qpos, ctrl, *, workers: int, one: float,
+                     steps: int = 4000) -> float:
     """What ``workers`` processes stepping bare physics at once deliver against
-    one alone: the most ``haul generate`` can gain from as many workers here.
-    Under ``workers`` when cores share a physical core or its memory bandwidth
-    (on this machine, two processes each step slower than one does alone)."""
+    ``one``, the rate of one alone (``_bare_rate``): the most ``haul generate`` can
+    gain from as many workers here. Under ``workers`` when cores share a physical
+    core or its memory bandwidth."""
     import multiprocessing as mp
 
-    one = _bare_rate(model, qpos, steps)
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
-        pool.starmap(_bare_rate, [(model, qpos, 200)] * workers)  # imports, warm-up
-        rates = pool.starmap(_bare_rate, [(model, qpos, steps)] * workers)
+        pool.starmap(_bare_rate, [(model, qpos, ctrl, 200)] * workers)  # imports, warm-up
+        rates = pool.starmap(_bare_rate, [(model, qpos, ctrl, steps)] * workers)
     return sum(rates) / one
 
 
@@ -81,12 +83,9 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
                         object_quat=(1, 0, 0, 0))
     d = mujoco.MjData(scene.rig.model)
     scene.rig.reset(d)
-    n = 4000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        mujoco.mj_step(scene.rig.model, d)
-    bare = n / (time.perf_counter() - t0)
-    ceiling = parallel_ceiling(scene.rig.model, d.qpos.copy(), workers=workers)
+    bare = _bare_rate(scene.rig.model, d.qpos, d.ctrl, 4000)
+    ceiling = parallel_ceiling(scene.rig.model, d.qpos.copy(), d.ctrl.copy(), workers=workers,
+                               one=bare)
     res = runner.run(ep, build)
     loop = res.physics_steps / res.wall_s
     breakdown = None

@@ -17,6 +17,7 @@ import gc
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import sys
@@ -672,7 +673,7 @@ def generate(
                    dynamic_ncols=True, disable=False)
     frames_new = 0
     published = -1
-    last_publish = 0.0
+    last_publish = -math.inf  # the first partial dataset goes out at once
 
     def accepted_sorted() -> list[dict]:
         return [results[a] for a in sorted(results) if results[a]["accepted"]][:target]
@@ -752,8 +753,7 @@ def generate(
                 inflight.clear()
                 break
             if (n - published >= checkpoint_every and n < target
-                    and (published < 0
-                         or time.perf_counter() - last_publish >= checkpoint_min_s)):
+                    and time.perf_counter() - last_publish >= checkpoint_min_s):
                 # Keep a loadable dataset of the complete episodes so far.
                 publish(recipe, out, work, accepted_sorted(), target=target,
                         stats={"partial": True}, policy=policy_doc)
