@@ -39,7 +39,7 @@ from learning import carry_terms, terms
 from learning.backends import make_backend
 from learning.carry_terms import RewardConfig, TerminationLimits
 from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
-from learning.grasp import GripStrength, WeldWrenches, grip_check
+from learning.grasp import GripStrength, WeldWrenches, grip_check, grip_check_world
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
 from learning.sim_backend import BACKENDS, NativeBackend
@@ -661,15 +661,15 @@ class CarryEnv:
             # of unchecked hands), so the wrench read is skipped.
             return
         welds = self.scene.weld_ids
-        holding = data.eq_active[welds].astype(bool)
-        if not holding.any():
+        holding = data.eq_active[welds].astype(bool).tolist()
+        if not any(holding):
             return
-        wrench = self._weld_reader.magnitudes(data, data.site_xpos[self.scene.grasp_site_ids])
-        self._grip_over[e], load, let_go = grip_check(wrench, holding,
-                                                      self._grip_over[e], self.cfg.grip)
-        self.grip_load[e] = np.maximum(self.grip_load[e], load)
-        if let_go.any():
-            data.eq_active[welds] = holding & ~let_go
+        wrench = self._weld_reader.held_magnitudes(data, self.scene.grasp_site_ids, holding)
+        let_go = grip_check_world(wrench, holding, self._grip_over[e], self.grip_load[e],
+                                  self.cfg.grip)
+        for h in let_go:
+            data.eq_active[welds[h]] = 0
+        if let_go:
             self.dropped[e] = True
 
     def targets_for(self, action: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ hands welded to one rigid object): residual exploration at std 0.3 released
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -80,6 +81,12 @@ class WeldWrenches:
         self.model = model
         self.nv = model.nv
         self.dense = not mujoco.mj_isSparse(model)
+        # When these welds are the model's equality constraints, in order, the
+        # equality rows are exactly the active welds' six each, in weld order:
+        # ``held_magnitudes`` then needs no row lookup.
+        self._rows_known = (self.dense and self._shared
+                            and np.array_equal(self.eq_ids, np.arange(model.neq))
+                            and bool(np.all(model.eq_type == mujoco.mjtEq.mjEQ_WELD)))
 
     def vectors(self, data: mujoco.MjData, about: np.ndarray | None = None) -> np.ndarray:
         """(k, 6): force (N, world) and torque (N·m, world) each weld applies to
@@ -129,6 +136,49 @@ class WeldWrenches:
         return np.sqrt(np.einsum("kij,kij->ki", w, w))
 
 
+    def held_magnitudes(self, data: mujoco.MjData, about_sites: np.ndarray,
+                        holding: list[bool]) -> list[tuple[float, float]]:
+        """``magnitudes`` about the sites ``about_sites`` as Python floats, one
+        (force, torque) per weld, given which welds are active (``holding``, as
+        ``data.eq_active`` says): (0, 0) for the others.
+
+        The grip check runs this on the simulation threads twice a control step
+        for every world, holding the GIL the other threads' ``mj_step`` waits
+        for; one small matrix product and scalar arithmetic take a third of the
+        time of ``magnitudes``' array calls on two hands."""
+        if not self._rows_known:
+            return [tuple(row) for row in self.magnitudes(data, data.site_xpos[about_sites])
+                    .tolist()]
+        ne, nv, d0, b = data.ne, self.nv, int(self.dofs[0]), int(self.bodies[0])
+        n = ne // 6
+        if n == 0:
+            return [(0.0, 0.0)] * len(holding)
+        jac = data.efc_J[:ne * nv].reshape(n, 6, nv)[:, :, d0:d0 + 6]
+        w = (data.efc_force[:ne].reshape(n, 1, 6) @ jac).reshape(n, 6).tolist()
+        r = data.xmat[b].tolist()
+        ox, oy, oz = data.xpos[b].tolist()
+        sites = data.site_xpos[about_sites].tolist()
+        out: list[tuple[float, float]] = []
+        row = 0
+        for h, on in enumerate(holding):
+            if not on:
+                out.append((0.0, 0.0))
+                continue
+            fx, fy, fz, a, b_, c = w[row]
+            row += 1
+            # The body-frame torque in world axes, then moved to the grip point.
+            tx = r[0] * a + r[1] * b_ + r[2] * c
+            ty = r[3] * a + r[4] * b_ + r[5] * c
+            tz = r[6] * a + r[7] * b_ + r[8] * c
+            rx, ry, rz = ox - sites[h][0], oy - sites[h][1], oz - sites[h][2]
+            tx += ry * fz - rz * fy
+            ty += rz * fx - rx * fz
+            tz += rx * fy - ry * fx
+            out.append((math.sqrt(fx * fx + fy * fy + fz * fz),
+                        math.sqrt(tx * tx + ty * ty + tz * tz)))
+        return out
+
+
 def weld_wrenches(model: mujoco.MjModel, data: mujoco.MjData, eq_ids: np.ndarray,
                   about: np.ndarray | None = None) -> np.ndarray:
     """(k, 2): ``WeldWrenches.magnitudes`` of welds ``eq_ids`` (force N, torque N·m)."""
@@ -150,6 +200,25 @@ def grip_check(wrench: np.ndarray, active: np.ndarray, over: np.ndarray,
     exceeded = (f > strength.force) | (t > strength.torque)
     over = np.where(active, np.where(exceeded, over + 1, 0), over)
     return over, load, active & (over >= strength.hold_steps)
+
+
+def grip_check_world(wrench: list[tuple[float, float]], holding: list[bool], over: np.ndarray,
+                     load: np.ndarray, strength: GripStrength) -> list[int]:
+    """``grip_check`` of one world's hands in scalars, updating ``over`` and the
+    running maximum ``load`` in place; returns the hands that let go now.
+
+    The native backend runs it on the simulation threads under the GIL, where
+    each numpy call on two hands costs more than the arithmetic."""
+    let_go = []
+    for h, on in enumerate(holding):
+        if not on:
+            continue
+        f, t = wrench[h]
+        load[h] = max(load[h], f / strength.force, t / strength.torque)
+        over[h] = over[h] + 1 if (f > strength.force or t > strength.torque) else 0
+        if over[h] >= strength.hold_steps:
+            let_go.append(h)
+    return let_go
 
 
 class GraspMonitor:

@@ -249,10 +249,14 @@ class NativeBackend:
         reader = self._readers.get(key)
         if reader is None:
             reader = self._readers[key] = WeldWrenches(self.model, eq_ids)
-        of = reader.vectors if vectors else reader.magnitudes
         # On this thread: the reads are short Python that holds the GIL, so a
         # pass of the thread pool would only add its hand-offs.
-        return np.stack([of(d, d.site_xpos[sites]) for d in self.datas])
+        if vectors:
+            return np.stack([reader.vectors(d, d.site_xpos[sites]) for d in self.datas])
+        # The magnitudes as the per-world grip checks on the threads read them,
+        # to the last bit.
+        return np.array([reader.held_magnitudes(d, sites, d.eq_active[eq_ids].astype(bool)
+                                                .tolist()) for d in self.datas])
 
     # -- stepping -----------------------------------------------------------------------
     def step(self, ctrl: np.ndarray, substeps: int, *, check: WorldCheck | None = None,

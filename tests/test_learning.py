@@ -628,3 +628,73 @@ def test_weld_wrenches_of_two_objects_are_each_welds_own(jacobian):
     mags = reader.magnitudes(d, about)
     np.testing.assert_allclose(mags, np.stack([np.linalg.norm(got[:, :3], axis=1),
                                                np.linalg.norm(got[:, 3:], axis=1)], axis=1))
+
+
+ONE_OBJECT_TWO_HANDS = """
+<mujoco>
+  <worldbody>
+    <body name="hand_a" pos="-0.2 0 1"/>
+    <body name="hand_b" pos="0.3 0.05 1.1"/>
+    <body name="box" pos="0.05 0 1" euler="10 20 30"><freejoint/>
+      <geom type="box" size="0.3 0.05 0.02" mass="4" pos="0.05 0.01 0"/>
+      <site name="grip_a" pos="-0.25 0 0"/><site name="grip_b" pos="0.25 0 0"/>
+    </body>
+  </worldbody>
+  <equality>
+    <weld body1="hand_a" body2="box"/>
+    <weld body1="hand_b" body2="box"/>
+  </equality>
+</mujoco>
+"""
+
+
+def test_held_magnitudes_equal_the_array_read_for_each_grip_state():
+    """The grip check's scalar read of both hands' wrenches equals ``magnitudes``
+    with both welds holding, one, and none (two welds on one object, the
+    carry scene's layout)."""
+    import mujoco
+
+    from learning.grasp import WeldWrenches
+
+    m = mujoco.MjModel.from_xml_string(ONE_OBJECT_TWO_HANDS)
+    d = mujoco.MjData(m)
+    reader = WeldWrenches(m, np.array([0, 1]))
+    assert reader._rows_known
+    sites = np.array([m.site("grip_a").id, m.site("grip_b").id])
+    for active in ([1, 1], [0, 1], [1, 0], [0, 0]):
+        d.eq_active[:] = active
+        for _ in range(50):
+            mujoco.mj_step(m, d)
+        want = reader.magnitudes(d, d.site_xpos[sites])
+        got = reader.held_magnitudes(d, sites, [bool(a) for a in active])
+        np.testing.assert_allclose(np.array(got), want, rtol=1e-12, atol=1e-12)
+        assert (want[np.array(active) == 0] == 0).all()
+        if any(active):
+            assert want[np.array(active) == 1, 0].min() > 1.0  # they carry the box
+
+
+def test_one_worlds_scalar_grip_check_is_the_batched_check():
+    """``grip_check_world`` updates counts and loads and lets go exactly as
+    ``grip_check`` does, over random wrenches around the grip's strength."""
+    from learning.grasp import GripStrength, grip_check, grip_check_world
+
+    strength = GripStrength()
+    rng = np.random.default_rng(3)
+    over_b, load_b = np.zeros(2, dtype=int), np.zeros(2)
+    over_s, load_s = np.zeros(2, dtype=int), np.zeros(2)
+    holding = np.ones(2, dtype=bool)
+    released = 0
+    for _ in range(400):
+        w = rng.uniform(0.6, 1.3, (2, 2)) * [strength.force, strength.torque]
+        over_b, load, let_go = grip_check(w, holding, over_b, strength)
+        load_b = np.maximum(load_b, load)
+        got = grip_check_world([tuple(r) for r in w.tolist()], holding.tolist(), over_s,
+                               load_s, strength)
+        np.testing.assert_array_equal(over_s, over_b)
+        np.testing.assert_array_equal(load_s, load_b)
+        assert got == np.nonzero(let_go)[0].tolist()
+        released += len(got)
+        holding &= ~let_go
+        if not holding.any():
+            holding[:] = True
+    assert released > 10
