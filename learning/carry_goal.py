@@ -30,8 +30,8 @@ DWELL_S = 1.0  # s the reference stands at each goal before going on
 SIDE_STEP_MAX_M = 0.5  # longest sideways move made as a side-step (the recipe's side_distance)
 MIN_MOVE_M = 0.05
 MIN_TURN_RAD = math.radians(2.0)
-# Shots after the first that move the last goal by the miss (``carry_to``).
-CORRECTIONS = 2
+# Shots after the first that re-aim the last goal (``carry_to``, ``AimCorrector``).
+CORRECTIONS = 4
 
 
 @dataclass(frozen=True)
@@ -192,14 +192,55 @@ def judge_waypoints(waypoints: list[Waypoint], frames: dict[str, np.ndarray], re
     return results
 
 
+class AimCorrector:
+    """Where to aim the last goal's next shot so the carry ends on the goal.
+
+    The map from aim to end point is unknown but smooth: under load the robot
+    walks on past where its reference stops, by an amount that grows with the
+    walk. Moving the aim back by the miss converges only as fast as that
+    overshoot's fraction shrinks (a 60 % overshoot leaves 22 % of the distance
+    after two corrections), so the aim's position follows Broyden's method: a
+    2x2 estimate of the map's Jacobian, the identity at first (the miss-only
+    step), updated from each pair of shots. The heading is aimed by its miss."""
+
+    MAX_STEP_FACTOR = 2.0  # a step never moves the aim more than this many misses
+
+    def __init__(self, goal: Waypoint) -> None:
+        self.goal = goal
+        self.jac = np.eye(2)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def next_aim(self, aim: Waypoint, end_xy: np.ndarray, end_yaw: float) -> Waypoint:
+        a = np.array([aim.x, aim.y])
+        e = np.asarray(end_xy, dtype=float)[:2]
+        if self._last is not None:
+            da, de = a - self._last[0], e - self._last[1]
+            if da @ da > 1e-8:
+                jac = self.jac + np.outer(de - self.jac @ da, da) / (da @ da)
+                # A near-singular estimate (shots that barely moved the end)
+                # would send the aim far off: keep the last one then.
+                if np.linalg.cond(jac) < 1e3:
+                    self.jac = jac
+        self._last = (a, e)
+        miss = e - [self.goal.x, self.goal.y]
+        step = np.linalg.solve(self.jac, miss)
+        cap = self.MAX_STEP_FACTOR * float(np.linalg.norm(miss))
+        if np.linalg.norm(step) > cap:
+            step *= cap / np.linalg.norm(step)
+        yaw = None
+        if aim.yaw is not None and self.goal.yaw is not None:
+            yaw = aim.yaw - float(wrap_angle(end_yaw - self.goal.yaw))
+        return Waypoint(float(a[0] - step[0]), float(a[1] - step[1]), yaw)
+
+
 def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Waypoint],
              tolerance: Tolerance = Tolerance(), recipe: Recipe | None = None,
              corrections: int = CORRECTIONS) -> CarryResult:
     """Carry ``build`` at ``mass`` kg through ``waypoints`` and judge each.
 
     Up to ``corrections`` times, a carry that ends outside the last goal's
-    tolerance is planned again with that goal moved by the miss, the other way
-    (shooting: the simulation is deterministic, so the robot's overshoot under
+    tolerance is planned again with that goal re-aimed (``AimCorrector``;
+    shooting: the simulation is deterministic, so the robot's overshoot under
     the load is measured, not guessed); every shot is reported, and the one
     reaching most goals, then ending closest, is the result."""
     from datagen.demos.episode import plan_episode
@@ -212,6 +253,7 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
     policy.check_mass(mass)
     base = recipe or load_recipe(None)
     aim = list(waypoints)
+    corrector = AimCorrector(waypoints[-1])
     runner = None
     shots = []
     best = None
@@ -235,10 +277,7 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
             best = (score, shot, res, run, ep, segs, results)
         if all(r["reached"] for r in results) or run.end != "completed" or shot == corrections:
             break
-        g, a = waypoints[-1], aim[-1]
-        yaw_miss = float(wrap_angle(yaw_of(end[3:7]) - g.yaw)) if g.yaw is not None else 0.0
-        aim[-1] = Waypoint(a.x - (end[0] - g.x), a.y - (end[1] - g.y),
-                           None if a.yaw is None else a.yaw - yaw_miss)
+        aim[-1] = corrector.next_aim(aim[-1], end[:2], float(yaw_of(end[3:7])))
     _, kept, res, run, ep, segs, results = best
     _, figures = heavy_gates(run, build)
     f = res.frames

@@ -4,7 +4,7 @@
 # the last two of each), made once. Training runs in the background and resumes
 # where it stopped: run this script again after an interruption. The torso's path
 # reward weighs 2 from iteration 2,890 (0.5 before; the run's schedule records it).
-#   bash scripts/train_catalog.sh [ITERATIONS]   (default 6000)
+#   bash scripts/train_catalog.sh [ITERATIONS]   (default 10000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=runs/catalog
@@ -15,4 +15,4 @@ resume=()
 exec uv run haul train residual "${CATALOG_DATA[@]}" --object-obs --command-residual \
   --envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8 \
   --grip-penalty 1 --anchor-pos-weight 2 --curriculum-failure 0.5 --max-path-error 1.0 \
-  --iterations "${1:-6000}" --out "$RUN" "${resume[@]}"
+  --iterations "${1:-10000}" --out "$RUN" "${resume[@]}"

@@ -200,3 +200,60 @@ def test_carry_reaches_a_1m_goal_at_1kg(tmp_path, capsys):
     ds = open_dataset(out)
     assert ds.num_episodes == 1 and "observation.wrist_wrench" in ds.features
     assert ds.haul_episode(0)["carry_report"]["all_reached"]
+
+
+def _shoot(corrector_step, end_of, goal, shots: int) -> list[float]:
+    """The final miss after each of ``shots`` shots aimed by ``corrector_step``."""
+    from learning.carry_goal import Waypoint
+
+    aim, misses = Waypoint(*goal, 0.0), []
+    for _ in range(shots):
+        end_xy, end_yaw = end_of(np.array([aim.x, aim.y]), aim.yaw)
+        misses.append(float(np.hypot(*(end_xy - goal))))
+        aim = corrector_step(aim, end_xy, end_yaw)
+    return misses
+
+
+@pytest.mark.parametrize("overshoot", [0.3, 0.6, 0.9])
+def test_aim_corrector_converges_where_moving_by_the_miss_does_not(overshoot):
+    """An overshoot that grows with the walk (the robot under load walking on
+    past its reference), turned a little and bent: Broyden's aim is within
+    5 cm in four corrections for a 5-m goal; moving the aim back by the miss is
+    not (the old rule). The heading is aimed by its miss."""
+    from learning.carry_goal import AimCorrector, Waypoint
+
+    goal = np.array([3.0, -4.0])
+    rot = np.array([[np.cos(0.15), -np.sin(0.15)], [np.sin(0.15), np.cos(0.15)]])
+
+    def end_of(aim, yaw):
+        d = float(np.linalg.norm(aim))
+        return (1 + overshoot + 0.02 * d) * (rot @ aim), yaw + 0.2
+
+    corrector = AimCorrector(Waypoint(*goal, 0.0))
+    broyden = _shoot(corrector.next_aim, end_of, goal, 5)
+
+    def by_the_miss(aim, end_xy, end_yaw):
+        return Waypoint(aim.x - (end_xy[0] - goal[0]), aim.y - (end_xy[1] - goal[1]),
+                        aim.yaw - end_yaw)
+
+    old = _shoot(by_the_miss, end_of, goal, 5)
+    assert broyden[0] == old[0] > 1.5
+    assert broyden[-1] < 0.05 < old[-1]
+    # The heading: aimed by its miss, exact for a constant heading bias.
+    facing = AimCorrector(Waypoint(0.0, 0.0, 0.2))
+    aim = facing.next_aim(Waypoint(1.0, 1.0, 0.5), np.array([1.0, 1.0]), 0.7)
+    assert aim.yaw == pytest.approx(0.0)
+
+
+def test_aim_corrector_keeps_its_estimate_when_shots_barely_move_the_end():
+    """A map that ignores the aim (the robot stops at the same place whatever
+    the goal) must not make the estimate singular: steps stay bounded."""
+    from learning.carry_goal import AimCorrector, Waypoint
+
+    c = AimCorrector(Waypoint(2.0, 0.0))
+    aim = Waypoint(2.0, 0.0)
+    for _ in range(4):
+        new = c.next_aim(aim, np.array([3.0, 0.0]), 0.0)
+        assert np.hypot(new.x - aim.x, new.y - aim.y) <= 2.0 + 1e-9
+        assert np.isfinite(c.jac).all() and np.linalg.cond(c.jac) < 1e3
+        aim = new

@@ -25,9 +25,10 @@ def register(sub) -> None:
                    "+x; repeat for several, reached in order")
     c.add_argument("--tolerance", default="0.3,15", metavar="M[,DEG]",
                    help="how close a goal must be reached: metres and degrees (default 0.3,15)")
-    c.add_argument("--corrections", type=int, default=2,
+    c.add_argument("--corrections", type=int,
                    help="times a carry that misses the last goal is planned again with that "
-                   "goal moved by the miss (shooting; default 2, 0: one carry)")
+                   "goal re-aimed from the misses so far (shooting; default 4, "
+                   "learning.carry_goal.CORRECTIONS; 0: one carry)")
     c.add_argument("--recipe", help="recipe whose speeds, carry pose and gates are used "
                    "(default datasets/scaffold_frame_carry.toml)")
     c.add_argument("--out", help="write the run as a one-episode haul dataset (haul view DIR)")
@@ -39,6 +40,7 @@ def _cmd_carry(args: argparse.Namespace) -> int:
     from datagen.dataset.output_dir import check_output
     from datagen.demos.recipe import load_recipe
     from learning.carry_goal import (
+        CORRECTIONS,
         carry_to,
         object_build,
         parse_tolerance,
@@ -55,7 +57,8 @@ def _cmd_carry(args: argparse.Namespace) -> int:
     policy.check_object(build)
     recipe = load_recipe(args.recipe)
     result = carry_to(policy, build, mass=args.mass, waypoints=waypoints, tolerance=tolerance,
-                      recipe=recipe, corrections=args.corrections)
+                      recipe=recipe,
+                      corrections=CORRECTIONS if args.corrections is None else args.corrections)
     doc = result.report
     if out is not None:
         from datagen.dataset.provenance import REPO_PREFIX
