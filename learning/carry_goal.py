@@ -192,45 +192,86 @@ def judge_waypoints(waypoints: list[Waypoint], frames: dict[str, np.ndarray], re
     return results
 
 
+def last_walk_start(waypoints: list[Waypoint], speeds: Speeds) -> tuple[float, float, float]:
+    """(x, y, heading) the path through ``waypoints`` has when it sets off for the
+    last one: the previous goal (the origin facing +x for the first)."""
+    if len(waypoints) < 2:
+        return 0.0, 0.0, 0.0
+    segs, _ = waypoint_segments(waypoints[:-1], speeds)
+    yaw = sum(s.angle for s in segs if s.type == "turn")
+    return waypoints[-2].x, waypoints[-2].y, float(wrap_angle(yaw))
+
+
 class AimCorrector:
     """Where to aim the last goal's next shot so the carry ends on the goal.
 
-    The map from aim to end point is unknown but smooth: under load the robot
-    walks on past where its reference stops, by an amount that grows with the
-    walk. Moving the aim back by the miss converges only as fast as that
-    overshoot's fraction shrinks (a 60 % overshoot leaves 22 % of the distance
-    after two corrections), so the aim's position follows Broyden's method: a
-    2x2 estimate of the map's Jacobian, the identity at first (the miss-only
-    step), updated from each pair of shots. The heading is aimed by its miss."""
+    The map from aim to end point is unknown but smooth in polar coordinates
+    about where the last walk starts, the bearing taken from the heading there:
+    under load the robot walks on past where its reference stops, by an amount
+    that grows with the walk, and drifts sideways as it turns. Moving the aim
+    back by the miss converges only as fast as that overshoot's fraction
+    shrinks (a 60 % overshoot leaves 22 % of the distance after two
+    corrections), and in x, y a short aim behind the robot swings the walk's
+    direction. So the aim's distance and bearing follow Broyden's method: a
+    2x2 estimate of the map's Jacobian, the identity at first (the first step
+    moves the aim by the miss), updated from each pair of shots. The bearing
+    never crosses the robot's back: the path would turn the other way round,
+    a different carry, whose turn drifts the other way (measured: trying it
+    when a goal behind asked for past the back ended as far off on the other
+    side). The heading is aimed by its miss."""
 
-    MAX_STEP_FACTOR = 2.0  # a step never moves the aim more than this many misses
+    MAX_STEP_FACTOR = 2.0  # a step moves the aim's distance at most this many misses
+    MIN_DISTANCE_FRACTION = 0.25  # of the goal's: the aim's distance never goes below
+    BACK_MARGIN_RAD = 0.1  # how close to straight behind the bearing may be aimed
 
-    def __init__(self, goal: Waypoint) -> None:
+    def __init__(self, goal: Waypoint, *, start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                 ) -> None:
         self.goal = goal
+        self.origin = np.asarray(start[:2], dtype=float)
+        self.heading = float(start[2])
+        self._goal = self._polar(np.array([goal.x, goal.y]))
+        self._aim = self._goal.copy()  # the bearing unwrapped: it stays on its side
         self.jac = np.eye(2)
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
+    def _polar(self, xy: np.ndarray) -> np.ndarray:
+        d = np.asarray(xy, dtype=float)[:2] - self.origin
+        return np.array([math.hypot(d[0], d[1]),
+                         float(wrap_angle(math.atan2(d[1], d[0]) - self.heading))])
+
+    @staticmethod
+    def _diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.array([a[0] - b[0], float(wrap_angle(a[1] - b[1]))])
+
     def next_aim(self, aim: Waypoint, end_xy: np.ndarray, end_yaw: float) -> Waypoint:
-        a = np.array([aim.x, aim.y])
-        e = np.asarray(end_xy, dtype=float)[:2]
+        """The aim after a shot aimed at ``aim`` (the last one this returned, or
+        the goal) ended at ``end_xy`` facing ``end_yaw``."""
+        a, e = self._aim, self._polar(end_xy)
         if self._last is not None:
-            da, de = a - self._last[0], e - self._last[1]
+            da, de = a - self._last[0], self._diff(e, self._last[1])
             if da @ da > 1e-8:
                 jac = self.jac + np.outer(de - self.jac @ da, da) / (da @ da)
                 # A near-singular estimate (shots that barely moved the end)
                 # would send the aim far off: keep the last one then.
                 if np.linalg.cond(jac) < 1e3:
                     self.jac = jac
-        self._last = (a, e)
-        miss = e - [self.goal.x, self.goal.y]
+        self._last = (a.copy(), e)
+        miss = self._diff(e, self._goal)
         step = np.linalg.solve(self.jac, miss)
-        cap = self.MAX_STEP_FACTOR * float(np.linalg.norm(miss))
-        if np.linalg.norm(step) > cap:
-            step *= cap / np.linalg.norm(step)
+        cap = self.MAX_STEP_FACTOR * float(np.linalg.norm(np.asarray(end_xy[:2])
+                                                          - [self.goal.x, self.goal.y]))
+        step[0] = float(np.clip(step[0], -cap, cap))
+        step[1] = float(np.clip(step[1], -math.pi / 2, math.pi / 2))
+        back = math.pi - self.BACK_MARGIN_RAD
+        new = np.array([max(a[0] - step[0], self.MIN_DISTANCE_FRACTION * self._goal[0]),
+                        float(np.clip(a[1] - step[1], -back, back))])
+        self._aim = new
+        r, bearing = self._aim[0], self._aim[1] + self.heading
         yaw = None
         if aim.yaw is not None and self.goal.yaw is not None:
             yaw = aim.yaw - float(wrap_angle(end_yaw - self.goal.yaw))
-        return Waypoint(float(a[0] - step[0]), float(a[1] - step[1]), yaw)
+        return Waypoint(float(self.origin[0] + r * math.cos(bearing)),
+                        float(self.origin[1] + r * math.sin(bearing)), yaw)
 
 
 def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Waypoint],
@@ -253,7 +294,8 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
     policy.check_mass(mass)
     base = recipe or load_recipe(None)
     aim = list(waypoints)
-    corrector = AimCorrector(waypoints[-1])
+    corrector = AimCorrector(waypoints[-1],
+                             start=last_walk_start(waypoints, recipe_speeds(base)))
     runner = None
     shots = []
     best = None
@@ -268,6 +310,8 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
                                   tolerance=tolerance, completed=run.end == "completed")
         end = res.frames["root_pose"][-1]
         shots.append({"aim": aim[-1].to_dict(), "end": run.end,
+                      "end_pose": [float(end[0]), float(end[1]),
+                                   math.degrees(float(yaw_of(end[3:7])))],
                       "final_position_error_m": results[-1]["position_error_m"],
                       "final_heading_error_deg": results[-1]["heading_error_deg"],
                       "reached": sum(r["reached"] for r in results)})
@@ -277,7 +321,10 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
             best = (score, shot, res, run, ep, segs, results)
         if all(r["reached"] for r in results) or run.end != "completed" or shot == corrections:
             break
-        aim[-1] = corrector.next_aim(aim[-1], end[:2], float(yaw_of(end[3:7])))
+        nxt = corrector.next_aim(aim[-1], end[:2], float(yaw_of(end[3:7])))
+        if nxt == aim[-1]:
+            break  # the same aim again: the deterministic carry would repeat
+        aim[-1] = nxt
     _, kept, res, run, ep, segs, results = best
     _, figures = heavy_gates(run, build)
     f = res.frames

@@ -215,19 +215,22 @@ def _shoot(corrector_step, end_of, goal, shots: int) -> list[float]:
 
 
 @pytest.mark.parametrize("overshoot", [0.3, 0.6, 0.9])
-def test_aim_corrector_converges_where_moving_by_the_miss_does_not(overshoot):
-    """An overshoot that grows with the walk (the robot under load walking on
-    past its reference), turned a little and bent: Broyden's aim is within
-    5 cm in four corrections for a 5-m goal; moving the aim back by the miss is
-    not (the old rule). The heading is aimed by its miss."""
+@pytest.mark.parametrize("goal", [(3.0, -4.0), (-2.5, -1.0), (0.5, 2.3), (-1.8, -4.1)])
+def test_aim_corrector_converges_where_moving_by_the_miss_does_not(overshoot, goal):
+    """An overshoot that grows with the walk plus a constant run-on past the stop
+    (the robot under load walking on past its reference), with a sideways drift
+    and a bend: Broyden's aim is within 5 cm in four corrections for goals 2-5 m
+    away in any direction, a goal behind the robot included; moving the aim
+    back by the miss (the old rule) is not. The heading is aimed by its miss."""
     from learning.carry_goal import AimCorrector, Waypoint
 
-    goal = np.array([3.0, -4.0])
-    rot = np.array([[np.cos(0.15), -np.sin(0.15)], [np.sin(0.15), np.cos(0.15)]])
+    goal = np.array(goal)
 
     def end_of(aim, yaw):
-        d = float(np.linalg.norm(aim))
-        return (1 + overshoot + 0.02 * d) * (rot @ aim), yaw + 0.2
+        r, bearing = float(np.hypot(*aim)), float(np.arctan2(aim[1], aim[0]))
+        run = (1 + overshoot + 0.02 * r) * r + 0.8
+        bearing += 0.1
+        return run * np.array([np.cos(bearing), np.sin(bearing)]), yaw + 0.2
 
     corrector = AimCorrector(Waypoint(*goal, 0.0))
     broyden = _shoot(corrector.next_aim, end_of, goal, 5)
@@ -237,8 +240,8 @@ def test_aim_corrector_converges_where_moving_by_the_miss_does_not(overshoot):
                         aim.yaw - end_yaw)
 
     old = _shoot(by_the_miss, end_of, goal, 5)
-    assert broyden[0] == old[0] > 1.5
-    assert broyden[-1] < 0.05 < old[-1]
+    assert broyden[0] == old[0] > 1.0
+    assert broyden[-1] < 0.05 < old[-1], (broyden, old)
     # The heading: aimed by its miss, exact for a constant heading bias.
     facing = AimCorrector(Waypoint(0.0, 0.0, 0.2))
     aim = facing.next_aim(Waypoint(1.0, 1.0, 0.5), np.array([1.0, 1.0]), 0.7)
@@ -257,3 +260,23 @@ def test_aim_corrector_keeps_its_estimate_when_shots_barely_move_the_end():
         assert np.hypot(new.x - aim.x, new.y - aim.y) <= 2.0 + 1e-9
         assert np.isfinite(c.jac).all() and np.linalg.cond(c.jac) < 1e3
         aim = new
+
+
+def test_aim_corrector_never_aims_across_the_robots_back():
+    """A goal almost straight behind (the path turns right to face it): however
+    the misses push, the aim stays on the right, so every shot turns the same
+    way round; from a later goal the bearing is taken from the heading there."""
+    from learning.carry_goal import AimCorrector, Speeds, Waypoint, last_walk_start
+
+    goal = Waypoint(-2.03, -0.11)
+    c = AimCorrector(goal)
+    aim = goal
+    for end in ([-3.4, -1.42], [-1.5, -1.99], [-2.5, 1.5], [-1.0, 0.3]):
+        aim = c.next_aim(aim, np.array(end), 0.0)
+        assert math.atan2(aim.y, aim.x) < 0
+        assert math.hypot(aim.x, aim.y) >= 0.25 * 2.03 - 1e-9
+    sp = Speeds(walk=0.4, side=0.2, turn=0.45)
+    start = last_walk_start([Waypoint(0.0, 2.0), Waypoint(0.0, 4.0)], sp)
+    assert start == pytest.approx((0.0, 2.0, math.pi / 2))
+    assert last_walk_start([Waypoint(1.0, 1.0, math.radians(-90)), goal], sp) == \
+        pytest.approx((1.0, 1.0, -math.pi / 2))
