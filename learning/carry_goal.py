@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from datagen.demos.path import Segment
-from datagen.demos.recipe import Recipe, load_recipe
+from datagen.demos.recipe import DEFAULT_RECIPE, RECIPES_DIR, Recipe, load_recipe, parse_recipe
 from datagen.sim.rig import CONTROL_DT
 from datagen.sim.rotations import wrap_angle, yaw_of
 from learning.heavy_demos import CarryingPolicy, HeavyDemoError, HeavyRunner, heavy_gates
@@ -126,6 +127,23 @@ def waypoint_segments(waypoints: list[Waypoint], speeds: Speeds
         dwell.append(len(segs))
         segs.append(Segment("stand", seconds=DWELL_S))
     return segs, dwell
+
+
+def object_recipe(build) -> Recipe:
+    """The recipe ``haul carry`` takes the carry pose, speeds and gates from when
+    none is given: a catalog kind's own (``datasets/<kind>_carry.toml``, whose
+    references the catalog policy trained on), else the default recipe with the
+    carry pose planned from the object's extents, as a recipe of a user's mesh
+    without a ``[carry]`` table has it (the default recipe's explicit pose is the
+    scaffold frame's)."""
+    own = RECIPES_DIR / f"{build.name}_carry.toml"
+    if own.is_file():
+        return load_recipe(own)
+    # From the default recipe's text without its pose, so the recipe a carry's
+    # dataset records is the one it ran.
+    text = re.sub(r"(?m)^hands\s*=.*\n", "", DEFAULT_RECIPE.read_text(encoding="utf-8"))
+    return parse_recipe(text, name=f"{DEFAULT_RECIPE.stem}_planned_pose",
+                        origin=f"{DEFAULT_RECIPE} without [carry] hands")
 
 
 def carry_recipe(recipe: Recipe, segments: list[Segment], *, mass: float) -> Recipe:
@@ -292,7 +310,7 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
         raise HeavyDemoError(f"corrections must be 0 or more, got {corrections}")
     policy.check_object(build)
     policy.check_mass(mass)
-    base = recipe or load_recipe(None)
+    base = recipe or object_recipe(build)
     aim = list(waypoints)
     corrector = AimCorrector(waypoints[-1],
                              start=last_walk_start(waypoints, recipe_speeds(base)))

@@ -30,7 +30,8 @@ def register(sub) -> None:
                    "goal re-aimed from the misses so far (shooting; default 4, "
                    "learning.carry_goal.CORRECTIONS; 0: one carry)")
     c.add_argument("--recipe", help="recipe whose speeds, carry pose and gates are used "
-                   "(default datasets/scaffold_frame_carry.toml)")
+                   "(default: the object's own datasets/KIND_carry.toml for a catalog kind, "
+                   "else the default recipe with the carry pose planned from the object)")
     c.add_argument("--out", help="write the run as a one-episode haul dataset (haul view DIR)")
     c.add_argument("--json", action="store_true", help="print the report as one JSON document")
     c.set_defaults(func=_cmd_carry)
@@ -43,6 +44,7 @@ def _cmd_carry(args: argparse.Namespace) -> int:
         CORRECTIONS,
         carry_to,
         object_build,
+        object_recipe,
         parse_tolerance,
         parse_waypoint,
     )
@@ -55,7 +57,7 @@ def _cmd_carry(args: argparse.Namespace) -> int:
     policy.check_mass(args.mass)
     build = object_build(args.object, mass=args.mass)
     policy.check_object(build)
-    recipe = load_recipe(args.recipe)
+    recipe = load_recipe(args.recipe) if args.recipe else object_recipe(build)
     result = carry_to(policy, build, mass=args.mass, waypoints=waypoints, tolerance=tolerance,
                       recipe=recipe,
                       corrections=CORRECTIONS if args.corrections is None else args.corrections)
