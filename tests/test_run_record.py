@@ -154,11 +154,13 @@ def test_the_train_command_line_becomes_a_train_config():
     assert train_config(gpu, Path("runs/b")).device == "cuda"
 
 
-def test_the_catalog_record_names_its_objects_and_its_schedule():
-    folder = CHECKPOINTS / "residual_catalog_3880"
-    for record in (RunRecord.load(folder), RunRecord.of_checkpoint(folder / "model_3880.pt")):
-        assert (record.kind, record.iterations, record.env_steps) == ("residual", 3880,
-                                                                      7_822_080)
+@pytest.mark.parametrize("iterations, env_steps", [(3880, 7_822_080), (5510, 11_108_160)])
+def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_steps):
+    folder = CHECKPOINTS / f"residual_catalog_{iterations}"
+    for record in (RunRecord.load(folder),
+                   RunRecord.of_checkpoint(folder / f"model_{iterations}.pt")):
+        assert (record.kind, record.iterations, record.env_steps) == ("residual", iterations,
+                                                                      env_steps)
         assert [o["name"] for o in record.extra["objects"]] == [
             "scaffold_frame", "cross_brace", "walk_board", "scaffold_tube", "ladder",
             "pipe_with_fitting", "plywood_sheet"]
