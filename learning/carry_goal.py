@@ -130,20 +130,24 @@ def waypoint_segments(waypoints: list[Waypoint], speeds: Speeds
 
 
 def object_recipe(build) -> Recipe:
-    """The recipe ``haul carry`` takes the carry pose, speeds and gates from when
-    none is given: a catalog kind's own (``datasets/<kind>_carry.toml``, whose
-    references the catalog policy trained on), else the default recipe with the
-    carry pose planned from the object's extents, as a recipe of a user's mesh
-    without a ``[carry]`` table has it (the default recipe's explicit pose is the
-    scaffold frame's)."""
+    """The recipe ``haul carry`` takes its speeds and gates from when none is
+    given: a catalog kind's own (``datasets/<kind>_carry.toml``, whose references
+    the catalog policy trained on), else the default recipe; in either, the carry
+    pose is the one planned from the object's extents (an explicit ``[carry]
+    hands`` is dropped). The default recipe's explicit pose holds the scaffold
+    frame 0.40 m ahead where its planned pose is 0.35 m, and under load that lever
+    decides whether the robot can stand still: the catalog policy reached 5 of
+    10 goals with the frame at 0.40 m and 10 of 10 at 0.35 m (3 kg)."""
     own = RECIPES_DIR / f"{build.name}_carry.toml"
-    if own.is_file():
-        return load_recipe(own)
-    # From the default recipe's text without its pose, so the recipe a carry's
-    # dataset records is the one it ran.
-    text = re.sub(r"(?m)^hands\s*=.*\n", "", DEFAULT_RECIPE.read_text(encoding="utf-8"))
-    return parse_recipe(text, name=f"{DEFAULT_RECIPE.stem}_planned_pose",
-                        origin=f"{DEFAULT_RECIPE} without [carry] hands")
+    path = own if own.is_file() else DEFAULT_RECIPE
+    text = path.read_text(encoding="utf-8")
+    if not re.search(r"(?m)^hands\s*=", text):
+        return load_recipe(path)
+    # From the recipe's text without its pose, so the recipe a carry's dataset
+    # records is the one it ran.
+    return parse_recipe(re.sub(r"(?m)^hands\s*=.*\n", "", text),
+                        name=f"{path.stem}_planned_pose",
+                        origin=f"{path} without [carry] hands")
 
 
 def carry_recipe(recipe: Recipe, segments: list[Segment], *, mass: float) -> Recipe:

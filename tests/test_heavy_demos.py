@@ -282,15 +282,18 @@ def test_aim_corrector_never_aims_across_the_robots_back():
         pytest.approx((1.0, 1.0, -math.pi / 2))
 
 
-def test_carry_takes_each_objects_own_carry_pose():
-    """Without --recipe, a catalog kind carries in its own recipe's pose (the one
-    its training references used), a mesh in the pose planned from its extents;
-    the default recipe's explicit pose is the scaffold frame's alone."""
+def test_carry_takes_each_objects_own_recipe_and_planned_pose():
+    """Without --recipe, a catalog kind carries with its own recipe (the one its
+    training references used) and every object in the pose planned from its
+    extents: the default recipe's explicit pose (the scaffold frame's) is
+    dropped, and the recorded recipe text is the one that ran."""
     from datagen.demos.recipe import load_recipe
     from learning.carry_goal import object_build, object_recipe
 
     frame = object_recipe(object_build("scaffold_frame", mass=3.0))
-    assert frame.carry.hands == load_recipe(None).carry.hands is not None
+    assert load_recipe(None).carry.hands is not None
+    assert frame.carry.hands is None and "hands =" not in frame.source
+    assert frame.path == load_recipe(None).path
     pipe = object_recipe(object_build("pipe_with_fitting", mass=3.0))
     assert pipe.carry.hands is None and pipe.object.kind == "pipe_with_fitting"
     assert pipe.name == "pipe_with_fitting_carry"
@@ -299,5 +302,4 @@ def test_carry_takes_each_objects_own_carry_pose():
         name = "bracket_from_a_user"
 
     planned = object_recipe(Mesh())
-    assert planned.carry.hands is None and "hands =" not in planned.source
-    assert planned.path == load_recipe(None).path
+    assert planned.carry.hands is None and planned.name == "scaffold_frame_carry_planned_pose"
