@@ -285,9 +285,8 @@ class AimCorrector:
         step[0] = float(np.clip(step[0], -cap, cap))
         step[1] = float(np.clip(step[1], -math.pi / 2, math.pi / 2))
         back = math.pi - self.BACK_MARGIN_RAD
-        new = np.array([max(a[0] - step[0], self.MIN_DISTANCE_FRACTION * self._goal[0]),
-                        float(np.clip(a[1] - step[1], -back, back))])
-        self._aim = new
+        self._aim = np.array([max(a[0] - step[0], self.MIN_DISTANCE_FRACTION * self._goal[0]),
+                              float(np.clip(a[1] - step[1], -back, back))])
         r, bearing = self._aim[0], self._aim[1] + self.heading
         yaw = None
         if aim.yaw is not None and self.goal.yaw is not None:

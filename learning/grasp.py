@@ -135,7 +135,6 @@ class WeldWrenches:
         w = self.vectors(data, about).reshape(-1, 2, 3)
         return np.sqrt(np.einsum("kij,kij->ki", w, w))
 
-
     def held_magnitudes(self, data: mujoco.MjData, about_sites: np.ndarray,
                         holding: list[bool]) -> list[tuple[float, float]]:
         """``magnitudes`` about the sites ``about_sites`` as Python floats, one

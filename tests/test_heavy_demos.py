@@ -274,7 +274,7 @@ def test_aim_corrector_never_aims_across_the_robots_back():
     for end in ([-3.4, -1.42], [-1.5, -1.99], [-2.5, 1.5], [-1.0, 0.3]):
         aim = c.next_aim(aim, np.array(end), 0.0)
         assert math.atan2(aim.y, aim.x) < 0
-        assert math.hypot(aim.x, aim.y) >= 0.25 * 2.03 - 1e-9
+        assert math.hypot(aim.x, aim.y) >= AimCorrector.MIN_DISTANCE_FRACTION * 2.03 - 1e-9
     sp = Speeds(walk=0.4, side=0.2, turn=0.45)
     start = last_walk_start([Waypoint(0.0, 2.0), Waypoint(0.0, 4.0)], sp)
     assert start == pytest.approx((0.0, 2.0, math.pi / 2))
