@@ -134,10 +134,9 @@ def object_recipe(build) -> Recipe:
     given: a catalog kind's own (``datasets/<kind>_carry.toml``, whose references
     the catalog policy trained on), else the default recipe; in either, the carry
     pose is the one planned from the object's extents (an explicit ``[carry]
-    hands`` is dropped). The default recipe's explicit pose holds the scaffold
-    frame 0.40 m ahead where its planned pose is 0.35 m, and under load that lever
-    decides whether the robot can stand still: the catalog policy reached 5 of
-    10 goals with the frame at 0.40 m and 10 of 10 at 0.35 m (3 kg)."""
+    hands`` is dropped). Under load that lever decides whether the robot can
+    stand still: the catalog policy reached 5 of 10 goals with the scaffold frame
+    held 0.40 m ahead and 10 of 10 in its planned pose, 0.35 m ahead (3 kg)."""
     own = RECIPES_DIR / f"{build.name}_carry.toml"
     path = own if own.is_file() else DEFAULT_RECIPE
     text = path.read_text(encoding="utf-8")
@@ -347,7 +346,7 @@ def carry_to(policy: CarryingPolicy, build, *, mass: float, waypoints: list[Wayp
             break  # the same aim again: the deterministic carry would repeat
         aim[-1] = nxt
     _, kept, res, run, ep, segs, results = best
-    _, figures = heavy_gates(run, build)
+    _, figures = heavy_gates(run, build, max_divergence=base.gates.max_joint_divergence)
     f = res.frames
     root = f["root_pose"]
     yaw = yaw_of(root[:, 3:7])

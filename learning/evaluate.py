@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import json
 import logging
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -109,11 +109,15 @@ class CheckpointPolicy:
 
             ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
                                for k, v in meta.ppo.items()})
-            # rsl-rl prints its model summaries; keep stdout for --json.
-            with contextlib.redirect_stdout(sys.stderr):
+            # rsl-rl prints its model summaries at every load (once an episode in
+            # heavy generation): kept at debug level, off stdout (--json) and the
+            # progress bar.
+            summary = io.StringIO()
+            with contextlib.redirect_stdout(summary):
                 runner = make_runner(env, ppo, checkpoint.parent / "eval_tmp",
                                      zero_last_layer=False)
                 runner.load(str(checkpoint))
+            log.debug("%s", summary.getvalue())
             self.actor = runner.get_inference_policy()
 
     def __call__(self, obs) -> torch.Tensor:

@@ -26,10 +26,12 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from datagen.dataset.validate import GRASP_ANGLE_TOL_HEAVY, GRASP_POS_TOL, grasp_drifts
 from datagen.dataset.writer import FEATURES
 from datagen.demos.episode import EpisodeResult, EpisodeRunner
 from datagen.demos.gates import GateResult
 from datagen.demos.recipe import Recipe
+from datagen.sim import g1
 from datagen.sim.recorder import Contacts, EpisodeRecorder
 from datagen.sim.rig import CONTROL_DT, DECIMATION
 from datagen.sim.rotations import quat_mul, quat_rotate, yaw_of, yaw_quat
@@ -53,8 +55,16 @@ MAX_TORQUE_RESIDUAL = 0.5  # N·m
 # hands' poses. Carried at its mass the object loads the compliant welds
 # (50 ms time constant) and the grip is judged by its strength instead: a hand
 # whose wrench exceeds it lets go, and the episode ends as a drop. Measured:
-# p95 weld angle 0.33 rad at 2.0 kg, 0.40 rad at 4.8 kg on completed carries.
-WAIVED_GATES = ("p95_weld_error", "p95_weld_angle")
+# p95 weld angle 0.33 rad at 2.0 kg, 0.40 rad at 4.8 kg on completed carries;
+# the object's drift in the palms is gated with `haul dataset validate`'s heavy
+# bounds instead (max_grasp_slip, max_grasp_turn).
+# And Stage 1's joint-divergence gate is calibrated on the robot's own load: a
+# joint sits load/kp from its PD target (the waist pitch 0.4-0.5 rad holding the
+# arms), and an object of a few kilograms held 0.35 m ahead adds 15-20 N·m, 0.5-0.7
+# rad more at the waist's kp of 28.5 N·m/rad. Heavy episodes are gated on the
+# divergence the grip's load does not explain (``divergence_beyond_load``), with
+# the recipe's bound; the motors' envelope stays gated by max_torque_saturation.
+WAIVED_GATES = ("p95_weld_error", "p95_weld_angle", "max_joint_divergence")
 
 
 @dataclass(frozen=True)
@@ -257,6 +267,9 @@ class CarryRun:
     wall_s: float
     physics_steps: int
     reference_t: np.ndarray  # the reference's timestamps
+    # (T, joints) rad: each step's PD offset the grip's load explains (the
+    # joint torque holding the hands' wrenches over kp; divergence_beyond_load).
+    load_offset: np.ndarray | None = None
 
 
 def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build, *,
@@ -293,10 +306,15 @@ def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build,
         rec = EpisodeRecorder(T)
         contacts = Contacts(sc)
         wrench = np.zeros((T, 12))
+        load_offset = np.zeros((T, len(rig.qvel_adr)))
+        m0 = env.sim.model_of(0)
+        palms = m0.eq_obj1id[sc.weld_ids]
+        kp = m0.actuator_gainprm[rig.ctrl_idx, 0]
         n, end = T, "completed"
         for k in range(T):
             m, d = env.sim.model_of(0), env.sim.datas[0]
             _observe(rec, k, env, m, d, contacts, reference)
+            jac = grip_jacobians(m, d, palms, d.site_xpos[sc.grasp_site_ids], rig.qvel_adr)
             obs, _, done, extras = env.step(actor(obs))
             if bool(done[0]):
                 # The env has reset its world: this step's outcome is the end.
@@ -312,6 +330,7 @@ def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build,
             rec.action[k] = env.applied_targets[0]
             rec.torque[k] = rig.joint_torques(d)
             wrench[k] = env.wrench_mean[0].reshape(12)
+            load_offset[k] = np.einsum("hij,hi->j", jac, env.wrench_mean[0]) / kp
         n = max(n, 1)
         rec.truncate(n)
         frames = rec.finish(sc, build, mass=mass)
@@ -325,7 +344,36 @@ def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build,
                      ("ref_object_pose", "object_pose"), ("ref_action", "action")):
         frames[key] = np.asarray(reference[src][:n], dtype=np.float64)
     return CarryRun(frames, end, n * CONTROL_DT, mass, time.perf_counter() - t_wall,
-                    n * DECIMATION, np.asarray(reference["timestamp"]))
+                    n * DECIMATION, np.asarray(reference["timestamp"]), load_offset[:n])
+
+
+def grip_jacobians(m: mujoco.MjModel, d: mujoco.MjData, palms: np.ndarray,
+                   points: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+    """(hands, 6, joints): each palm body's translational and rotational
+    Jacobian at its grasp point (world), over the robot's joint ``dofs``; its
+    transpose maps a hand's wrench on the object to the joint torques that
+    hold it (the object pushes back on the palm with the opposite wrench).
+    ``d`` needs its kinematics and CoM quantities current (``_observe`` runs them)."""
+    out = np.zeros((len(palms), 6, len(dofs)))
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for h, (body, point) in enumerate(zip(palms, points, strict=True)):
+        mujoco.mj_jac(m, d, jacp, jacr, point, int(body))
+        out[h, :3], out[h, 3:] = jacp[:, dofs], jacr[:, dofs]
+    return out
+
+
+def divergence_beyond_load(frames: dict[str, np.ndarray], load_offset: np.ndarray
+                           ) -> np.ndarray:
+    """Per joint, Stage 1's mean |PD target − angle reached| (``gates.joint_divergence``)
+    with the part the held object's weight and inertia explain taken out: a
+    joint holding an extra torque τ sits τ/kp further from its target under the
+    soft PD gains, and ``load_offset`` (T, joints) is that τ/kp, from each
+    hand's wrench on the object through its palm's Jacobian."""
+    a = np.asarray(frames["action"], float)
+    q = np.asarray(frames["joint_pos"], float)
+    if len(a) < 2:
+        return np.zeros(a.shape[1])
+    return np.abs(a[:-1] - q[1:] - load_offset[:-1]).mean(axis=0)
 
 
 def _observe(rec: EpisodeRecorder, k: int, env, m: mujoco.MjModel, d: mujoco.MjData,
@@ -354,9 +402,11 @@ def _observe(rec: EpisodeRecorder, k: int, env, m: mujoco.MjModel, d: mujoco.MjD
     rec.ik_error[k] = reference["ik_error"][k]
 
 
-def heavy_gates(run: CarryRun, build) -> tuple[list[GateResult], dict]:
-    """The heavy episode's own gates (the carry's end, Newton–Euler consistency)
-    and the figures recorded with it."""
+def heavy_gates(run: CarryRun, build, *, max_divergence: float
+                ) -> tuple[list[GateResult], dict]:
+    """The heavy episode's own gates (the carry's end, Newton–Euler consistency,
+    the joint divergence beyond the grip's load, bounded by ``max_divergence``
+    rad) and the figures recorded with it."""
     force, torque = wrench_residual(run.frames, build, mass=run.mass)
     f = float(np.nanmax(np.linalg.norm(force, axis=1))) if np.isfinite(force).any() else 0.0
     t = float(np.nanmax(np.linalg.norm(torque, axis=1))) if np.isfinite(torque).any() else 0.0
@@ -366,13 +416,33 @@ def heavy_gates(run: CarryRun, build) -> tuple[list[GateResult], dict]:
              GateResult("max_torque_residual", t, MAX_TORQUE_RESIDUAL,
                         t <= MAX_TORQUE_RESIDUAL)]
     fr = run.frames
+    offset = (run.load_offset if run.load_offset is not None
+              else np.zeros_like(np.asarray(fr["action"], float)))
+    beyond = divergence_beyond_load(fr, offset)
+    worst = int(np.argmax(beyond))
+    gates.append(GateResult("max_joint_divergence_beyond_load", float(beyond[worst]),
+                            max_divergence, bool(beyond[worst] <= max_divergence)))
+    # What `haul dataset validate` checks of a heavy dataset's grasps, so that
+    # every accepted episode validates.
+    drifts = grasp_drifts(np.asarray(fr["object_pose"], float),
+                          np.asarray(fr["hand_poses"], float),
+                          np.asarray(fr["hands_closed"], bool).reshape(-1))
+    slip = max((float(dp.max()) for _, _, dp, _ in drifts), default=0.0)
+    turn = max((float(da.max()) for _, _, _, da in drifts), default=0.0)
+    gates += [GateResult("max_grasp_slip", slip, GRASP_POS_TOL, slip <= GRASP_POS_TOL),
+              GateResult("max_grasp_turn", turn, GRASP_ANGLE_TOL_HEAVY,
+                         turn <= GRASP_ANGLE_TOL_HEAVY)]
     load = np.linalg.norm(fr["wrist_wrench"].reshape(-1, 2, 6)[..., :3], axis=2)
     path = np.linalg.norm(fr["root_pose"][:, :2] - fr["ref_root_pose"][:, :2], axis=1)
     figures = {"end": run.end, "carried_s": run.carried_s,
                "max_wrench_residual_n": f, "max_torque_residual_nm": t,
                "max_hand_force_n": float(load.max()),
                "max_path_error_m": float(path.max()),
-               "final_path_error_m": float(path[-1])}
+               "final_path_error_m": float(path[-1]),
+               "joint_divergence_beyond_load": dict(zip(g1.JOINT_NAMES,
+                                                        beyond.round(4).tolist(),
+                                                        strict=True)),
+               "max_load_offset_rad": float(np.abs(offset).max()) if len(offset) else 0.0}
     return gates, figures
 
 
@@ -412,7 +482,8 @@ class HeavyRunner:
               ) -> tuple[list[GateResult], dict]:
         """The gates of the last run: its own (``heavy_gates``) and the recipe's
         ``gates`` but the WAIVED_GATES; and what its episode record adds."""
-        own, figures = heavy_gates(self.last_run, build)
+        own, figures = heavy_gates(self.last_run, build,
+                                   max_divergence=self.recipe.gates.max_joint_divergence)
         figures["waived_gates"] = {g.name: g.value for g in gates if g.name in WAIVED_GATES}
         kept = [g for g in gates if g.name not in WAIVED_GATES]
         return own + kept, {"simulated_mass": self.last_run.mass, "policy": self.policy.record(),

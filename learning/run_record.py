@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,6 +188,26 @@ class RunRecord:
         recorded = self.setting(section, key)
         return float(recorded if recorded is not None else default)
 
+    def reference_changes(self, objects: list[dict]) -> list[dict]:
+        """What a resume at this record's iterations changes in the training
+        references, as schedule entries: ``objects`` is the resumed run's
+        ``objects`` list (each with its datasets' ``references`` fingerprints).
+        A dataset regenerated under its old path shows as a new fingerprint."""
+        was = {path: fp for o in self.extra.get("objects") or []
+               for path, fp in (o.get("references") or {}).items()}
+        now = {path: fp for o in objects for path, fp in (o.get("references") or {}).items()}
+        if not self.iterations or not now or was == now:
+            return []
+        if not was:
+            shown = ", ".join(f"{Path(p).name} {fp}" for p, fp in now.items())
+            return [{"iteration": self.iterations,
+                     "change": f"resumed on references fingerprinted from here: {shown}"}]
+        changed = [f"{Path(p).name} {was.get(p, 'none')} -> {fp}" for p, fp in now.items()
+                   if was.get(p) != fp]
+        changed += [f"{Path(p).name} {fp} -> none" for p, fp in was.items() if p not in now]
+        return [{"iteration": self.iterations,
+                 "change": f"resumed on changed references: {', '.join(changed)}"}]
+
     def resume_changes(self, cfg) -> list[dict]:
         """What a resume at this record's iterations changes, as schedule
         entries: ``cfg`` is the resumed run's CarryEnvConfig."""
@@ -231,3 +252,11 @@ class RunRecord:
         return {"iteration": self.iterations,
                 "change": f"started from {checkpoint} (its {self.iterations} iterations counted "
                           f"here) with residual scales {parent_recorded} -> {recorded}, {diffs}"}
+
+
+def references_fingerprint(dataset: Path) -> str:
+    """A dataset's identity as training references: the first 16 hex digits of
+    the SHA-256 of its episode records (``meta/haul_episodes.jsonl``), which
+    change whenever the dataset is made again."""
+    return hashlib.sha256((Path(dataset) / "meta" / "haul_episodes.jsonl").read_bytes()
+                          ).hexdigest()[:16]

@@ -48,7 +48,12 @@ from learning.ppo import (
     set_actor_trainable,
     update_with_threads,
 )
-from learning.run_record import RECORD_FILE, CurriculumState, RunRecord
+from learning.run_record import (
+    RECORD_FILE,
+    CurriculumState,
+    RunRecord,
+    references_fingerprint,
+)
 from learning.sim_backend import BackendError
 
 log = logging.getLogger(__name__)
@@ -487,8 +492,11 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     if len(refs) > 1 or len(cfg.datasets) > 1:
         record.extra["objects"] = [
             {"name": r.name, "object_build": str(r.build.dir),
-             "datasets": [str(d.resolve()) for d in r.datasets], "motions": len(r.motions)}
+             "datasets": [str(d.resolve()) for d in r.datasets], "motions": len(r.motions),
+             "references": {str(d.resolve()): references_fingerprint(d) for d in r.datasets}}
             for r in refs]
+        if cfg.resume:
+            record.schedule_changes += prev.reference_changes(record.extra["objects"])
     t0 = time.perf_counter()
     done = 0
     while done < cfg.iterations:

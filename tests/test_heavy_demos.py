@@ -139,6 +139,64 @@ def test_wrench_residual_is_newton_euler():
     assert np.linalg.norm(force, axis=1) == pytest.approx(np.full(T - 1, 3.0))
 
 
+def test_grip_jacobians_are_the_finite_differences_of_the_grasp_points():
+    """Each palm's Jacobian at a point off its origin, over the robot's joints,
+    against moving every joint by ±1e-6 rad: the point's velocity and the palm's
+    angular velocity per unit joint speed."""
+    import mujoco
+
+    from datagen.sim.rig import RigBuilder
+    from datagen.sim.rotations import quat_mul
+    from learning.heavy_demos import grip_jacobians
+
+    rig = RigBuilder().compile()
+    m, d = rig.model, rig.make_data()
+    rig.reset(d)
+    rng = np.random.default_rng(3)
+    d.qpos[rig.qpos_adr] += rng.uniform(-0.3, 0.3, len(rig.qpos_adr))
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    palms = rig.hand_ids
+    local = np.array([[0.05, 0.02, -0.01], [0.04, -0.03, 0.02]])
+
+    def points(data):
+        return np.stack([data.xpos[b] + data.xmat[b].reshape(3, 3) @ p
+                         for b, p in zip(palms, local, strict=True)])
+
+    jac = grip_jacobians(m, d, palms, points(d), rig.qvel_adr)
+    eps = 1e-6
+    for j, adr in enumerate(rig.qpos_adr):
+        moved = []
+        for sign in (1, -1):
+            e = mujoco.MjData(m)
+            e.qpos[:] = d.qpos
+            e.qpos[adr] += sign * eps
+            mujoco.mj_kinematics(m, e)
+            moved.append((points(e), e.xquat[palms].copy()))
+        np.testing.assert_allclose(jac[:, :3, j], (moved[0][0] - moved[1][0]) / (2 * eps),
+                                   atol=1e-6)
+        for h in range(2):
+            back = moved[1][1][h] * np.array([1, -1, -1, -1])
+            dq = quat_mul(moved[0][1][h], back)  # world-frame rotation over 2 eps
+            np.testing.assert_allclose(jac[h, 3:, j], 2 * dq[1:] / (2 * eps), atol=1e-5)
+
+
+def test_divergence_beyond_load_takes_out_only_what_the_load_explains():
+    from learning.heavy_demos import divergence_beyond_load
+
+    rng = np.random.default_rng(0)
+    T, J = 200, 29
+    q = rng.normal(size=(T, J))
+    own = np.full(J, 0.1)  # the robot's own load, as in a massless carry
+    load = np.zeros((T, J))
+    load[:, 12] = 0.6 + 0.1 * np.sin(np.arange(T) / 10)  # the waist under a payload
+    action = np.r_[q[1:] + own + load[:-1], q[-1:]]
+    frames = {"action": action, "joint_pos": q}
+    np.testing.assert_allclose(divergence_beyond_load(frames, load), own, atol=1e-12)
+    raw = divergence_beyond_load(frames, np.zeros_like(load))
+    assert raw[12] == pytest.approx(0.1 + load[:-1, 12].mean())
+
+
 # -- slow: simulated carries --------------------------------------------------------
 @pytest.mark.slow
 def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_residual,
@@ -175,6 +233,16 @@ def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_resid
     assert w[:, :, 2].sum(axis=1).mean() == pytest.approx(0.5 * 9.81, rel=0.05)
     assert ep["gates"]["max_wrench_residual"] < 0.5
     assert ep["gates"]["max_torque_residual"] < 0.5
+    # Held ahead, the frame's weight loads the waist pitch: what it explains
+    # comes out of the gated divergence, the raw figure is kept as waived.
+    waist = "waist_pitch_joint"
+    beyond = ep["heavy"]["joint_divergence_beyond_load"]
+    assert beyond[waist] < ep["joint_divergence"][waist]
+    assert ep["gates"]["max_joint_divergence_beyond_load"] == pytest.approx(
+        max(beyond.values()), abs=1e-4)
+    assert ep["heavy"]["waived_gates"]["max_joint_divergence"] == pytest.approx(
+        ep["gates"]["max_joint_divergence"], abs=1e-9) if "max_joint_divergence" in (
+        ep["gates"]) else True
     # The zero residual: the arms get exactly the reference's joint targets.
     arms = list(g1.ARM_JOINTS)
     np.testing.assert_allclose(np.asarray(cols["action"])[:, arms],
@@ -282,18 +350,26 @@ def test_aim_corrector_never_aims_across_the_robots_back():
         pytest.approx((1.0, 1.0, -math.pi / 2))
 
 
-def test_carry_takes_each_objects_own_recipe_and_planned_pose():
+def test_carry_takes_each_objects_own_recipe_and_planned_pose(tmp_path, monkeypatch):
     """Without --recipe, a catalog kind carries with its own recipe (the one its
     training references used) and every object in the pose planned from its
-    extents: the default recipe's explicit pose (the scaffold frame's) is
-    dropped, and the recorded recipe text is the one that ran."""
+    extents: a recipe's explicit pose is dropped, and the recorded recipe text
+    is the one that ran."""
+    import learning.carry_goal as carry_goal
     from datagen.demos.recipe import load_recipe
     from learning.carry_goal import object_build, object_recipe
 
     frame = object_recipe(object_build("scaffold_frame", mass=3.0))
-    assert load_recipe(None).carry.hands is not None
-    assert frame.carry.hands is None and "hands =" not in frame.source
-    assert frame.path == load_recipe(None).path
+    assert frame.carry.hands is None and frame.path == load_recipe(None).path
+    explicit = tmp_path / "scaffold_frame_carry.toml"
+    explicit.write_text(load_recipe(None).source.replace(
+        "[carry]\n", "[carry]\nhands = [0.40, 0.0, 0.92]\n", 1))
+    assert load_recipe(explicit).carry.hands == (0.40, 0.0, 0.92)
+    monkeypatch.setattr(carry_goal, "RECIPES_DIR", tmp_path)
+    frame = object_recipe(object_build("scaffold_frame", mass=3.0))
+    assert frame.carry.hands is None and "\nhands =" not in frame.source
+    assert frame.name == "scaffold_frame_carry_planned_pose"
+    monkeypatch.undo()
     pipe = object_recipe(object_build("pipe_with_fitting", mass=3.0))
     assert pipe.carry.hands is None and pipe.object.kind == "pipe_with_fitting"
     assert pipe.name == "pipe_with_fitting_carry"
@@ -302,4 +378,4 @@ def test_carry_takes_each_objects_own_recipe_and_planned_pose():
         name = "bracket_from_a_user"
 
     planned = object_recipe(Mesh())
-    assert planned.carry.hands is None and planned.name == "scaffold_frame_carry_planned_pose"
+    assert planned.carry.hands is None and planned.name == "scaffold_frame_carry"

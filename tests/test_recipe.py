@@ -55,12 +55,11 @@ def test_left_out_keys_take_the_default_recipes_values():
     full = load_recipe()
     short = parse_recipe('[object]\nkind = "scaffold_frame"\nmass_range = [2.0, 5.0]\n'
                          '[task]\nmode = "start-grasped"\n', name=full.name)
-    # Except the carry pose: left out, it is the object build's planned one.
-    assert short.carry.hands is None and full.carry.hands == (0.40, 0.0, 0.92)
+    # The carry pose, left out in both, is the object build's planned one.
+    assert short.carry.hands is None and full.carry.hands is None
     # And the cameras: a recipe asks for them with its own [video] table.
     assert short.video is None and full.video is not None
-    full = dataclasses.replace(full, carry=dataclasses.replace(full.carry, hands=None),
-                               video=None)
+    full = dataclasses.replace(full, video=None)
     assert dataclasses.replace(short, source="") == dataclasses.replace(full, source="")
 
 

@@ -170,3 +170,29 @@ def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_s
         assert {"iteration": 2890, "change": "resumed with reward anchor_pos_weight 0.5 -> 2.0"} \
             in record.schedule_changes
         assert record.curriculum.range == (4.0, 5.0)
+
+
+def test_a_resume_on_regenerated_references_records_their_new_fingerprints(tmp_path):
+    """A dataset made again under its old path is a change of the training data:
+    its fingerprint (of its episode records) moves, and the resume says so."""
+    from learning.run_record import references_fingerprint
+
+    ds = tmp_path / "refs_frame"
+    (ds / "meta").mkdir(parents=True)
+    (ds / "meta" / "haul_episodes.jsonl").write_text('{"episode_index": 0}\n')
+    old = references_fingerprint(ds)
+    assert len(old) == 16 and old == references_fingerprint(ds)
+    objects = [{"name": "frame", "references": {str(ds): old}}]
+    record = RunRecord(kind="residual", iterations=600, extra={"objects": objects})
+    assert record.reference_changes(objects) == []
+    unrecorded = RunRecord(kind="residual", iterations=600, extra={"objects": [{"name": "frame"}]})
+    assert unrecorded.reference_changes(objects) == [
+        {"iteration": 600, "change": f"resumed on references fingerprinted from here: "
+                                     f"refs_frame {old}"}]
+    (ds / "meta" / "haul_episodes.jsonl").write_text('{"episode_index": 0, "seed": 1}\n')
+    new = references_fingerprint(ds)
+    assert new != old
+    assert record.reference_changes([{"name": "frame", "references": {str(ds): new}}]) == [
+        {"iteration": 600, "change": f"resumed on changed references: refs_frame {old} -> {new}"}]
+    # A new run has nothing to compare with.
+    assert RunRecord(kind="residual").reference_changes(objects) == []

@@ -469,7 +469,6 @@ def _check_actions(ds: HaulDataset, check: Check) -> None:
 
 def _check_grasps(ds: HaulDataset, check: Check) -> None:
     from datagen.dataset.writer import is_heavy
-    from datagen.sim.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_rotate
 
     need = ("observation.hand_state", "observation.object_pose", "observation.hand_poses")
     if any(n not in ds.features for n in need):
@@ -483,26 +482,35 @@ def _check_grasps(ds: HaulDataset, check: Check) -> None:
     op = ds.column("observation.object_pose").astype(float)
     hp = ds.column("observation.hand_poses").astype(float)
     for ep, sl in ds.episode_slices().items():
-        c = closed[sl]
-        if not c.any():
-            continue
-        # Runs of consecutive closed frames; each grasp is compared to its first frame.
-        edges = np.diff(np.concatenate([[0], c.astype(int), [0]]))
-        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-        for side, label in ((0, "left"), (1, "right")):
-            p = hp[sl, 7 * side:7 * side + 3]
-            q = quat_normalize(hp[sl, 7 * side + 3:7 * side + 7])
-            rel_p = quat_rotate(quat_conj(q), op[sl, :3] - p)
-            rel_q = quat_mul(quat_conj(q), quat_normalize(op[sl, 3:]))
-            for s, e in zip(starts, ends, strict=True):
-                dp = np.linalg.norm(rel_p[s:e] - rel_p[s], axis=1)
-                da = quat_angle(quat_mul(quat_conj(rel_q[s]), rel_q[s:e]))
-                bad = np.flatnonzero((dp > GRASP_POS_TOL) | (da > angle_tol))
-                if len(bad):
-                    k = int(bad[0])
-                    check.fail(f"object moved {dp[k]:.3f} m / {da[k]:.3f} rad relative to the "
-                               f"{label} palm since the grasp at frame {int(s)}",
-                               episode=ep, frame=int(s + k))
+        for label, start, dp, da in grasp_drifts(op[sl], hp[sl], closed[sl]):
+            bad = np.flatnonzero((dp > GRASP_POS_TOL) | (da > angle_tol))
+            if len(bad):
+                k = int(bad[0])
+                check.fail(f"object moved {dp[k]:.3f} m / {da[k]:.3f} rad relative to the "
+                           f"{label} palm since the grasp at frame {start}",
+                           episode=ep, frame=start + k)
+
+
+def grasp_drifts(object_pose: np.ndarray, hand_poses: np.ndarray, closed: np.ndarray
+                 ) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
+    """For each hand and each run of consecutive closed frames (a grasp) of one
+    episode: (hand, the grasp's first frame, the object's drift relative to the
+    palm since that frame in m and in rad, per frame of the grasp)."""
+    from datagen.sim.rotations import quat_angle, quat_conj, quat_mul, quat_normalize, quat_rotate
+
+    edges = np.diff(np.concatenate([[0], np.asarray(closed).astype(int), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    out = []
+    for side, label in ((0, "left"), (1, "right")):
+        p = hand_poses[:, 7 * side:7 * side + 3]
+        q = quat_normalize(hand_poses[:, 7 * side + 3:7 * side + 7])
+        rel_p = quat_rotate(quat_conj(q), object_pose[:, :3] - p)
+        rel_q = quat_mul(quat_conj(q), quat_normalize(object_pose[:, 3:]))
+        for s, e in zip(starts, ends, strict=True):
+            dp = np.linalg.norm(rel_p[s:e] - rel_p[s], axis=1)
+            da = quat_angle(quat_mul(quat_conj(rel_q[s]), rel_q[s:e]))
+            out.append((label, int(s), dp, da))
+    return out
 
 
 def _check_episode_index(ds: HaulDataset, data_ok: bool, check: Check) -> None:
