@@ -464,9 +464,6 @@ class HeavyRunner:
             raise HeavyDemoError(f"recipe {recipe.name!r} is a {recipe.task.mode} task; the "
                                  "carrying policies were trained on start-grasped carries, so "
                                  "heavy demonstrations need task.mode = 'start-grasped'")
-        if recipe.video is not None:
-            raise HeavyDemoError(f"recipe {recipe.name!r} renders video; heavy demonstrations "
-                                 "are recorded without cameras, so drop its [video] table")
 
     def run(self, ep, build) -> EpisodeResult:
         """The episode's massless reference, then the carry at its mass."""

@@ -214,8 +214,9 @@ def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_resid
     # The shared short carry, one episode of it, the frame at 0.5 kg: the base
     # alone passes the gates there (at 1 kg the sagging frame knocks the legs,
     # and the Newton-Euler gate sees the force).
+    # With a camera: heavy episodes render from their recorded states as Stage 1's do.
     text = short_recipe_text.replace("episodes = 2", "episodes = 1").replace(
-        "mass = 3.0", "mass = 0.5")
+        "mass = 3.0", "mass = 0.5") + '\n[video]\ncameras = ["head"]\nwidth = 64\nheight = 64\nfps = 2\n'
     summary = generate(parse_recipe(text, name="heavy"), out=out, workers=1,
                        progress=False, policy=pol)
     assert summary.accepted == 1
@@ -226,6 +227,7 @@ def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_resid
     assert ds.haul["policy"]["checkpoint"] == str(zero_residual.resolve())
     for name, (_, names, _) in HEAVY_FEATURES.items():
         assert ds.features[name]["names"] == names
+    assert ds.features["observation.images.head"]["shape"][:2] == [64, 64]
     cols = ds.episode_frames(0, ["observation.wrist_wrench", "action",
                                  "observation.reference_action", "observation.hand_state"])
     w = np.asarray(cols["observation.wrist_wrench"], float).reshape(-1, 2, 6)

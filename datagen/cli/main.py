@@ -127,11 +127,6 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         from learning.heavy_demos import HeavyRunner, load_carrying_policy
 
         policy = load_carrying_policy(args.policy)
-        if recipe.video is not None:
-            # The default recipe records cameras; heavy demonstrations have none.
-            log.info("heavy demonstrations are recorded without cameras: %s's [video] table "
-                     "is left out", recipe.name)
-            recipe = dataclasses.replace(recipe, video=None)
         HeavyRunner.check_recipe(recipe)
     summary = _run_generate(recipe, out=args.out, episodes=args.episodes, workers=args.workers,
                             ray=args.ray, seed=args.seed, resume=args.resume,
