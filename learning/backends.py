@@ -28,15 +28,21 @@ def check_device(device: str) -> str:
 
 def make_backend(name: str, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
                  contact_bodies: np.ndarray, threads: int = 2, root_body: int = 1,
-                 bias_dofs: np.ndarray | None = None, refresh: bool = True):
+                 bias_dofs: np.ndarray | None = None, refresh: bool = True,
+                 scenes: list[mujoco.MjModel] | None = None,
+                 world_scene: np.ndarray | None = None):
     """The backend called ``name`` (one of BACKENDS): "cpu" native MuJoCo on
     ``threads`` threads, "cuda" MuJoCo Warp on the GPU, "warp-cpu" MuJoCo Warp on
     its CPU device (for parity tests). ``bias_dofs`` and ``refresh``: see
-    ``SimBackend``."""
+    ``SimBackend``; ``scenes`` and ``world_scene`` (worlds of several scenes of
+    one structure): see ``NativeBackend``."""
     if name == "cpu":
         return NativeBackend(model, num_envs, bodies=bodies, contact_bodies=contact_bodies,
                              threads=threads, root_body=root_body, bias_dofs=bias_dofs,
-                             refresh=refresh)
+                             refresh=refresh, scenes=scenes, world_scene=world_scene)
+    if scenes is not None and len(scenes) > 1:
+        raise BackendError(f"the {name} backend simulates one scene in all its worlds; worlds "
+                           "of several scenes run on the cpu backend (or one backend a scene)")
     if name in ("cuda", "warp-cpu"):
         from learning.warp_backend import WarpBackend
 

@@ -98,7 +98,7 @@ class BareWorlds:
     def run(self, seconds: float) -> float:
         """Step all worlds for about ``seconds``; returns the wall time spent."""
         if self._like is not None:
-            self._models = [b.model for b in self._like for _ in b.datas]
+            self._models = [b.scenes[k] for b in self._like for k in b.world_scene]
             self._datas = [copy.copy(d) for b in self._like for d in b.datas]
         steps = 0
         t0 = time.perf_counter()
@@ -238,7 +238,7 @@ def bench_carry(*, dataset: Path | list[Path] | None = None, envs: int = 32, thr
     ``carry_profile_shares``."""
     from learning.carry_env import CarryEnv, env_config
     from learning.carry_profile import profile_iterations
-    from learning.multi_carry import MultiCarryEnv
+    from learning.multi_carry import MultiCarryEnv, objects_env
     from learning.ppo import PPOConfig, make_runner, update_with_threads
     from learning.train import object_references
 
@@ -259,8 +259,9 @@ def bench_carry(*, dataset: Path | list[Path] | None = None, envs: int = 32, thr
         cfg = env_config(num_envs=envs, threads=threads, backend=backend,
                          object_obs=len(refs) > 1)
         if len(refs) > 1:
-            env = MultiCarryEnv([(r.name, r.motions, r.build) for r in refs], cfg)
-            scene_model, like = env.envs[0].scene.rig.model, [e.sim for e in env.envs]
+            env = objects_env([(r.name, r.motions, r.build) for r in refs], cfg)
+            subs = env.envs if isinstance(env, MultiCarryEnv) else [env]
+            scene_model, like = subs[0].scene.rig.model, [e.sim for e in subs]
         else:
             env = CarryEnv(refs[0].motions, refs[0].build, cfg)
             scene_model, like = env.scene.rig.model, env.sim

@@ -39,6 +39,7 @@ from learning import carry_terms, terms
 from learning.backends import make_backend
 from learning.carry_terms import RewardConfig, TerminationLimits
 from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
+from learning.errors import LearningError
 from learning.grasp import GripStrength, WeldWrenches, grip_check, grip_check_world
 from learning.loco_prior import LOOKAHEAD, LocoPrior
 from learning.motion import AdaptiveSampler, Motion, MotionFrames, vec_env_counters
@@ -259,41 +260,74 @@ def recorded_overrides(env_config: dict) -> dict:
     return out
 
 
+def split_envs(total: int, parts: int) -> list[int]:
+    """``total`` worlds shared as evenly as possible among ``parts`` objects."""
+    if parts < 1 or total < parts:
+        raise LearningError(f"{total} envs cannot be shared among {parts} objects: pass "
+                            f"--envs {max(parts, 1)} or more")
+    base, extra = divmod(total, parts)
+    return [base + (1 if i < extra else 0) for i in range(parts)]
+
+
 class CarryEnv:
     """rsl-rl VecEnv interface (``get_observations``, ``step``) over N carry scenes.
 
     Besides the VecEnv calls, evaluation uses ``reset_to`` (every world at a
     chosen reference frame and mass), ``gait_tracks`` (to share the replayed
-    gait phases between batches), ``state``, ``ref_now`` and ``last_metrics``."""
+    gait phases between batches), ``state``, ``ref_now`` and ``last_metrics``.
 
-    def __init__(self, motions: list[Motion], build, cfg: CarryEnvConfig, *,
+    Its worlds may hold several objects (``objects``): each object has its own
+    scene, references and share of the worlds (``world_object``, fixed), and the
+    batched state, observation, reward and base are computed over all worlds at
+    once, so one object-conditioned policy trains on every object at the cost
+    of one env."""
+
+    def __init__(self, motions: list[Motion] | None, build, cfg: CarryEnvConfig, *,
                  device: str = "cpu", eval_mass: float | None = None,
-                 gait_tracks: list | None = None, record_wrench: bool = False) -> None:
+                 gait_tracks: list | None = None, record_wrench: bool = False,
+                 objects: list[tuple[str, list[Motion], object]] | None = None) -> None:
         """``gait_tracks``: the motions' ``LocoPrior.phase_track``s when already
         replayed (an evaluation's later batches), else replayed here.
         ``record_wrench``: keep ``wrench_mean``, each hand's force and torque on
         the object (world frame, torque about its grasp site) averaged over the
-        physics steps of the last control step."""
+        physics steps of the last control step. ``objects``: (name, motions,
+        build) of each object, the worlds shared among them in order
+        (``split_envs``; give ``motions`` and ``build`` as None); the cpu backend
+        only, whose worlds may simulate different scenes."""
+        if objects is None:
+            objects = [(build.name, motions, build)]
+        elif motions is not None or build is not None:
+            raise LearningError("give either motions and build, or objects")
         self.cfg = cfg
         self.record_wrench = record_wrench
         self.wrench_mean: np.ndarray | None = None
-        self.motions = motions
-        self.build = build
+        self.object_names = [name for name, _, _ in objects]
+        self.builds = [b for _, _, b in objects]
+        self.object_motions = [list(ms) for _, ms, _ in objects]
+        self.motions = [mo for ms in self.object_motions for mo in ms]
+        self._motion_offset = np.cumsum([0] + [len(ms) for ms in self.object_motions])
+        self.build = self.builds[0]
         vec_env_counters(self, cfg.num_envs, cfg.episode_s, cfg.seed, device)
         n = cfg.num_envs
+        self.world_object = np.repeat(np.arange(len(objects)),
+                                      split_envs(n, len(objects)))
         if cfg.command_residual:
             self.num_actions = g1.NUM_JOINTS + 3
         self.eval_mass = eval_mass
         pol = builtin_policy("ppo")
         self.rig_config = RigConfig(kp=pol.kp, kd=pol.kd)
-        m0 = motions[0].at(0)
-        # One scene is the template of every world; the backend keeps what
-        # differs per world (the object's mass, inertia and CoM, friction, the
-        # weld poses).
-        self.scene = sc = build_scene(build, config=self.rig_config,
-                                      object_pos=m0["object_pose"][:3],
-                                      object_quat=m0["object_pose"][3:], mass=build.mass,
-                                      weld_solref=cfg.weld_solref)
+        # One scene per object is the template of its worlds; the backend keeps
+        # what differs per world (the object's mass, inertia and CoM, friction,
+        # the weld poses). The scenes share one structure, so every index into
+        # the batched state is the first scene's.
+        self.scenes = []
+        for b, ms in zip(self.builds, self.object_motions, strict=True):
+            m0 = ms[0].at(0)
+            self.scenes.append(build_scene(b, config=self.rig_config,
+                                           object_pos=m0["object_pose"][:3],
+                                           object_quat=m0["object_pose"][3:], mass=b.mass,
+                                           weld_solref=cfg.weld_solref))
+        self.scene = sc = self.scenes[0]
         self.rig = rig = sc.rig
         mm = rig.model
         self.arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
@@ -303,26 +337,47 @@ class CarryEnv:
         # The feed-forward compensates the arms' weight before each physics
         # step; kinematics are left as the last step's forward pass computed
         # them, which the delivered policies were trained and evaluated with.
+        several = len(self.scenes) > 1
         self.sim = make_backend(cfg.backend, mm, n, bodies=self._bodies,
                                 contact_bodies=np.zeros(0, dtype=int), threads=cfg.threads,
-                                root_body=rig.pelvis_id, bias_dofs=self.arm_dofs, refresh=False)
-        self._base_inertia = mm.body_inertia[sc.object_body].copy()
-        self._base_ipos = mm.body_ipos[sc.object_body].copy()
+                                root_body=rig.pelvis_id, bias_dofs=self.arm_dofs, refresh=False,
+                                scenes=[s.rig.model for s in self.scenes] if several else None,
+                                world_scene=self.world_object if several else None)
+        # Per object: the object's inertia and CoM at its nominal mass.
+        self._base_inertia = np.stack([s.rig.model.body_inertia[s.object_body]
+                                       for s in self.scenes])
+        self._base_ipos = np.stack([s.rig.model.body_ipos[s.object_body] for s in self.scenes])
+        self._build_mass = np.array([b.mass for b in self.builds], dtype=float)
         foot_bodies = set(rig.foot_ids.tolist())
         self._foot_geoms = np.array([g for g in range(mm.ngeom) if mm.geom_bodyid[g] in foot_bodies
                                      and mm.geom_contype[g] != 0])
         # Floor and feet: randomized together (the feet carry the contact priority).
         self._friction_geoms = np.r_[rig.floor_geom, self._foot_geoms]
         self._friction0 = mm.geom_friction[self._friction_geoms].copy()
+        for name, s in zip(self.object_names[1:], self.scenes[1:], strict=True):
+            m = s.rig.model
+            if not (np.array_equal(m.geom_bodyid[self._friction_geoms],
+                                   mm.geom_bodyid[self._friction_geoms])
+                    and np.array_equal(m.geom_friction[self._friction_geoms], self._friction0)
+                    and np.array_equal(s.weld_ids, sc.weld_ids)
+                    and np.array_equal(s.grasp_site_ids, sc.grasp_site_ids)
+                    and s.object_body == sc.object_body
+                    and s.object_qpos_adr == sc.object_qpos_adr):
+                raise LearningError(f"the scenes of {self.object_names[0]} and {name} "
+                                    "place the floor, feet, welds or object differently; their "
+                                    "worlds cannot share one env")
         self.prior = LocoPrior(n, path_boost=cfg.path_boost)
         self._gait_tracks = None
         if cfg.base == "loco" and cfg.base_gait == "continue":
             self._gait_tracks = gait_tracks or [
-                self.prior.phase_track(mo.arrays["policy_command"]) for mo in motions]
+                self.prior.phase_track(mo.arrays["policy_command"]) for mo in self.motions]
         self.tracker_base = (None if cfg.base == "loco"
                              else TrackingPolicy(cfg.base, num_envs=n))
-        self.sampler = AdaptiveSampler(motions, horizon_s=0.0, rng=self.rng)
-        self.frames = MotionFrames(motions)
+        # Each object's references are sampled for its own worlds.
+        self.samplers = [AdaptiveSampler(ms, horizon_s=0.0, rng=self.rng)
+                         for ms in self.object_motions]
+        self.sampler = self.samplers[0]
+        self.frames = MotionFrames(self.motions)
         self.curriculum = MassCurriculum(cfg.curriculum)
         self._tracker_scale = action_scale()
         self.scale = residual_scale(cfg)
@@ -396,7 +451,7 @@ class CarryEnv:
                motion_ids: np.ndarray | None = None, masses: np.ndarray | None = None) -> None:
         if len(ids) == 0:
             return
-        mi, st, cells = self.sampler.sample(len(ids))
+        mi, st, cells = self._sample(ids)
         if motion_ids is not None:
             mi = motion_ids
         if starts is not None:
@@ -413,7 +468,7 @@ class CarryEnv:
             self.mass[e] = true[j]
             self.nominal_mass[e] = masses[j]
             if self.cfg.object_obs:
-                self.descriptor[e] = build_descriptor(self.build,
+                self.descriptor[e] = build_descriptor(self.builds[self.world_object[e]],
                                                       mass=max(masses[j], 1e-3)).vector()
         self.command_offset[ids] = 0.0
         self._reset_worlds(np.asarray(ids, dtype=int))
@@ -432,6 +487,25 @@ class CarryEnv:
         if self.tracker_base is not None:
             self.tracker_base.reset(ids)
 
+    def _sample(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference (global motion index), start frame and sampler cell for
+        each world of ``ids``, each drawn by its object's sampler."""
+        if len(self.samplers) == 1:
+            return self.samplers[0].sample(len(ids))
+        mi, st, cells = (np.zeros(len(ids), dtype=int) for _ in range(3))
+        obj = self.world_object[ids]
+        for k in np.unique(obj):
+            sel = obj == k
+            m_k, st[sel], cells[sel] = self.samplers[k].sample(int(sel.sum()))
+            mi[sel] = m_k + self._motion_offset[k]
+        return mi, st, cells
+
+    def _update_samplers(self, ids: np.ndarray, failed: np.ndarray) -> None:
+        obj = self.world_object[ids]
+        for k in np.unique(obj):
+            sel = obj == k
+            self.samplers[k].update(self.cell_idx[ids[sel]], failed[sel])
+
     def _reset_worlds(self, ids: np.ndarray) -> None:
         """Worlds ``ids`` at their episode's mass, randomization and start frame,
         the object welded in both hands where the reference holds it."""
@@ -439,15 +513,16 @@ class CarryEnv:
         sc, rig, m = self.scene, self.rig, self.rig.model
         ob = sc.object_body
         mass = self.mass[ids]
+        obj = self.world_object[ids]
         self.sim.set_model_field(ids, "body_mass", ob, mass)
         self.sim.set_model_field(ids, "body_inertia", ob, np.stack(
-            [self._base_inertia * mass[j] / self.build.mass for j in range(k)]))
-        ipos = np.repeat(self._base_ipos[None], k, axis=0)
+            [self._base_inertia[obj[j]] * mass[j] / self._build_mass[obj[j]] for j in range(k)]))
+        ipos = self._base_ipos[obj].copy()
         if self.cfg.randomize and self.eval_mass is None:
             friction = np.repeat(self._friction0[None], k, axis=0)
             for j in range(k):  # per world: CoM shift, then floor friction
                 shift = self.rng.uniform(-1, 1, 3) * self.cfg.com_offset
-                ipos[j] = self._base_ipos + shift
+                ipos[j] = self._base_ipos[obj[j]] + shift
                 mu = self.rng.uniform(*self.cfg.friction)
                 self.com_shift[ids[j]], self.friction_mu[ids[j]] = shift, mu
                 friction[j, 0, 0] = mu
@@ -722,12 +797,16 @@ class CarryEnv:
         log_info = {}
         if len(ids):
             failed = terminated[ids]
-            self.sampler.update(self.cell_idx[ids], failed)
+            self._update_samplers(ids, failed)
+            several = len(self.builds) > 1
             for e, f in zip(ids, failed, strict=True):
-                self._ended.append({"length_s": float(self.episode_length_buf[e]) * CONTROL_DT,
-                                    "failed": bool(f), "mass": float(self.mass[e]),
-                                    "dropped": bool(self.dropped[e]), "fell": bool(fell[e]),
-                                    "off_path": bool(off_path[e])})
+                ended = {"length_s": float(self.episode_length_buf[e]) * CONTROL_DT,
+                         "failed": bool(f), "mass": float(self.mass[e]),
+                         "dropped": bool(self.dropped[e]), "fell": bool(fell[e]),
+                         "off_path": bool(off_path[e])}
+                if several:
+                    ended["object"] = self.object_names[self.world_object[e]]
+                self._ended.append(ended)
                 if self.eval_mass is None:
                     self.curriculum.record(bool(f))
             self._reset(ids)
@@ -743,6 +822,11 @@ class CarryEnv:
                 "/carry/mass_lo": float(self.curriculum.range[0]),
                 "/carry/mass_hi": float(self.curriculum.range[1]),
             }
+            if len(self.builds) > 1:
+                for name in self.object_names:
+                    mine = [ep["failed"] for ep in recent if ep["object"] == name]
+                    if mine:
+                        log_info[f"/carry/failure_rate/{name}"] = float(np.mean(mine))
         log_info["/carry/grip_load"] = float(np.mean(self.last_metrics["grip_load"]))
         log_info["/carry/anchor_pos_error"] = float(np.mean(x.anchor_pos_error))
         self.obs = self._observe()
@@ -760,6 +844,10 @@ class CarryEnv:
                                      dropped=self.dropped)
         reward = carry_terms.total_reward(carry_terms.reward_terms(x, self.cfg.reward))
         return x, reward, carry_terms.termination_terms(x, self.limits)
+
+    def object_of_world(self) -> list[str]:
+        """Each world's object name."""
+        return [self.object_names[k] for k in self.world_object]
 
     def close(self) -> None:
         self.sim.close()

@@ -1,7 +1,9 @@
-"""One rsl-rl VecEnv over several objects: a ``CarryEnv`` per object, side by side.
+"""One rsl-rl VecEnv over several objects.
 
-Each object's worlds run in their own env (their own scene: the object's hulls,
-grasp welds and references), and this env stacks their observations, rewards and
+On the cpu backend a single ``CarryEnv`` holds every object's worlds
+(``objects_env``). On MuJoCo Warp, whose worlds share one model, ``MultiCarryEnv``
+puts a ``CarryEnv`` per object side by side: each object's worlds run in their own
+env (their own scene: the object's hulls, grasp welds and references), and it stacks their observations, rewards and
 dones in a fixed order, so one object-conditioned policy trains on all of them at
 once. The mass curriculum is shared: it raises every object's range together,
 judged on the episodes of all of them.
@@ -21,18 +23,24 @@ from learning.carry_env import (
     CarryEnv,
     CarryEnvConfig,
     MassCurriculum,
+    split_envs,
 )
 from learning.errors import LearningError
 from learning.sim_backend import step_together
 
 
-def split_envs(total: int, parts: int) -> list[int]:
-    """``total`` worlds shared as evenly as possible among ``parts`` objects."""
-    if parts < 1 or total < parts:
-        raise LearningError(f"{total} envs cannot be shared among {parts} objects: pass "
-                            f"--envs {max(parts, 1)} or more")
-    base, extra = divmod(total, parts)
-    return [base + (1 if i < extra else 0) for i in range(parts)]
+def objects_env(objects: list[tuple[str, list, object]], cfg: CarryEnvConfig, *,
+                device: str = "cpu") -> CarryEnv | MultiCarryEnv:
+    """The env over several objects' worlds: on the cpu backend one ``CarryEnv``
+    whose worlds simulate each object's scene (its state, observation, reward
+    and base batched over all worlds); on MuJoCo Warp, whose worlds share one
+    model, a ``MultiCarryEnv`` of one env per object."""
+    if not cfg.object_obs:
+        raise LearningError("one policy over several objects must see which object it "
+                            "holds: train it with the object descriptor (object_obs)")
+    if cfg.backend == "cpu":
+        return CarryEnv(None, None, cfg, device=device, objects=objects)
+    return MultiCarryEnv(objects, cfg, device=device)
 
 
 class MultiCarryEnv:

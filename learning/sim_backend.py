@@ -135,20 +135,36 @@ class NativeBackend:
 
     def __init__(self, model: mujoco.MjModel, num_envs: int, *, bodies: np.ndarray,
                  contact_bodies: np.ndarray, threads: int = 2, root_body: int = 1,
-                 bias_dofs: np.ndarray | None = None, refresh: bool = True) -> None:
+                 bias_dofs: np.ndarray | None = None, refresh: bool = True,
+                 scenes: list[mujoco.MjModel] | None = None,
+                 world_scene: np.ndarray | None = None) -> None:
+        """``scenes`` and ``world_scene``: worlds of several scenes of one
+        structure (the same robot with different held objects): world ``e``
+        simulates ``scenes[world_scene[e]]``; ``model`` is then ``scenes[0]``.
+        Without them every world simulates ``model``."""
         if num_envs < 1:
             raise BackendError(f"num_envs must be at least 1, got {num_envs}")
         if threads < 1:
             raise BackendError(f"threads must be at least 1, got {threads}")
-        self.model = model
+        scenes = [model] if scenes is None else list(scenes)
+        kind = (np.zeros(num_envs, dtype=int) if world_scene is None
+                else np.asarray(world_scene, dtype=int))
+        check_same_structure(scenes)
+        if len(kind) != num_envs or kind.min() < 0 or kind.max() >= len(scenes):
+            raise BackendError(f"world_scene must give each of the {num_envs} worlds one of "
+                               f"the {len(scenes)} scenes")
+        self.model = scenes[0]
+        self.scenes = scenes
+        self.world_scene = kind
         self.num_envs = num_envs
         self.threads = min(threads, num_envs)
-        self.thread_models = [_copy_model(model) for _ in range(self.threads)]
+        # Each thread's copy of every scene (one task uses a thread's models).
+        self._scene_models = [[_copy_model(m) for m in scenes] for _ in range(self.threads)]
         self._chunks = np.array_split(np.arange(num_envs), self.threads)
         self._owner = np.zeros(num_envs, dtype=int)
         for t, c in enumerate(self._chunks):
             self._owner[c] = t
-        self.datas = [mujoco.MjData(model) for _ in range(num_envs)]
+        self.datas = [mujoco.MjData(scenes[k]) for k in kind]
         # name -> (index, per-world values (n, ...)) of randomized fields.
         self._fields: dict[str, tuple[object, np.ndarray]] = {}
         self._field_views: list[list[tuple[np.ndarray, object, np.ndarray]]] = []
@@ -166,7 +182,7 @@ class NativeBackend:
         self._contact_col = np.full(model.nbody, -1)
         self._contact_col[np.asarray(contact_bodies, dtype=int)] = np.arange(len(contact_bodies))
         self._ncontact = len(contact_bodies)
-        self._geom_body = model.geom_bodyid.copy()
+        self._geom_body = [m.geom_bodyid.copy() for m in scenes]
         self.pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         n, B = num_envs, len(self.bodies)
         self._buf = SimState(
@@ -184,18 +200,19 @@ class NativeBackend:
         self._run(self._gather_range)
 
     def model_of(self, e: int) -> mujoco.MjModel:
-        """World ``e``'s model: its thread's model with its own randomized fields."""
-        t = self._owner[e]
-        for array, index, vals in self._field_views[t]:
+        """World ``e``'s model: its thread's copy of its scene with its own
+        randomized fields."""
+        t, k = self._owner[e], self.world_scene[e]
+        for array, index, vals in self._field_views[t][k]:
             array[index] = vals[e]
-        return self.thread_models[t]
+        return self._scene_models[t][k]
 
     def _refresh_views(self) -> None:
         # An MjModel's arrays never move, so each thread model's randomized
         # arrays are looked up once, not at every world's every step.
-        self._field_views = [[(getattr(m, name), index, vals)
-                              for name, (index, vals) in self._fields.items()]
-                             for m in self.thread_models]
+        self._field_views = [[[(getattr(m, name), index, vals)
+                               for name, (index, vals) in self._fields.items()]
+                              for m in models] for models in self._scene_models]
 
     # -- model fields ---------------------------------------------------------------
     def set_model_field(self, ids, name, index, values) -> None:
@@ -207,8 +224,9 @@ class NativeBackend:
         if key in self._fields and not _same_index(self._fields[key][0], index):
             raise BackendError(f"{name} is already randomized at another index")
         if key not in self._fields:
-            base = np.asarray(getattr(self.model, name)[index]).copy()
-            self._fields[key] = (index, np.repeat(base[None], self.num_envs, axis=0))
+            # Each world starts from its own scene's value.
+            base = [np.asarray(getattr(m, name)[index]) for m in self.scenes]
+            self._fields[key] = (index, np.stack([base[k] for k in self.world_scene]))
         self._fields[key][1][np.asarray(ids, dtype=int)] = values
         self._refresh_views()
 
@@ -326,7 +344,7 @@ class NativeBackend:
         row[:] = False
         if d.ncon:
             geoms = d.contact.geom[: d.ncon]
-            cols = self._contact_col[self._geom_body[geoms]].ravel()
+            cols = self._contact_col[self._geom_body[self.world_scene[e]][geoms]].ravel()
             row[cols[cols >= 0]] = True
 
     def state(self) -> SimState:
@@ -362,6 +380,21 @@ def step_together(backends: list[NativeBackend], ctrls: list[np.ndarray], subste
             run(task)
     else:
         list(pool.map(run, tasks))
+
+
+def check_same_structure(scenes: list[mujoco.MjModel]) -> None:
+    """Refuse scenes whose worlds cannot share one state layout: every array
+    of the batched state and every index into it must mean the same in each."""
+    sizes = ("nq", "nv", "nu", "nbody", "njnt", "neq", "nsite")
+    first = {k: getattr(scenes[0], k) for k in sizes}
+    for i, m in enumerate(scenes[1:], start=1):
+        other = {k: getattr(m, k) for k in sizes}
+        if other != first:
+            diff = ", ".join(f"{k} {first[k]} vs {other[k]}" for k in sizes
+                             if first[k] != other[k])
+            raise BackendError(f"scene {i} differs in structure from scene 0 ({diff}); the "
+                               "worlds of one backend need the same bodies, joints, actuators, "
+                               "equality constraints and sites")
 
 
 def _bias_views(d: mujoco.MjData, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray, object]:

@@ -453,9 +453,9 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
                          "with --object")
     out.mkdir(parents=True, exist_ok=True)
     if len(refs) > 1:
-        from learning.multi_carry import MultiCarryEnv
+        from learning.multi_carry import objects_env
 
-        env = MultiCarryEnv([(r.name, r.motions, r.build) for r in refs], env_cfg)
+        env = objects_env([(r.name, r.motions, r.build) for r in refs], env_cfg)
     else:
         env = CarryEnv(refs[0].motions, refs[0].build, env_cfg)
     one = len(cfg.datasets) == 1

@@ -3,6 +3,7 @@ command residual, and a tiny run over two objects that trains, resumes and evalu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import subprocess
@@ -121,6 +122,57 @@ def test_objects_stepped_in_one_pass_match_each_stepped_alone(frame_dataset3, tu
     alone.close()
 
 
+def test_one_env_over_two_objects_matches_an_env_per_object(frame_dataset3, tube_dataset3):
+    """One CarryEnv whose worlds simulate two objects' scenes (state, observation,
+    reward and base batched over all of them) gives every world exactly what an
+    env of its object alone gives it."""
+    from learning.carry_env import CarryEnv, env_config
+    from learning.multi_carry import objects_env
+    from learning.train import object_references
+
+    refs = object_references([frame_dataset3, tube_dataset3])
+    objects = [(r.name, r.motions, r.build) for r in refs]
+    cfg = env_config(num_envs=6, threads=2, object_obs=True, command_residual=True,
+                     randomize=False, seed=5)
+    one = CarryEnv(None, None, cfg, objects=objects, eval_mass=3.0)
+    assert one.object_of_world() == ["scaffold_frame"] * 3 + ["scaffold_tube"] * 3
+    assert isinstance(objects_env(objects, dataclasses.replace(cfg, num_envs=2)), CarryEnv)
+    alone = [CarryEnv(r.motions, r.build, dataclasses.replace(cfg, num_envs=3), eval_mass=3.0)
+             for r in refs]
+    starts = np.array([40, 120, 200])
+    masses = np.array([1.0, 3.0, 5.0])
+    n_frame = len(refs[0].motions)
+    one.reset_to(np.r_[np.zeros(3, int), np.full(3, n_frame)], np.r_[starts, starts],
+                 masses=np.r_[masses, masses])
+    for env in alone:
+        env.reset_to(np.zeros(3, int), starts, masses=masses)
+    gen = torch.Generator().manual_seed(0)
+    # Until an episode ends: a reset then draws from each env's own generator.
+    compared = 0
+    for _ in range(25):
+        act = 0.2 * torch.randn(6, one.num_actions, generator=gen)
+        o1, r1, d1, _ = one.step(act)
+        outs = [env.step(act[3 * i:3 * i + 3]) for i, env in enumerate(alone)]
+        assert torch.equal(d1, torch.cat([o[2] for o in outs]))
+        if d1.any():
+            break
+        for key in ("actor", "critic"):
+            torch.testing.assert_close(o1[key], torch.cat([o[0][key] for o in outs]),
+                                       rtol=0, atol=0)
+        torch.testing.assert_close(r1, torch.cat([o[1] for o in outs]), rtol=0, atol=0)
+        np.testing.assert_array_equal(one.grip_load,
+                                      np.concatenate([env.grip_load for env in alone]))
+        for e, d in enumerate(one.sim.datas):
+            np.testing.assert_array_equal(d.qpos, alone[e // 3].sim.datas[e % 3].qpos)
+        compared += 1
+    assert compared >= 10
+    # Each object's worlds hold their own object: its mass and descriptor.
+    assert one.sim.model_of(4).body_mass[one.scene.object_body] == pytest.approx(3.0)
+    assert not np.allclose(one.descriptor[0], one.descriptor[3])
+    for env in (one, *alone):
+        env.close()
+
+
 def _cli(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "datagen.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
@@ -176,3 +228,27 @@ def test_tiny_multi_object_run_trains_resumes_and_evaluates(frame_dataset3, tube
         assert not caplog.records
         pol.check_object(object_build("cross_brace", mass=1.2))
     assert "carried zero-shot" in caplog.text and "cross_brace" in caplog.text
+
+
+def test_worlds_of_several_scenes_need_one_structure_and_the_cpu_backend():
+    import mujoco
+
+    from learning.backends import make_backend
+    from learning.sim_backend import BackendError
+
+    one = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><freejoint/><geom size='.1'/></body></worldbody></mujoco>")
+    two = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><freejoint/><geom size='.1'/><geom size='.2' pos='0 0 .3'/>"
+        "</body></worldbody></mujoco>")
+    other = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><joint type='hinge'/><geom size='.1'/></body></worldbody>"
+        "</mujoco>")
+    kw = {"bodies": np.array([1]), "contact_bodies": np.zeros(0, int), "threads": 1}
+    sim = make_backend("cpu", one, 3, scenes=[one, two], world_scene=np.array([0, 1, 1]), **kw)
+    assert [sim.model_of(e).ngeom for e in range(3)] == [1, 2, 2]
+    sim.close()
+    with pytest.raises(BackendError, match="nq 7 vs 1"):
+        make_backend("cpu", one, 2, scenes=[one, other], world_scene=np.array([0, 1]), **kw)
+    with pytest.raises(BackendError, match="one scene in all its worlds"):
+        make_backend("warp-cpu", one, 2, scenes=[one, two], world_scene=np.array([0, 1]), **kw)
