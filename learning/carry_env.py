@@ -334,15 +334,6 @@ class CarryEnv:
         # Watched bodies: the torso (anchor), the object and the hands, whose
         # poses place the welds at a reset.
         self._bodies = np.array([rig.torso_id, sc.object_body, *rig.hand_ids])
-        # The feed-forward compensates the arms' weight before each physics
-        # step; kinematics are left as the last step's forward pass computed
-        # them, which the delivered policies were trained and evaluated with.
-        several = len(self.scenes) > 1
-        self.sim = make_backend(cfg.backend, mm, n, bodies=self._bodies,
-                                contact_bodies=np.zeros(0, dtype=int), threads=cfg.threads,
-                                root_body=rig.pelvis_id, bias_dofs=self.arm_dofs, refresh=False,
-                                scenes=[s.rig.model for s in self.scenes] if several else None,
-                                world_scene=self.world_object if several else None)
         # Per object: the object's inertia and CoM at its nominal mass.
         self._base_inertia = np.stack([s.rig.model.body_inertia[s.object_body]
                                        for s in self.scenes])
@@ -366,6 +357,15 @@ class CarryEnv:
                 raise LearningError(f"the scenes of {self.object_names[0]} and {name} "
                                     "place the floor, feet, welds or object differently; their "
                                     "worlds cannot share one env")
+        # The feed-forward compensates the arms' weight before each physics
+        # step; kinematics are left as the last step's forward pass computed
+        # them, which the delivered policies were trained and evaluated with.
+        several = len(self.scenes) > 1
+        self.sim = make_backend(cfg.backend, mm, n, bodies=self._bodies,
+                                contact_bodies=np.zeros(0, dtype=int), threads=cfg.threads,
+                                root_body=rig.pelvis_id, bias_dofs=self.arm_dofs, refresh=False,
+                                scenes=[s.rig.model for s in self.scenes] if several else None,
+                                world_scene=self.world_object if several else None)
         self.prior = LocoPrior(n, path_boost=cfg.path_boost)
         self._gait_tracks = None
         if cfg.base == "loco" and cfg.base_gait == "continue":

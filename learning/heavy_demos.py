@@ -368,7 +368,10 @@ def divergence_beyond_load(frames: dict[str, np.ndarray], load_offset: np.ndarra
     with the part the held object's weight and inertia explain taken out: a
     joint holding an extra torque τ sits τ/kp further from its target under the
     soft PD gains, and ``load_offset`` (T, joints) is that τ/kp, from each
-    hand's wrench on the object through its palm's Jacobian."""
+    hand's wrench on the object through its palm's Jacobian. The Jacobian spans
+    the chain from the pelvis to the palm (waist and arms): the load the legs
+    carry through the feet is not taken out, so the figure errs towards
+    rejecting an episode, never towards accepting one."""
     a = np.asarray(frames["action"], float)
     q = np.asarray(frames["joint_pos"], float)
     if len(a) < 2:

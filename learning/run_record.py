@@ -188,14 +188,15 @@ class RunRecord:
         recorded = self.setting(section, key)
         return float(recorded if recorded is not None else default)
 
-    def reference_changes(self, objects: list[dict]) -> list[dict]:
+    def reference_changes(self, now: dict[str, str]) -> list[dict]:
         """What a resume at this record's iterations changes in the training
-        references, as schedule entries: ``objects`` is the resumed run's
-        ``objects`` list (each with its datasets' ``references`` fingerprints).
-        A dataset regenerated under its old path shows as a new fingerprint."""
-        was = {path: fp for o in self.extra.get("objects") or []
-               for path, fp in (o.get("references") or {}).items()}
-        now = {path: fp for o in objects for path, fp in (o.get("references") or {}).items()}
+        references, as schedule entries: ``now`` maps each dataset the resumed
+        run trains on to its ``references_fingerprint``. A dataset made again
+        under its old path shows as a new fingerprint."""
+        was = dict(self.extra.get("references") or {})
+        # Records that kept the fingerprints with each object's datasets.
+        for o in self.extra.get("objects") or []:
+            was.update(o.get("references") or {})
         if not self.iterations or not now or was == now:
             return []
         if not was:

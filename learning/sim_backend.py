@@ -158,12 +158,15 @@ class NativeBackend:
         self.world_scene = kind
         self.num_envs = num_envs
         self.threads = min(threads, num_envs)
-        # Each thread's copy of every scene (one task uses a thread's models).
-        self._scene_models = [[_copy_model(m) for m in scenes] for _ in range(self.threads)]
         self._chunks = np.array_split(np.arange(num_envs), self.threads)
         self._owner = np.zeros(num_envs, dtype=int)
         for t, c in enumerate(self._chunks):
             self._owner[c] = t
+        # Each thread's copy of the scenes its worlds simulate (one task uses a
+        # thread's models; a copy is ~70 MB, so scenes no world of the thread
+        # needs are not copied).
+        self._scene_models = [[_copy_model(m) if k in set(kind[c].tolist()) else None
+                               for k, m in enumerate(scenes)] for c in self._chunks]
         self.datas = [mujoco.MjData(scenes[k]) for k in kind]
         # name -> (index, per-world values (n, ...)) of randomized fields.
         self._fields: dict[str, tuple[object, np.ndarray]] = {}
@@ -212,7 +215,8 @@ class NativeBackend:
         # arrays are looked up once, not at every world's every step.
         self._field_views = [[[(getattr(m, name), index, vals)
                                for name, (index, vals) in self._fields.items()]
-                              for m in models] for models in self._scene_models]
+                              if m is not None else [] for m in models]
+                             for models in self._scene_models]
 
     # -- model fields ---------------------------------------------------------------
     def set_model_field(self, ids, name, index, values) -> None:

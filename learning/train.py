@@ -492,11 +492,12 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     if len(refs) > 1 or len(cfg.datasets) > 1:
         record.extra["objects"] = [
             {"name": r.name, "object_build": str(r.build.dir),
-             "datasets": [str(d.resolve()) for d in r.datasets], "motions": len(r.motions),
-             "references": {str(d.resolve()): references_fingerprint(d) for d in r.datasets}}
+             "datasets": [str(d.resolve()) for d in r.datasets], "motions": len(r.motions)}
             for r in refs]
-        if cfg.resume:
-            record.schedule_changes += prev.reference_changes(record.extra["objects"])
+    record.extra["references"] = {str(d.resolve()): references_fingerprint(d)
+                                  for r in refs for d in r.datasets}
+    if cfg.resume:
+        record.schedule_changes += prev.reference_changes(record.extra["references"])
     t0 = time.perf_counter()
     done = 0
     while done < cfg.iterations:

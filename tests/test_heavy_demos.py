@@ -242,9 +242,9 @@ def test_zero_residual_generates_a_consistent_heavy_episode(tmp_path, zero_resid
     assert beyond[waist] < ep["joint_divergence"][waist]
     assert ep["gates"]["max_joint_divergence_beyond_load"] == pytest.approx(
         max(beyond.values()), abs=1e-4)
+    assert "max_joint_divergence" not in ep["gates"]
     assert ep["heavy"]["waived_gates"]["max_joint_divergence"] == pytest.approx(
-        ep["gates"]["max_joint_divergence"], abs=1e-9) if "max_joint_divergence" in (
-        ep["gates"]) else True
+        max(ep["joint_divergence"].values()), abs=1e-4)
     # The zero residual: the arms get exactly the reference's joint targets.
     arms = list(g1.ARM_JOINTS)
     np.testing.assert_allclose(np.asarray(cols["action"])[:, arms],

@@ -182,17 +182,21 @@ def test_a_resume_on_regenerated_references_records_their_new_fingerprints(tmp_p
     (ds / "meta" / "haul_episodes.jsonl").write_text('{"episode_index": 0}\n')
     old = references_fingerprint(ds)
     assert len(old) == 16 and old == references_fingerprint(ds)
-    objects = [{"name": "frame", "references": {str(ds): old}}]
-    record = RunRecord(kind="residual", iterations=600, extra={"objects": objects})
-    assert record.reference_changes(objects) == []
+    now = {str(ds): old}
+    record = RunRecord(kind="residual", iterations=600, extra={"references": now})
+    assert record.reference_changes(now) == []
+    # Records that kept them with each object's datasets read the same.
+    per_object = RunRecord(kind="residual", iterations=600,
+                           extra={"objects": [{"name": "frame", "references": now}]})
+    assert per_object.reference_changes(now) == []
     unrecorded = RunRecord(kind="residual", iterations=600, extra={"objects": [{"name": "frame"}]})
-    assert unrecorded.reference_changes(objects) == [
+    assert unrecorded.reference_changes(now) == [
         {"iteration": 600, "change": f"resumed on references fingerprinted from here: "
                                      f"refs_frame {old}"}]
     (ds / "meta" / "haul_episodes.jsonl").write_text('{"episode_index": 0, "seed": 1}\n')
     new = references_fingerprint(ds)
     assert new != old
-    assert record.reference_changes([{"name": "frame", "references": {str(ds): new}}]) == [
+    assert record.reference_changes({str(ds): new}) == [
         {"iteration": 600, "change": f"resumed on changed references: refs_frame {old} -> {new}"}]
     # A new run has nothing to compare with.
-    assert RunRecord(kind="residual").reference_changes(objects) == []
+    assert RunRecord(kind="residual").reference_changes(now) == []
