@@ -154,7 +154,8 @@ def test_the_train_command_line_becomes_a_train_config():
     assert train_config(gpu, Path("runs/b")).device == "cuda"
 
 
-@pytest.mark.parametrize("iterations, env_steps", [(3880, 7_822_080), (5510, 11_108_160)])
+@pytest.mark.parametrize("iterations, env_steps", [(3880, 7_822_080), (5510, 11_108_160),
+                                                   (8610, 17_357_760)])
 def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_steps):
     folder = CHECKPOINTS / f"residual_catalog_{iterations}"
     for record in (RunRecord.load(folder),
@@ -170,6 +171,10 @@ def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_s
         assert {"iteration": 2890, "change": "resumed with reward anchor_pos_weight 0.5 -> 2.0"} \
             in record.schedule_changes
         assert record.curriculum.range == (4.0, 5.0)
+        if iterations > 6030:
+            # The frame's references were made again in its planned carry pose.
+            change = next(c for c in record.schedule_changes if c["iteration"] == 6030)
+            assert "refs_scaffold_frame ca3f7b117daa643f" in change["change"]
 
 
 def test_a_resume_on_regenerated_references_records_their_new_fingerprints(tmp_path):
