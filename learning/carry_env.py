@@ -260,6 +260,13 @@ def recorded_overrides(env_config: dict) -> dict:
     return out
 
 
+def require_object_obs(cfg: CarryEnvConfig) -> None:
+    """Refuse one policy over several objects that cannot tell them apart."""
+    if not cfg.object_obs:
+        raise LearningError("one policy over several objects must see which object it "
+                            "holds: train it with the object descriptor (object_obs)")
+
+
 def split_envs(total: int, parts: int) -> list[int]:
     """``total`` worlds shared as evenly as possible among ``parts`` objects."""
     if parts < 1 or total < parts:
@@ -298,6 +305,8 @@ class CarryEnv:
             objects = [(build.name, motions, build)]
         elif motions is not None or build is not None:
             raise LearningError("give either motions and build, or objects")
+        if len(objects) > 1:
+            require_object_obs(cfg)
         self.cfg = cfg
         self.record_wrench = record_wrench
         self.wrench_mean: np.ndarray | None = None

@@ -29,7 +29,7 @@ import numpy as np
 from datagen.dataset.validate import GRASP_ANGLE_TOL_HEAVY, GRASP_POS_TOL, grasp_drifts
 from datagen.dataset.writer import FEATURES
 from datagen.demos.episode import EpisodeResult, EpisodeRunner
-from datagen.demos.gates import GateResult
+from datagen.demos.gates import GateResult, joint_divergence
 from datagen.demos.recipe import Recipe
 from datagen.sim import g1
 from datagen.sim.recorder import Contacts, EpisodeRecorder
@@ -62,8 +62,8 @@ MAX_TORQUE_RESIDUAL = 0.5  # N·m
 # joint sits load/kp from its PD target (the waist pitch 0.4-0.5 rad holding the
 # arms), and an object of a few kilograms held 0.35 m ahead adds 15-20 N·m, 0.5-0.7
 # rad more at the waist's kp of 28.5 N·m/rad. Heavy episodes are gated on the
-# divergence the grip's load does not explain (``divergence_beyond_load``), with
-# the recipe's bound; the motors' envelope stays gated by max_torque_saturation.
+# divergence the grip's load does not explain (``CarryRun.load_offset`` taken out),
+# with the recipe's bound; the motors' envelope stays gated by max_torque_saturation.
 WAIVED_GATES = ("p95_weld_error", "p95_weld_angle", "max_joint_divergence")
 
 
@@ -267,9 +267,13 @@ class CarryRun:
     wall_s: float
     physics_steps: int
     reference_t: np.ndarray  # the reference's timestamps
-    # (T, joints) rad: each step's PD offset the grip's load explains (the
-    # joint torque holding the hands' wrenches over kp; divergence_beyond_load).
-    load_offset: np.ndarray | None = None
+    # (T, joints) rad: each step's PD offset the grip's load explains: a joint
+    # holding an extra torque τ sits τ/kp further from its target under the soft
+    # PD gains, and τ is the hands' wrenches on the object through the palms'
+    # Jacobians. They span the chain from the pelvis to the palms (waist and
+    # arms): the load the legs carry through the feet stays in, so the gated
+    # divergence errs towards rejecting an episode, never towards accepting one.
+    load_offset: np.ndarray
 
 
 def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build, *,
@@ -309,7 +313,6 @@ def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build,
         load_offset = np.zeros((T, len(rig.qvel_adr)))
         m0 = env.sim.model_of(0)
         palms = m0.eq_obj1id[sc.weld_ids]
-        kp = m0.actuator_gainprm[rig.ctrl_idx, 0]
         n, end = T, "completed"
         for k in range(T):
             m, d = env.sim.model_of(0), env.sim.datas[0]
@@ -330,7 +333,7 @@ def carry_along(policy: CarryingPolicy, reference: dict[str, np.ndarray], build,
             rec.action[k] = env.applied_targets[0]
             rec.torque[k] = rig.joint_torques(d)
             wrench[k] = env.wrench_mean[0].reshape(12)
-            load_offset[k] = np.einsum("hij,hi->j", jac, env.wrench_mean[0]) / kp
+            load_offset[k] = np.einsum("hij,hi->j", jac, env.wrench_mean[0]) / rig.kp
         n = max(n, 1)
         rec.truncate(n)
         frames = rec.finish(sc, build, mass=mass)
@@ -360,23 +363,6 @@ def grip_jacobians(m: mujoco.MjModel, d: mujoco.MjData, palms: np.ndarray,
         mujoco.mj_jac(m, d, jacp, jacr, point, int(body))
         out[h, :3], out[h, 3:] = jacp[:, dofs], jacr[:, dofs]
     return out
-
-
-def divergence_beyond_load(frames: dict[str, np.ndarray], load_offset: np.ndarray
-                           ) -> np.ndarray:
-    """Per joint, Stage 1's mean |PD target − angle reached| (``gates.joint_divergence``)
-    with the part the held object's weight and inertia explain taken out: a
-    joint holding an extra torque τ sits τ/kp further from its target under the
-    soft PD gains, and ``load_offset`` (T, joints) is that τ/kp, from each
-    hand's wrench on the object through its palm's Jacobian. The Jacobian spans
-    the chain from the pelvis to the palm (waist and arms): the load the legs
-    carry through the feet is not taken out, so the figure errs towards
-    rejecting an episode, never towards accepting one."""
-    a = np.asarray(frames["action"], float)
-    q = np.asarray(frames["joint_pos"], float)
-    if len(a) < 2:
-        return np.zeros(a.shape[1])
-    return np.abs(a[:-1] - q[1:] - load_offset[:-1]).mean(axis=0)
 
 
 def _observe(rec: EpisodeRecorder, k: int, env, m: mujoco.MjModel, d: mujoco.MjData,
@@ -419,9 +405,8 @@ def heavy_gates(run: CarryRun, build, *, max_divergence: float
              GateResult("max_torque_residual", t, MAX_TORQUE_RESIDUAL,
                         t <= MAX_TORQUE_RESIDUAL)]
     fr = run.frames
-    offset = (run.load_offset if run.load_offset is not None
-              else np.zeros_like(np.asarray(fr["action"], float)))
-    beyond = divergence_beyond_load(fr, offset)
+    offset = run.load_offset
+    beyond = joint_divergence(fr, offset=offset)
     worst = int(np.argmax(beyond))
     gates.append(GateResult("max_joint_divergence_beyond_load", float(beyond[worst]),
                             max_divergence, bool(beyond[worst] <= max_divergence)))

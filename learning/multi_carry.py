@@ -3,9 +3,9 @@
 On the cpu backend a single ``CarryEnv`` holds every object's worlds
 (``objects_env``). On MuJoCo Warp, whose worlds share one model, ``MultiCarryEnv``
 puts a ``CarryEnv`` per object side by side: each object's worlds run in their own
-env (their own scene: the object's hulls, grasp welds and references), and it stacks their observations, rewards and
-dones in a fixed order, so one object-conditioned policy trains on all of them at
-once. The mass curriculum is shared: it raises every object's range together,
+env (their own scene: the object's hulls, grasp welds and references), and it
+stacks their observations, rewards and dones in a fixed order, so one
+object-conditioned policy trains on all of them at once. The mass curriculum is shared: it raises every object's range together,
 judged on the episodes of all of them.
 """
 
@@ -23,9 +23,9 @@ from learning.carry_env import (
     CarryEnv,
     CarryEnvConfig,
     MassCurriculum,
+    require_object_obs,
     split_envs,
 )
-from learning.errors import LearningError
 from learning.sim_backend import step_together
 
 
@@ -35,9 +35,6 @@ def objects_env(objects: list[tuple[str, list, object]], cfg: CarryEnvConfig, *,
     whose worlds simulate each object's scene (its state, observation, reward
     and base batched over all worlds); on MuJoCo Warp, whose worlds share one
     model, a ``MultiCarryEnv`` of one env per object."""
-    if not cfg.object_obs:
-        raise LearningError("one policy over several objects must see which object it "
-                            "holds: train it with the object descriptor (object_obs)")
     if cfg.backend == "cpu":
         return CarryEnv(None, None, cfg, device=device, objects=objects)
     return MultiCarryEnv(objects, cfg, device=device)
@@ -50,9 +47,7 @@ class MultiCarryEnv:
                  device: str = "cpu") -> None:
         """``objects``: (name, motions, build) per object; ``cfg.num_envs`` worlds are
         shared among them."""
-        if not cfg.object_obs:
-            raise LearningError("one policy over several objects must see which object it "
-                                "holds: train it with the object descriptor (object_obs)")
+        require_object_obs(cfg)
         counts = split_envs(cfg.num_envs, len(objects))
         self.cfg = cfg
         self.names = [name for name, _, _ in objects]

@@ -165,8 +165,9 @@ class NativeBackend:
         # Each thread's copy of the scenes its worlds simulate (one task uses a
         # thread's models; a copy is ~70 MB, so scenes no world of the thread
         # needs are not copied).
-        self._scene_models = [[_copy_model(m) if k in set(kind[c].tolist()) else None
-                               for k, m in enumerate(scenes)] for c in self._chunks]
+        used = [set(kind[c].tolist()) for c in self._chunks]
+        self._scene_models = [[_copy_model(m) if k in mine else None
+                               for k, m in enumerate(scenes)] for mine in used]
         self.datas = [mujoco.MjData(scenes[k]) for k in kind]
         # name -> (index, per-world values (n, ...)) of randomized fields.
         self._fields: dict[str, tuple[object, np.ndarray]] = {}

@@ -182,7 +182,7 @@ def test_grip_jacobians_are_the_finite_differences_of_the_grasp_points():
 
 
 def test_divergence_beyond_load_takes_out_only_what_the_load_explains():
-    from learning.heavy_demos import divergence_beyond_load
+    from datagen.demos.gates import joint_divergence
 
     rng = np.random.default_rng(0)
     T, J = 200, 29
@@ -192,8 +192,8 @@ def test_divergence_beyond_load_takes_out_only_what_the_load_explains():
     load[:, 12] = 0.6 + 0.1 * np.sin(np.arange(T) / 10)  # the waist under a payload
     action = np.r_[q[1:] + own + load[:-1], q[-1:]]
     frames = {"action": action, "joint_pos": q}
-    np.testing.assert_allclose(divergence_beyond_load(frames, load), own, atol=1e-12)
-    raw = divergence_beyond_load(frames, np.zeros_like(load))
+    np.testing.assert_allclose(joint_divergence(frames, offset=load), own, atol=1e-12)
+    raw = joint_divergence(frames)
     assert raw[12] == pytest.approx(0.1 + load[:-1, 12].mean())
 
 

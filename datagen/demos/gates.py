@@ -43,15 +43,21 @@ def _worst(phase: np.ndarray, values: np.ndarray, *, lowest: bool = False,
     return float(values[i]), PHASES[int(phase[i])]
 
 
-def joint_divergence(frames: dict[str, np.ndarray]) -> np.ndarray:
+def joint_divergence(frames: dict[str, np.ndarray], *, offset: np.ndarray | None = None
+                     ) -> np.ndarray:
     """Per joint (haul's order), the mean |PD target − angle reached| (rad): each
     control step's target (``action``) against the joint angle at the next frame,
-    the state that target was driving towards."""
+    the state that target was driving towards. ``offset`` (T, joints): a part of
+    each step's target − angle to take out first (heavy demonstrations take out
+    what the held object's load explains)."""
     a = np.asarray(frames["action"], float)
     q = np.asarray(frames["joint_pos"], float)
     if len(a) < 2:
         return np.zeros(a.shape[1])
-    return np.abs(a[:-1] - q[1:]).mean(axis=0)
+    gap = a[:-1] - q[1:]
+    if offset is not None:
+        gap = gap - offset[:-1]
+    return np.abs(gap).mean(axis=0)
 
 
 def evaluate(result: EpisodeResult, bounds: GateSpec, *, effort_limit: np.ndarray,
