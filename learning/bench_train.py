@@ -166,8 +166,11 @@ def interleaved_rates(bare: BareWorlds, env, runner, *, envs: int, seconds: floa
     def update_then_bare(*args, **kwargs):
         out = update(*args, **kwargs)
         now = time.perf_counter()
-        spent[0] += bare.run(now - last[0])
+        bare.run(now - last[0])
+        # The whole bare chunk, its copies of the worlds included, is the
+        # bench's own time, not the iteration's.
         last[0] = time.perf_counter()
+        spent[0] += last[0] - now
         return out
 
     runner.alg.update = update_then_bare
@@ -192,7 +195,7 @@ def close_log(runner) -> None:
 def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2,
                 iterations: int = 8, seconds: float = 3.0, backend: str = "cpu") -> dict:
     from learning.motion import load_motions, standing_motion
-    from learning.ppo import make_runner, update_with_threads
+    from learning.ppo import make_runner
     from learning.track_env import TrackEnv, track_config
     from learning.train_base import base_ppo_config
 
@@ -206,8 +209,6 @@ def bench_train(*, dataset: Path | None = None, envs: int = 64, threads: int = 2
     ppo = base_ppo_config(warm=False)
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False, device=device)
-        if backend == "cpu":
-            update_with_threads(runner, threads)
         bare, rollout, train = interleaved_rates(bare_worlds, env, runner, envs=envs,
                                                  seconds=seconds, iterations=iterations)
         close_log(runner)
@@ -239,7 +240,7 @@ def bench_carry(*, dataset: Path | list[Path] | None = None, envs: int = 32, thr
     from learning.carry_env import CarryEnv, env_config
     from learning.carry_profile import profile_iterations
     from learning.multi_carry import MultiCarryEnv, objects_env
-    from learning.ppo import PPOConfig, make_runner, update_with_threads
+    from learning.ppo import PPOConfig, make_runner
     from learning.train import object_references
 
     device = torch_device(backend)
@@ -271,8 +272,6 @@ def bench_carry(*, dataset: Path | list[Path] | None = None, envs: int = 32, thr
         with contextlib.redirect_stdout(None):
             runner = make_runner(env, ppo, Path(tmp) / "run", zero_last_layer=True,
                                  device=device)
-            if backend == "cpu":
-                update_with_threads(runner, threads)
             bare, rollout, train = interleaved_rates(bare_worlds, env, runner, envs=envs,
                                                      seconds=seconds, iterations=iterations)
             shares = profile_iterations(env, runner, iterations) if profile else None

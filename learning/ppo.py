@@ -163,9 +163,3 @@ def reset_learning_rate(runner, lr: float) -> None:
 def latest_checkpoint(run_dir: Path) -> Path | None:
     cps = sorted(run_dir.glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     return cps[-1] if cps else None
-
-
-def update_with_threads(runner, threads: int) -> None:
-    """Run PPO's updates on ``threads`` torch threads and rollouts on one
-    (see :class:`learning.runner.HaulPPO`)."""
-    runner.alg.update_threads = threads

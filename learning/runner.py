@@ -11,24 +11,23 @@ from rsl_rl.runners import OnPolicyRunner
 
 
 class HaulPPO(PPO):
-    """rsl-rl's PPO, its update on ``update_threads`` torch threads when set.
+    """rsl-rl's PPO, its update on one torch thread.
 
-    During the rollout the simulation threads own the cores and a torch pool
-    only contends with them; during the update the simulation is idle and the
-    backward passes are the whole cost (measured on 2 cores: 0.30 s an
-    iteration on two threads, 0.54 s on one). After the update torch goes back
-    to one thread for the next rollout."""
-
-    update_threads: int | None = None
+    haul runs torch's OpenMP threads passive (``OMP_WAIT_POLICY``, set by the
+    CLI: spinning threads fight the simulation threads and other runs), and
+    passive threads wake at every one of the update's small kernels. Measured
+    on 2 cores, updates alternating between one and two threads in one run:
+    the carrying policy's (256-128) 0.20 s on one thread against 0.29 s on two
+    with the machine idle, 0.22 s against 0.24 s beside another training run;
+    the tracker's (512-256-128) 0.40 s against 0.45-0.53 s."""
 
     def update(self) -> dict:
-        if self.update_threads is None:
-            return super().update()
-        torch.set_num_threads(self.update_threads)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
         try:
             return super().update()
         finally:
-            torch.set_num_threads(1)
+            torch.set_num_threads(threads)
 
 
 class HaulRunner(OnPolicyRunner):

@@ -46,7 +46,6 @@ from learning.ppo import (
     make_runner,
     reset_learning_rate,
     set_actor_trainable,
-    update_with_threads,
 )
 from learning.run_record import (
     RECORD_FILE,
@@ -472,12 +471,10 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
         ppo = dataclasses.replace(finetune_ppo(ppo, tracker_state), learning_rate=FINETUNE_LR)
     cpu = cfg.device == "cpu"
     if cpu:
-        # Simulation threads own the cores during rollouts; torch gets them for the update.
+        # The simulation threads own the cores; torch's kernels run on one (HaulPPO).
         torch.set_num_threads(1)
     runner = make_runner(env, ppo, out, zero_last_layer=(cfg.kind != "scratch" and not tuned),
                          device=cfg.device)
-    if cpu:
-        update_with_threads(runner, cfg.threads)
     if tuned and not cfg.resume:
         load_tracker_actor(runner, tracker_state)
     start = start_point(runner, env, cfg, env_cfg, prev)

@@ -38,7 +38,6 @@ from learning.ppo import (
     make_runner,
     reset_learning_rate,
     set_actor_trainable,
-    update_with_threads,
 )
 from learning.replay import learning_curves
 from learning.run_record import RECORD_FILE, RunRecord
@@ -236,8 +235,6 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     rsl_log = (out / "rsl_rl.log").open("a")
     with contextlib.redirect_stdout(rsl_log):
         runner = make_runner(env, ppo, out, zero_last_layer=False, device=device)
-    if device == "cpu":
-        update_with_threads(runner, threads)
     start_it = prev.iterations
     curve = list(prev.extra.get("curve", []))
     wall0 = prev.wall_s

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import pprint
+from unittest import mock
 
 import torch
 
@@ -64,10 +65,12 @@ def test_runner_cfg_from_mjlab_classes_keeps_every_value():
     assert defaults["optimizer"].default == "adam"
 
 
-def test_runner_leaves_checkpoints_to_haul_and_updates_on_its_threads(short_dataset,
+def test_runner_leaves_checkpoints_to_haul_and_updates_on_one_thread(short_dataset,
                                                                        tmp_path):
+    from rsl_rl.algorithms import PPO
+
     from learning.motion import load_motions
-    from learning.ppo import make_runner, update_with_threads
+    from learning.ppo import make_runner
     from learning.runner import HaulPPO
     from learning.track_env import TrackEnv, track_config
 
@@ -78,12 +81,20 @@ def test_runner_leaves_checkpoints_to_haul_and_updates_on_its_threads(short_data
     log_dir = tmp_path / "run"
     runner = make_runner(env, cfg, log_dir, zero_last_layer=False)
     assert isinstance(runner.alg, HaulPPO)
-    update_with_threads(runner, 2)
+    seen = []
+    update = PPO.update
+
+    def spy(self):
+        seen.append(torch.get_num_threads())
+        return update(self)
+
     torch.set_num_threads(2)
     try:
-        runner.learn(2)
-        # The update ran on its own thread count and handed the rollout one.
-        assert torch.get_num_threads() == 1
+        with mock.patch.object(PPO, "update", spy):
+            runner.learn(2)
+        # Each update ran on one thread and gave the caller its thread count back.
+        assert seen == [1, 1]
+        assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(1)
         env.close()
