@@ -107,3 +107,11 @@ def static_arm_load(build, frames: list[dict], *, rig_config: RigConfig | None =
         shares.append(force[:, 2])
     return ArmLoad(np.median(per_frame, axis=0), np.asarray(rig.effort_limit[ARMS], dtype=float),
                    np.median(shares, axis=0))
+
+
+def reference_arm_load(build, motion, *, frames: int = 12,
+                       rig_config: RigConfig | None = None) -> ArmLoad:
+    """``static_arm_load`` of ``build`` over ``frames`` frames spread along one
+    reference ``motion`` (a ``learning.motion.Motion``)."""
+    picks = [motion.at(int(t)) for t in np.linspace(0, motion.length - 1, frames)]
+    return static_arm_load(build, picks, rig_config=rig_config)

@@ -36,6 +36,7 @@ from datagen.sim.tracking_policy import (
     tracker_observation,
 )
 from learning import carry_terms, terms
+from learning.arm_load import reference_arm_load
 from learning.backends import make_backend
 from learning.carry_terms import RewardConfig, TerminationLimits
 from learning.descriptor import DESCRIPTOR_NAMES, build_descriptor
@@ -192,6 +193,14 @@ class CarryEnvConfig:
     # joint residuals alone cannot slow its gait down.
     command_residual: bool = False
     command_scale: tuple[float, float, float] = (0.2, 0.1, 0.3)
+    # Training only, several objects: the worlds are shared among the objects in
+    # proportion to these weights ((name, weight) pairs; objects not named weigh
+    # 1), so the kinds that fail most get more of the experience.
+    object_weights: tuple[tuple[str, float], ...] = ()
+    # Training only: each world's mass at most this share of its object's static
+    # arm limit (``learning.arm_load`` over its references' carry pose), so no
+    # world trains at a mass no policy can hold (None: the curriculum's masses).
+    arm_limit_cap: float | None = None
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -221,6 +230,11 @@ class CarryEnvConfig:
         if len(self.command_scale) != 3 or min(self.command_scale) <= 0:
             raise ValueError(f"command_scale needs three positive scales, got "
                              f"{self.command_scale}")
+        if any(not w > 0 for _, w in self.object_weights):
+            raise ValueError(f"object weights must be positive, got {self.object_weights}")
+        if self.arm_limit_cap is not None and not 0 < self.arm_limit_cap <= 1:
+            raise ValueError(f"arm_limit_cap is a share of the arm limit within (0, 1], got "
+                             f"{self.arm_limit_cap}")
         if self.num_envs < 1 or self.threads < 1 or self.episode_s <= 0:
             raise ValueError(f"num_envs, threads and episode_s must be positive, got "
                              f"{self.num_envs}, {self.threads}, {self.episode_s}")
@@ -267,13 +281,32 @@ def require_object_obs(cfg: CarryEnvConfig) -> None:
                             "holds: train it with the object descriptor (object_obs)")
 
 
-def split_envs(total: int, parts: int) -> list[int]:
-    """``total`` worlds shared as evenly as possible among ``parts`` objects."""
+def split_envs(total: int, parts: int, weights: list[float] | None = None) -> list[int]:
+    """``total`` worlds shared among ``parts`` objects in proportion to
+    ``weights`` (default: evenly), at least one each, the remainder to the
+    largest fractions (ties to the earlier object)."""
     if parts < 1 or total < parts:
         raise LearningError(f"{total} envs cannot be shared among {parts} objects: pass "
                             f"--envs {max(parts, 1)} or more")
-    base, extra = divmod(total, parts)
-    return [base + (1 if i < extra else 0) for i in range(parts)]
+    w = np.ones(parts) if weights is None else np.asarray(weights, dtype=float)
+    # One world each first, the rest by weight.
+    quota = (total - parts) * w / w.sum()
+    counts = 1 + np.floor(quota).astype(int)
+    order = sorted(range(parts), key=lambda i: (-(quota[i] - np.floor(quota[i])), i))
+    for i in order[:total - int(counts.sum())]:
+        counts[i] += 1
+    return [int(c) for c in counts]
+
+
+def object_weights(cfg: CarryEnvConfig, names: list[str]) -> list[float]:
+    """Each of ``names``' weight in ``cfg.object_weights`` (1 when not named),
+    every named object checked to be one of them."""
+    given = dict(cfg.object_weights)
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise LearningError(f"object weights name {', '.join(unknown)}, not among the "
+                            f"trained objects: {', '.join(names)}")
+    return [float(given.get(n, 1.0)) for n in names]
 
 
 class CarryEnv:
@@ -318,8 +351,8 @@ class CarryEnv:
         self.build = self.builds[0]
         vec_env_counters(self, cfg.num_envs, cfg.episode_s, cfg.seed, device)
         n = cfg.num_envs
-        self.world_object = np.repeat(np.arange(len(objects)),
-                                      split_envs(n, len(objects)))
+        self.world_object = np.repeat(np.arange(len(objects)), split_envs(
+            n, len(objects), object_weights(cfg, self.object_names)))
         if cfg.command_residual:
             self.num_actions = g1.NUM_JOINTS + 3
         self.eval_mass = eval_mass
@@ -339,6 +372,15 @@ class CarryEnv:
         self.scene = sc = self.scenes[0]
         self.rig = rig = sc.rig
         mm = rig.model
+        # Per object, the heaviest mass training draws (kg).
+        self.mass_cap = np.full(len(self.builds), np.inf)
+        if cfg.arm_limit_cap is not None:
+            for k, (b, ms) in enumerate(zip(self.builds, self.object_motions, strict=True)):
+                load = reference_arm_load(b, ms[-1], rig_config=self.rig_config)
+                self.mass_cap[k] = cfg.arm_limit_cap * load.max_mass
+                log.info("%s: training masses capped at %.2f kg (%.0f %% of its %.2f kg arm "
+                         "limit)", self.object_names[k], self.mass_cap[k],
+                         100 * cfg.arm_limit_cap, load.max_mass)
         self.arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
         # Watched bodies: the torso (anchor), the object and the hands, whose
         # poses place the welds at a reset.
@@ -465,9 +507,11 @@ class CarryEnv:
             mi = motion_ids
         if starts is not None:
             st = starts
-        if masses is None:
-            masses = (np.full(len(ids), self.eval_mass) if self.eval_mass is not None
-                      else self.curriculum.sample(self.rng, len(ids)))
+        if masses is None and self.eval_mass is not None:
+            masses = np.full(len(ids), self.eval_mass)
+        elif masses is None:
+            masses = np.minimum(self.curriculum.sample(self.rng, len(ids)),
+                                self.mass_cap[self.world_object[ids]])
         true = np.asarray(masses, dtype=float)
         if self.cfg.object_obs and self.cfg.randomize and self.eval_mass is None:
             true = true * self.rng.uniform(1 - self.cfg.mass_noise, 1 + self.cfg.mass_noise,

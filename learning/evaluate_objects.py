@@ -15,9 +15,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
-from learning.arm_load import static_arm_load
+from learning.arm_load import reference_arm_load
 from learning.descriptor import build_descriptor, static_grip_load
 from learning.evaluate import as_json, ends_table, evaluate, figure, strip, table
 from learning.grasp import GripStrength
@@ -39,9 +37,7 @@ def arm_limits(build, datasets: list[Path], masses: list[float]) -> tuple[dict[s
     says why; and that heaviest mass."""
     from learning.motion import load_motions
 
-    mo = load_motions(datasets[0])[-1]
-    frames = [mo.at(int(t)) for t in np.linspace(0, mo.length - 1, 12)]
-    load = static_arm_load(build, frames)
+    load = reference_arm_load(build, load_motions(datasets[0])[-1])
     return {str(m): load.explain(m) for m in masses if m > load.max_mass}, load.max_mass
 
 

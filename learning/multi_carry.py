@@ -23,6 +23,7 @@ from learning.carry_env import (
     CarryEnv,
     CarryEnvConfig,
     MassCurriculum,
+    object_weights,
     require_object_obs,
     split_envs,
 )
@@ -48,13 +49,15 @@ class MultiCarryEnv:
         """``objects``: (name, motions, build) per object; ``cfg.num_envs`` worlds are
         shared among them."""
         require_object_obs(cfg)
-        counts = split_envs(cfg.num_envs, len(objects))
+        counts = split_envs(cfg.num_envs, len(objects),
+                            object_weights(cfg, [name for name, _, _ in objects]))
         self.cfg = cfg
         self.names = [name for name, _, _ in objects]
         self.curriculum = MassCurriculum(cfg.curriculum)
         self.envs: list[CarryEnv] = []
         for i, ((_, motions, build), n) in enumerate(zip(objects, counts, strict=True)):
-            sub_cfg = dataclasses.replace(cfg, num_envs=n, seed=cfg.seed + 1000 * i)
+            sub_cfg = dataclasses.replace(cfg, num_envs=n, seed=cfg.seed + 1000 * i,
+                                          object_weights=())
             sub = CarryEnv(motions, build, sub_cfg, device=device)
             sub.curriculum = self.curriculum
             self.envs.append(sub)

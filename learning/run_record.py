@@ -228,6 +228,14 @@ class RunRecord:
         if was_bound != cfg.max_path_error:
             changes.append({"iteration": at, "change": f"resumed with max_path_error "
                                                         f"{was_bound} -> {cfg.max_path_error} m"})
+        was_weights = [tuple(p) for p in self.setting(None, "object_weights") or ()]
+        if was_weights != [tuple(p) for p in cfg.object_weights]:
+            changes.append({"iteration": at, "change": "resumed with object weights "
+                            f"{dict(was_weights) or 'even'} -> {dict(cfg.object_weights) or 'even'}"})
+        was_cap = self.setting(None, "arm_limit_cap")
+        if was_cap != cfg.arm_limit_cap:
+            changes.append({"iteration": at, "change": f"resumed with arm_limit_cap {was_cap} "
+                                                        f"-> {cfg.arm_limit_cap}"})
         for section, key in (("reward", "grip_load"), ("reward", "anchor_pos_weight"),
                              ("curriculum", "max_failure"), ("curriculum", "replay")):
             was = self.setting(section, key)

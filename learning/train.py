@@ -255,6 +255,8 @@ class KeptSettings:
     grip_penalty: float | None = None
     anchor_pos_weight: float | None = None
     max_path_error: float | None = None  # m; None also means no bound on a new run
+    object_weights: tuple[tuple[str, float], ...] | None = None  # world shares by object
+    arm_limit_cap: float | None = None  # training masses ≤ this share of the arm limit
 
 
 @dataclass(frozen=True)
@@ -393,6 +395,11 @@ def carry_config(cfg: TrainConfig, prev: RunRecord, base: str) -> CarryEnvConfig
                                                    k.anchor_pos_weight,
                                                    RewardConfig.anchor_pos_weight)},
             max_path_error=bound,
+            object_weights=(k.object_weights if k.object_weights is not None else
+                            tuple((str(n), float(w)) for n, w in
+                                  prev.setting(None, "object_weights") or ())),
+            arm_limit_cap=(k.arm_limit_cap if k.arm_limit_cap is not None
+                           else prev.setting(None, "arm_limit_cap")),
             **{**asked, **recorded}))
     except ValueError as exc:
         raise TrainError(str(exc)) from None

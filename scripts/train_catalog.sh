@@ -4,6 +4,9 @@
 # the last two of each), made once. Training runs in the background and resumes
 # where it stopped: run this script again after an interruption. The torso's path
 # reward weighs 2 from iteration 2,890 (0.5 before; the run's schedule records it).
+# From iteration 9,370 the worlds lean to the kinds that failed most at 5 kg (the
+# frame 7 and the tube 10 of 42, the others 5) and no world trains past 90 % of
+# its object's static arm limit (only the pipe's, 4.9 kg, binds: 4.4 kg).
 #   bash scripts/train_catalog.sh [ITERATIONS]   (default 10000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,4 +18,5 @@ resume=()
 exec uv run haul train residual "${CATALOG_DATA[@]}" --object-obs --command-residual \
   --envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8 \
   --grip-penalty 1 --anchor-pos-weight 2 --curriculum-failure 0.5 --max-path-error 1.0 \
+  --object-weight scaffold_frame=1.5 --object-weight scaffold_tube=2 --arm-limit-cap 0.9 \
   --iterations "${1:-10000}" --out "$RUN" "${resume[@]}"

@@ -173,6 +173,50 @@ def test_one_env_over_two_objects_matches_an_env_per_object(frame_dataset3, tube
         env.close()
 
 
+def test_worlds_are_shared_by_weight_and_training_masses_capped_at_the_arm_limit(
+        frame_dataset3, tube_dataset3):
+    from learning.arm_load import reference_arm_load
+    from learning.carry_env import CarryEnv, env_config, split_envs
+    from learning.errors import LearningError
+    from learning.train import object_references
+
+    assert split_envs(42, 7) == [6] * 7
+    assert split_envs(10, 3, [1, 1, 2]) == [3, 3, 4]
+    assert split_envs(10, 3, [1, 2, 5]) == [2, 3, 5]
+    assert split_envs(3, 3, [1, 1, 100]) == [1, 1, 1]
+    for total, w in ((42, [8, 8, 6, 6, 5, 5, 4]), (17, [0.3, 2.5, 1.0]), (5, [1, 2])):
+        counts = split_envs(total, len(w), w)
+        assert sum(counts) == total and min(counts) >= 1
+        # Proportional up to one world per object, beyond the one each is given.
+        share = 1 + (total - len(w)) * np.asarray(w) / sum(w)
+        assert np.all(np.abs(np.asarray(counts) - share) < 1)
+    with pytest.raises(ValueError, match="positive"):
+        env_config(object_weights=(("scaffold_tube", 0.0),))
+    with pytest.raises(ValueError, match="arm_limit_cap"):
+        env_config(arm_limit_cap=1.5)
+    refs = object_references([frame_dataset3, tube_dataset3])
+    objects = [(r.name, r.motions, r.build) for r in refs]
+    with pytest.raises(LearningError, match="ladder.*scaffold_frame, scaffold_tube"):
+        CarryEnv(None, None, env_config(num_envs=4, object_obs=True,
+                                        object_weights=(("ladder", 2.0),)), objects=objects)
+    cfg = env_config(num_envs=8, threads=1, object_obs=True, arm_limit_cap=0.5,
+                     object_weights=(("scaffold_tube", 3.0),),
+                     curriculum={"target_mass": 30.0, "start": 20.0})
+    env = CarryEnv(None, None, cfg, objects=objects)
+    try:
+        assert env.object_of_world() == ["scaffold_frame"] * 3 + ["scaffold_tube"] * 5
+        limits = [reference_arm_load(r.build, r.motions[-1]).max_mass for r in refs]
+        np.testing.assert_allclose(env.mass_cap, 0.5 * np.asarray(limits))
+        # The curriculum asks for 20-21 kg, past both arms' limits: every world
+        # trains at its own object's cap (its true mass within the mass noise).
+        np.testing.assert_allclose(env.nominal_mass, env.mass_cap[env.world_object])
+        assert np.all(np.abs(env.mass / env.nominal_mass - 1) <= cfg.mass_noise)
+        env._reset(np.arange(8), masses=np.full(8, 2.0))
+        assert np.all(env.nominal_mass == 2.0)  # asked masses are not capped
+    finally:
+        env.close()
+
+
 def _cli(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "datagen.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
@@ -196,10 +240,19 @@ def test_tiny_multi_object_run_trains_resumes_and_evaluates(frame_dataset3, tube
              "--iterations", "1", "--threads", "1", "--out", str(run))
     assert r.returncode == 0, r.stderr[-3000:]
     r = _cli("train", "residual", *data, "--iterations", "1", "--envs", "4", "--threads", "1",
-             "--out", str(run), "--resume")
+             "--out", str(run), "--resume", "--object-weight", "scaffold_tube=3",
+             "--arm-limit-cap", "0.9")
     assert r.returncode == 0, r.stderr[-3000:]
     rec = json.loads((run / "haul_run.json").read_text())
+    assert rec["env_config"]["object_weights"] == [["scaffold_tube", 3.0]]
+    assert [c["change"] for c in rec["schedule_changes"]] == [
+        "resumed with object weights even -> {'scaffold_tube': 3.0}",
+        "resumed with arm_limit_cap None -> 0.9"]
+    r = _cli("train", "residual", *data, "--iterations", "1", "--envs", "4", "--threads", "1",
+             "--out", str(tmp_path / "bad"), "--object-obs", "--object-weight", "tube")
+    assert r.returncode == 2 and "NAME=W" in r.stderr
     assert rec["iterations"] == 2 and rec["env_config"]["object_obs"] is True
+    assert rec["env_config"]["arm_limit_cap"] == 0.9
     assert rec["env_config"]["command_residual"] is True
     assert [o["name"] for o in rec["objects"]] == ["scaffold_frame", "scaffold_tube"]
     out = tmp_path / "eval"

@@ -59,6 +59,14 @@ def register(sub, rig_sub) -> None:
                    help="residual/scratch/finetune: end a training episode (a failure) when "
                    "the torso is farther than this from the reference's (default: no bound; "
                    "evaluation never applies it; a resumed run keeps its own)")
+    t.add_argument("--object-weight", action="append", metavar="NAME=W",
+                   help="residual/scratch/finetune, several objects: share the worlds in "
+                   "proportion to these weights (repeat it; objects not named weigh 1; a "
+                   "resumed run keeps its own)")
+    t.add_argument("--arm-limit-cap", type=float, metavar="SHARE",
+                   help="residual/scratch/finetune: train each object at most at this share "
+                   "of its static arm limit (haul eval's 'beyond the arms' mass; default: no "
+                   "cap; a resumed run keeps its own)")
     t.add_argument("--path-boost", type=float, metavar="M_S",
                    help="locomotion prior: largest correction of its velocity command "
                    "toward the reference path (default 0.3 m/s, Stage 1's; a run keeps "
@@ -238,7 +246,27 @@ def train_config(args: argparse.Namespace, out: Path):
                           curriculum_failure=args.curriculum_failure,
                           episode_s=args.episode_s, grip_penalty=args.grip_penalty,
                           anchor_pos_weight=args.anchor_pos_weight,
-                          max_path_error=args.max_path_error))
+                          max_path_error=args.max_path_error,
+                          object_weights=_object_weights(args.object_weight),
+                          arm_limit_cap=args.arm_limit_cap))
+
+
+def _object_weights(items: list[str] | None) -> tuple[tuple[str, float], ...] | None:
+    """``--object-weight NAME=W`` options as (name, weight) pairs (None: not asked)."""
+    if items is None:
+        return None
+    out = []
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            weight = float(value)
+        except ValueError:
+            weight = float("nan")
+        if not sep or not name or not weight > 0:
+            raise CliError(f"--object-weight {item!r}: give NAME=W with a positive weight W, "
+                           "e.g. scaffold_tube=2")
+        out.append((name, weight))
+    return tuple(out)
 
 
 def _train_base(args: argparse.Namespace, out: Path) -> int:
