@@ -275,8 +275,10 @@ def recorded_overrides(env_config: dict) -> dict:
 
 
 def require_object_obs(cfg: CarryEnvConfig) -> None:
-    """Refuse one policy over several objects that cannot tell them apart."""
-    if not cfg.object_obs:
+    """Refuse one policy over several objects that cannot tell them apart, but
+    for the blind fine-tuning baseline (``observe_object`` False), which by
+    design sees no object and is trained on the mix to show what that costs."""
+    if not cfg.object_obs and cfg.observe_object:
         raise LearningError("one policy over several objects must see which object it "
                             "holds: train it with the object descriptor (object_obs)")
 

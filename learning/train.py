@@ -453,10 +453,11 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     refs = object_references(cfg.datasets, only=cfg.only_object)
     base = run_base(cfg, prev)
     env_cfg = carry_config(cfg, prev, base)
-    if len(refs) > 1 and not env_cfg.object_obs:
+    if len(refs) > 1 and not env_cfg.object_obs and env_cfg.observe_object:
         raise TrainError(f"the datasets hold {len(refs)} objects ({', '.join(r.name for r in refs)})"
                          ": one policy over several objects needs --object-obs, or pick one "
-                         "with --object")
+                         "with --object (only the blind baseline, haul train finetune, may "
+                         "train on several without it)")
     out.mkdir(parents=True, exist_ok=True)
     if len(refs) > 1:
         from learning.multi_carry import objects_env

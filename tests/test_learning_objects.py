@@ -196,6 +196,13 @@ def test_worlds_are_shared_by_weight_and_training_masses_capped_at_the_arm_limit
         env_config(arm_limit_cap=1.5)
     refs = object_references([frame_dataset3, tube_dataset3])
     objects = [(r.name, r.motions, r.build) for r in refs]
+    with pytest.raises(LearningError, match="object descriptor"):
+        CarryEnv(None, None, env_config(num_envs=2), objects=objects)
+    # The blind fine-tuning baseline trains on the mix without telling objects apart.
+    blind = CarryEnv(None, None, env_config(num_envs=2, threads=1, observe_object=False),
+                     objects=objects)
+    assert blind.object_of_world() == ["scaffold_frame", "scaffold_tube"]
+    blind.close()
     with pytest.raises(LearningError, match="ladder.*scaffold_frame, scaffold_tube"):
         CarryEnv(None, None, env_config(num_envs=4, object_obs=True,
                                         object_weights=(("ladder", 2.0),)), objects=objects)
