@@ -205,3 +205,24 @@ def test_a_resume_on_regenerated_references_records_their_new_fingerprints(tmp_p
         {"iteration": 600, "change": f"resumed on changed references: refs_frame {old} -> {new}"}]
     # A new run has nothing to compare with.
     assert RunRecord(kind="residual").reference_changes(now) == []
+
+
+def test_the_catalog_baselines_share_one_budget_and_differ_only_in_what_they_are():
+    """The three runs behind the equal-budget table: same env-steps, references,
+    rewards, curriculum and randomization; they differ in the policy's kind, its
+    observation of the object, and the command residual only a residual has."""
+    records = {k: RunRecord.load(CHECKPOINTS / "catalog_baselines_500" / k / "haul_run.json")
+               for k in ("residual", "scratch", "finetune")}
+    assert {r.env_steps for r in records.values()} == {1_008_000}
+    assert {k: r.kind for k, r in records.items()} == {"residual": "residual",
+                                                       "scratch": "scratch",
+                                                       "finetune": "finetune"}
+    own = {"residual", "object_obs", "observe_object", "command_residual"}
+    shared = [{k: v for k, v in r.env_config.items() if k not in own} for r in records.values()]
+    assert shared[0] == shared[1] == shared[2]
+    assert shared[0]["object_weights"] == [["scaffold_frame", 1.5], ["scaffold_tube", 2.0]]
+    res, scr, blind = records.values()
+    assert res.env_config["object_obs"] and res.env_config["residual"]
+    assert scr.env_config["object_obs"] and not scr.env_config["residual"]
+    assert not blind.env_config["object_obs"] and not blind.env_config["observe_object"]
+    assert res.extra["references"] == scr.extra["references"] == blind.extra["references"]
