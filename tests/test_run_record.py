@@ -155,7 +155,7 @@ def test_the_train_command_line_becomes_a_train_config():
 
 
 @pytest.mark.parametrize("iterations, env_steps", [(3880, 7_822_080), (5510, 11_108_160),
-                                                   (8610, 17_357_760)])
+                                                   (8610, 17_357_760), (10340, 20_845_440)])
 def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_steps):
     folder = CHECKPOINTS / f"residual_catalog_{iterations}"
     for record in (RunRecord.load(folder),
@@ -175,6 +175,13 @@ def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_s
             # The frame's references were made again in its planned carry pose.
             change = next(c for c in record.schedule_changes if c["iteration"] == 6030)
             assert "refs_scaffold_frame ca3f7b117daa643f" in change["change"]
+        if iterations > 9370:
+            # The worlds leant to the frame and the tube, the pipe capped under its limit.
+            assert record.env_config["object_weights"] == [["scaffold_frame", 1.5],
+                                                           ["scaffold_tube", 2.0]]
+            assert record.env_config["arm_limit_cap"] == 0.9
+            assert {"iteration": 9370, "change": "resumed with arm_limit_cap None -> 0.9"} \
+                in record.schedule_changes
 
 
 def test_a_resume_on_regenerated_references_records_their_new_fingerprints(tmp_path):
