@@ -274,11 +274,18 @@ def recorded_overrides(env_config: dict) -> dict:
     return out
 
 
+def may_train_on_several_objects(cfg: CarryEnvConfig) -> bool:
+    """Whether one policy of ``cfg`` may train over several objects: it sees
+    which object it holds (the descriptor), or it is the blind fine-tuning
+    baseline (``observe_object`` False), which by design sees no object and is
+    trained on the mix to show what that costs."""
+    return cfg.object_obs or not cfg.observe_object
+
+
 def require_object_obs(cfg: CarryEnvConfig) -> None:
-    """Refuse one policy over several objects that cannot tell them apart, but
-    for the blind fine-tuning baseline (``observe_object`` False), which by
-    design sees no object and is trained on the mix to show what that costs."""
-    if not cfg.object_obs and cfg.observe_object:
+    """Refuse one policy over several objects that cannot tell them apart
+    (``may_train_on_several_objects``)."""
+    if not may_train_on_several_objects(cfg):
         raise LearningError("one policy over several objects must see which object it "
                             "holds: train it with the object descriptor (object_obs)")
 

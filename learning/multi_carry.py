@@ -5,8 +5,9 @@ On the cpu backend a single ``CarryEnv`` holds every object's worlds
 puts a ``CarryEnv`` per object side by side: each object's worlds run in their own
 env (their own scene: the object's hulls, grasp welds and references), and it
 stacks their observations, rewards and dones in a fixed order, so one
-object-conditioned policy trains on all of them at once. The mass curriculum is shared: it raises every object's range together,
-judged on the episodes of all of them.
+object-conditioned policy trains on all of them at once. The mass curriculum is
+shared: it raises every object's range together, judged on the episodes of all
+of them.
 """
 
 from __future__ import annotations

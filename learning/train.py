@@ -35,6 +35,7 @@ from learning.carry_env import (
     CurriculumConfig,
     RewardConfig,
     env_config,
+    may_train_on_several_objects,
     recorded_overrides,
     residual_scale,
 )
@@ -453,7 +454,7 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     refs = object_references(cfg.datasets, only=cfg.only_object)
     base = run_base(cfg, prev)
     env_cfg = carry_config(cfg, prev, base)
-    if len(refs) > 1 and not env_cfg.object_obs and env_cfg.observe_object:
+    if len(refs) > 1 and not may_train_on_several_objects(env_cfg):
         raise TrainError(f"the datasets hold {len(refs)} objects ({', '.join(r.name for r in refs)})"
                          ": one policy over several objects needs --object-obs, or pick one "
                          "with --object (only the blind baseline, haul train finetune, may "

@@ -16,7 +16,4 @@ catalog_refs refs 0 6
 resume=()
 [ -f "$RUN/haul_run.json" ] && resume=(--resume)
 exec uv run haul train residual "${CATALOG_DATA[@]}" --object-obs --command-residual \
-  --envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8 \
-  --grip-penalty 1 --anchor-pos-weight 2 --curriculum-failure 0.5 --max-path-error 1.0 \
-  --object-weight scaffold_frame=1.5 --object-weight scaffold_tube=2 --arm-limit-cap 0.9 \
-  --iterations "${1:-10000}" --out "$RUN" "${resume[@]}"
+  "${CATALOG_TRAIN[@]}" --iterations "${1:-10000}" --out "$RUN" "${resume[@]}"

@@ -10,9 +10,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/catalog_refs.sh
 catalog_refs refs 0 6
-COMMON=(--envs 42 --threads 2 --mass-target 5 --episode-s 30 --path-boost 0.8
-  --grip-penalty 1 --anchor-pos-weight 2 --curriculum-failure 0.5 --max-path-error 1.0
-  --object-weight scaffold_frame=1.5 --object-weight scaffold_tube=2 --arm-limit-cap 0.9)
 for kind in residual scratch finetune; do
   case $kind in
     residual) flags=(--object-obs --command-residual) ;;
@@ -25,6 +22,6 @@ for kind in residual scratch finetune; do
     "$run/haul_run.json" 2>/dev/null || echo 0)
   left=$(( ${1:-500} - done_its ))
   [ "$left" -gt 0 ] || continue
-  uv run haul train "$kind" "${CATALOG_DATA[@]}" "${COMMON[@]}" "${flags[@]}" \
+  uv run haul train "$kind" "${CATALOG_DATA[@]}" "${CATALOG_TRAIN[@]}" "${flags[@]}" \
     --iterations "$left" --out "$run" "${resume[@]}"
 done
