@@ -6,7 +6,9 @@
 # reward weighs 2 from iteration 2,890 (0.5 before; the run's schedule records it).
 # From iteration 9,370 the worlds lean to the kinds that failed most at 5 kg (the
 # frame 7 and the tube 10 of 42, the others 5) and no world trains past 90 % of
-# its object's static arm limit (only the pipe's, 4.9 kg, binds: 4.4 kg).
+# its object's static arm limit (only the pipe's, 4.9 kg, binds: 4.4 kg). From
+# iteration 10,690 training episodes last up to 90 s (30 s before): the test's
+# off-path trials were all over 60 s long, a drift 30-s episodes never reach.
 #   bash scripts/train_catalog.sh [ITERATIONS]   (default 10000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,4 +18,4 @@ catalog_refs refs 0 6
 resume=()
 [ -f "$RUN/haul_run.json" ] && resume=(--resume)
 exec uv run haul train residual "${CATALOG_DATA[@]}" --object-obs --command-residual \
-  "${CATALOG_TRAIN[@]}" --iterations "${1:-10000}" --out "$RUN" "${resume[@]}"
+  "${CATALOG_TRAIN[@]}" --episode-s 90 --iterations "${1:-10000}" --out "$RUN" "${resume[@]}"
