@@ -155,7 +155,8 @@ def test_the_train_command_line_becomes_a_train_config():
 
 
 @pytest.mark.parametrize("iterations, env_steps", [(3880, 7_822_080), (5510, 11_108_160),
-                                                   (8610, 17_357_760), (10340, 20_845_440)])
+                                                   (8610, 17_357_760), (10340, 20_845_440),
+                                                   (13000, 26_208_000)])
 def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_steps):
     folder = CHECKPOINTS / f"residual_catalog_{iterations}"
     for record in (RunRecord.load(folder),
@@ -182,6 +183,14 @@ def test_the_catalog_record_names_its_objects_and_its_schedule(iterations, env_s
             assert record.env_config["arm_limit_cap"] == 0.9
             assert {"iteration": 9370, "change": "resumed with arm_limit_cap None -> 0.9"} \
                 in record.schedule_changes
+        if iterations > 10690:
+            # Training episodes of up to 90 s, long enough to drift off the path.
+            assert record.env_config["episode_s"] == 90.0
+            assert {"iteration": 10690,
+                    "change": "resumed with training episodes of 90.0 s (were 30.0 s)"} \
+                in record.schedule_changes
+        else:
+            assert record.env_config["episode_s"] == 30.0
 
 
 def test_a_resume_on_regenerated_references_records_their_new_fingerprints(tmp_path):
