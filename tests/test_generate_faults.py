@@ -77,6 +77,8 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
     return r.returncode == 0
 
 
+# Slow (80 s): .ci/run runs it after the default suite.
+@pytest.mark.slow
 def test_full_disk_stops_in_one_sentence_and_resumes(short_recipe_text, short_dataset,
                                                       tmp_path):
     disk = tmp_path / "disk"

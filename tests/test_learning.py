@@ -546,6 +546,8 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path
     assert r.returncode != 0 and "not evaluated at 4" in r.stderr
 
 
+# Slow (50 s): .ci/run runs it after the default suite.
+@pytest.mark.slow
 def test_tiny_tracker_finetune_trains_and_evaluates(frame_dataset3, tmp_path):
     """haul train finetune on a tracker base fine-tunes the tracker's own network
     (163 observations, 512-256-128), critic warm-up first, and haul eval runs it."""
