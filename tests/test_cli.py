@@ -68,6 +68,9 @@ def test_bench_datagen_reports_ratios():
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads(r.stdout)
     assert doc["loop_cost_vs_bare"] > 1.0 and doc["loop_cost_vs_own_physics"] > 1.0
+    rounds = doc["loop_cost_vs_bare_rounds"]
+    assert len(rounds) == 5 and rounds == sorted(rounds)
+    assert doc["loop_cost_vs_bare"] == pytest.approx(rounds[2])
     assert doc["speedup_2_workers"] > 0 and doc["speedup_2_workers_with_startup"] > 0
     assert 0.5 < doc["bare_physics_speedup_2_processes"] < 2.5
     assert doc["startup_s_1_worker"] > 0 and doc["startup_s_2_workers"] > 0

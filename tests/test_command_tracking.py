@@ -42,3 +42,28 @@ def test_locomotion_prior_and_carry_config_take_the_path_bound():
     assert CarryEnvConfig().path_boost == TrackerGains().max_pos_boost
     with pytest.raises(ValueError, match="path_boost"):
         CarryEnvConfig(path_boost=3.0)
+
+
+@pytest.mark.parametrize("path", ["velocity", "path", "path_without_root"])
+def test_one_env_path_follows_the_batched_law(path):
+    # One env runs in Python floats, several in arrays: over a random sequence
+    # that starts, stops, turns and strays from its path, the two agree.
+    rng = np.random.default_rng(5)
+    one, many = CommandTracker(1, dt=0.02), CommandTracker(3, dt=0.02)
+    for k in range(400):
+        desired = rng.normal(0, 0.3, 3) * (k % 100 > 30)
+        q = rng.normal(0, 1, 4)
+        q /= np.linalg.norm(q)
+        vel = rng.normal(0, 0.3, 3)
+        kw = {}
+        if path != "velocity":
+            kw["ref_pose"] = rng.normal(0, 1, 3) * (0.01 if k % 50 > 40 else 1.0)
+            if path == "path":
+                kw["root_pos"] = np.append(rng.normal(0, 0.02, 2), 0.8)
+        batch = {key: np.tile(v, (3, 1)) for key, v in kw.items()}
+        a = one.command(desired[None], q[None], vel[None], **{k_: v[None] for k_, v in kw.items()})
+        b = many.command(np.tile(desired, (3, 1)), np.tile(q, (3, 1)), np.tile(vel, (3, 1)),
+                         **batch)
+        np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(one.boost[0], many.boost[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(one.v_filt[0], many.v_filt[0], rtol=0, atol=1e-12)

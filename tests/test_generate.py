@@ -132,6 +132,27 @@ def test_same_seed_same_frames(short_recipe_text, tmp_path):
         np.testing.assert_array_equal(np.stack(da[col]), np.stack(db[col]))
 
 
+def test_an_episode_steps_alike_in_a_fresh_worker_and_after_another(short_recipe_text):
+    # A worker reuses its last episode's compiled scene; the episode must step
+    # exactly as it would in a fresh worker, or a dataset would depend on how
+    # its attempts fell to the workers.
+    from datagen.demos.episode import EpisodeRunner, plan_episode
+    from datagen.demos.generate import _build_for
+
+    recipe = parse_recipe(short_recipe_text, name="short")
+
+    def frames(runner: EpisodeRunner, attempt: int) -> dict:
+        state = {"recipe": recipe, "builds": {}}
+        ep, build = plan_episode(recipe, attempt, lambda p: _build_for(state, p))
+        return runner.run(ep, build).frames
+
+    warm = EpisodeRunner(recipe)
+    frames(warm, 0)
+    after, fresh = frames(warm, 1), frames(EpisodeRunner(recipe), 1)
+    for col in ("joint_pos", "action", "object_pose", "support_margin"):
+        np.testing.assert_array_equal(after[col], fresh[col], err_msg=col)
+
+
 def test_overrides_reach_the_workers(short_recipe_text, tmp_path):
     import dataclasses
 

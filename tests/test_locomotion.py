@@ -58,6 +58,21 @@ def test_phase_held_at_pi_when_standing():
     np.testing.assert_allclose(pol.phase[1, 1] - pol.phase[1, 0], -np.pi, atol=1e-9)
 
 
+def test_one_env_gait_phase_follows_the_batched_one():
+    # A single env advances its phase in Python floats, several in arrays:
+    # through starts, stops and turns the two agree.
+    rng = np.random.default_rng(2)
+    one, many = LocomotionPolicy(num_envs=1), LocomotionPolicy(num_envs=3)
+    for k in range(300):
+        cmd = rng.uniform(-0.5, 0.5, 3) * (k % 60 > 20)
+        one.set_command(cmd[None])
+        many.set_command(np.tile(cmd, (3, 1)))
+        one._update_phase()
+        many._update_phase()
+        np.testing.assert_allclose(one.phase[0], many.phase[0], rtol=0, atol=1e-12)
+        assert one.standing[0] == many.standing[0]
+
+
 def test_arm_mask_removes_arm_state():
     masked = LocomotionPolicy(num_envs=1, arm_mask=True)
     plain = LocomotionPolicy(num_envs=1, arm_mask=False)

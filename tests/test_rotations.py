@@ -148,6 +148,8 @@ def test_euler_angles_match_scipy(q):
     np.testing.assert_allclose(rot.quat_to_euler_xyz(back)[keep], want[keep], atol=1e-9)
     single = rot.euler_xyz_to_quat(want[5])
     np.testing.assert_allclose(single, back[5], atol=1e-15)
+    # One quaternion takes the scalar path; it agrees with the batched one.
+    np.testing.assert_allclose([rot.yaw_of(r) for r in q[:50]], rot.yaw_of(q[:50]), atol=1e-15)
 
 
 def test_yaw_quat_and_heading_quat(q):

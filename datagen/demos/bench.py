@@ -35,6 +35,10 @@ speed_scale = [1.0, 1.0]
 """
 
 
+#: Rounds of (bare physics, one episode loop) behind ``loop_cost_vs_bare``.
+LOOP_ROUNDS = 5
+
+
 def _bare_rate(model: mujoco.MjModel, qpos, ctrl, steps: int) -> float:
     """mj_step calls per second of ``model`` from ``qpos`` held at ``ctrl``, in this
     process."""
@@ -83,11 +87,20 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
                         object_quat=(1, 0, 0, 0))
     d = mujoco.MjData(scene.rig.model)
     scene.rig.reset(d)
-    bare = _bare_rate(scene.rig.model, d.qpos, d.ctrl, 4000)
+    # Rounds of bare physics, each followed by the episode loop: a machine
+    # whose speed comes and goes (this one's bare rate has ranged over 1.5x
+    # from one half-second to the next) weighs on both sides of each round's
+    # ratio alike, and the median round is the figure.
+    rounds = []
+    for _ in range(LOOP_ROUNDS):
+        bare_r = _bare_rate(scene.rig.model, d.qpos, d.ctrl, 4000)
+        res = runner.run(ep, build)
+        rounds.append((bare_r, res.physics_steps / res.wall_s, res))
+    order = sorted(range(LOOP_ROUNDS), key=lambda i: rounds[i][0] / rounds[i][1])
+    bare, loop, res = rounds[order[LOOP_ROUNDS // 2]]
+    costs = sorted(b / lp for b, lp, _ in rounds)
     ceiling = parallel_ceiling(scene.rig.model, d.qpos.copy(), d.ctrl.copy(), workers=workers,
                                one=bare)
-    res = runner.run(ep, build)
-    loop = res.physics_steps / res.wall_s
     breakdown = None
     if profile:
         from datagen.demos.profile import profile_call
@@ -110,6 +123,7 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
         "bare_mj_step_per_s": bare,
         "loop_physics_steps_per_s": loop,
         "loop_cost_vs_bare": bare / loop,
+        "loop_cost_vs_bare_rounds": costs,
         "episode_physics_steps_per_s": res.physics_steps / res.physics_wall_s,
         "loop_cost_vs_own_physics": res.wall_s / res.physics_wall_s,
         "frames_per_s_one_core": frames / res.wall_s,
@@ -136,7 +150,9 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
         f"generate_real_time_factor_{workers}_workers": runs[workers].sim_s
         / runs[workers].wall_s,
         "note": "bare: mj_step of the bench scene standing; own physics: the loop's own "
-                "mj_step calls (walking, welded). generate: default-recipe episodes; "
+                "mj_step calls (walking, welded); loop_cost_vs_bare is the median of "
+                f"{LOOP_ROUNDS} rounds of bare physics then the loop (every round's in "
+                "loop_cost_vs_bare_rounds). generate: default-recipe episodes; "
                 "speedup excludes each run's start-up (until its first worker began its "
                 "first attempt: process start, imports, runner, object build), reported "
                 "as startup_s; walls include checkpoints, not the final aggregation. "

@@ -347,6 +347,10 @@ class Schedule:
         return k + 1 + int(later[0]) if len(later) else len(self)
 
 
+#: Where every episode's scene is compiled with its object (world m).
+_COMPILE_POS = (0.0, 0.0, 1.0)
+
+
 def _T(p, q) -> np.ndarray:
     return pose_matrix(p, q)
 
@@ -603,7 +607,7 @@ class EpisodeRunner:
         else:
             hp, hq = _heading_pose(*ep.reference.pose[0])
             obj_pos, obj_quat = _compose(hp, hq, ep.carry_pos, ep.carry_quat)
-        scene = self._scene_for(ep, build, obj_pos, obj_quat)
+        scene = self._scene_for(ep, build)
         rig = scene.rig
         m = rig.model
         d = mujoco.MjData(m)
@@ -627,21 +631,25 @@ class EpisodeRunner:
         sim.ik.set_posture(d.qpos.copy())
         return sim
 
-    def _scene_for(self, ep: EpisodePlan, build, obj_pos: np.ndarray,
-                   obj_quat: np.ndarray) -> Scene:
+    def _scene_for(self, ep: EpisodePlan, build) -> Scene:
         """The episode's scene. Compiling one costs about 0.1 s, so the last
         episode's is used again when it has the same object build and racks:
-        its floor friction is set anew and its hand welds' data restored (the
-        object's start pose is the episode's qpos; a free body's model pose is
-        only a default for it)."""
+        its floor friction is set anew and its hand welds' data restored.
+
+        The object is compiled at one pose for every episode (its start pose
+        is the episode's qpos): the compiler derives constants from the model
+        pose (the constraint solver's inverse weights among them), so a scene
+        compiled at each episode's own pose would step an episode differently
+        in a fresh worker than after another episode, and a dataset would
+        depend on which worker ran what."""
         key = (build.build_hash, json.dumps([st.to_dict() for st in ep.stands]))
         if self._scene is not None and self._scene[0] == key:
             _, scene, eq_data = self._scene
             scene.rig.model.eq_data[:] = eq_data
             scene.rig.set_floor_friction(ep.floor_friction)
             return scene
-        scene = build_scene(build, config=self.rig_config, object_pos=obj_pos,
-                            object_quat=obj_quat, stands=ep.stands,
+        scene = build_scene(build, config=self.rig_config, object_pos=_COMPILE_POS,
+                            object_quat=(1.0, 0.0, 0.0, 0.0), stands=ep.stands,
                             floor_friction=ep.floor_friction, mass=MASSLESS_KG)
         self._scene = (key, scene, scene.rig.model.eq_data.copy())
         return scene
@@ -854,11 +862,12 @@ class EpisodeRunner:
         number of physics steps taken."""
         rig, d = sim.scene.rig, sim.data
         m = rig.model
-        arm_dofs = rig.qvel_adr[ARM_IDX]
+        arm = rig.arm_dofs
         rig.set_targets(d, joint_targets)
+        # Nothing but this feed-forward writes the applied forces.
+        d.qfrc_applied[:] = 0.0
         for _ in range(DECIMATION):
-            d.qfrc_applied[:] = 0.0
-            d.qfrc_applied[arm_dofs] = d.qfrc_bias[arm_dofs]
+            d.qfrc_applied[arm] = d.qfrc_bias[arm]
             mujoco.mj_step(m, d)
         return DECIMATION
 

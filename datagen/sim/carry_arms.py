@@ -35,9 +35,8 @@ def robot_state(rig: Rig, data: mujoco.MjData) -> RobotState:
 
 def apply_arm_gravity_compensation(rig: Rig, data: mujoco.MjData) -> None:
     """Feed-forward the arm joints' bias forces (gravity, Coriolis) as applied forces."""
-    arm_dofs = rig.qvel_adr[list(g1.ARM_JOINTS)]
     data.qfrc_applied[:] = 0.0
-    data.qfrc_applied[arm_dofs] = data.qfrc_bias[arm_dofs]
+    data.qfrc_applied[rig.arm_dofs] = data.qfrc_bias[rig.arm_dofs]
 
 
 def walk_step(rig: Rig, data: mujoco.MjData, loco, *, desired: np.ndarray | None = None,

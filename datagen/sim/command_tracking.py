@@ -10,6 +10,7 @@ integrated desired yaw rate. Batched over envs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,9 @@ class CommandTracker:
         also steers back onto a reference path, heading included."""
         g = self.gains
         n = self.num_envs
+        if n == 1:
+            return self._command_one(desired, root_quat, root_lin_vel_world,
+                                     root_pos=root_pos, ref_pose=ref_pose)
         desired = np.asarray(desired, float)
         if desired.shape != (n, 3):
             desired = np.broadcast_to(desired, (n, 3))
@@ -134,3 +138,65 @@ class CommandTracker:
                                             g.max_yaw_boost)
         out[still] = 0.0
         return out
+
+    def _command_one(self, desired, root_quat, root_lin_vel_world, *, root_pos, ref_pose
+                     ) -> np.ndarray:
+        """``command`` for a single env in Python floats: the same law, term for
+        term, at the per-step cost of one episode's loop (the batched path's
+        few dozen array operations on one row cost about ten times as much)."""
+        g = self.gains
+        dx, dy, dyaw = (float(x) for x in np.ravel(desired)[:3])
+        w, x, y, z = (float(c) for c in np.ravel(root_quat)[:4])
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        if not self.initialized[0]:
+            self.heading_ref[0] = yaw
+            self.initialized[0] = True
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy = (float(v) for v in np.ravel(root_lin_vel_world)[:2])
+        alpha = self.dt / max(g.filter_s, self.dt)
+        f0, f1 = (float(v) for v in self.v_filt[0])
+        f0 += alpha * ((c * vx + s * vy) - f0)
+        f1 += alpha * ((c * vy - s * vx) - f1)
+        self.v_filt[0] = f0, f1
+        moving = math.hypot(dx, dy) > 1e-3
+        b0, b1 = (float(v) for v in self.boost[0])
+        if moving:
+            b0 = _clip(b0 + g.ki_lin * (dx - f0) * self.dt, g.max_boost)
+            b1 = _clip(b1 + g.ki_lin * (dy - f1) * self.dt, g.max_boost)
+        else:
+            b0 = b1 = 0.0
+        heading_ref = _wrap(float(self.heading_ref[0]) + dyaw * self.dt)
+        still = not moving and abs(dyaw) < 1e-3
+        l0, l1 = dx + b0, dy + b1
+        if ref_pose is not None:
+            rx, ry, ryaw = (float(v) for v in np.ravel(ref_pose)[:3])
+            heading_ref = ryaw
+            e0 = e1 = 0.0
+            if root_pos is not None:
+                px, py = (float(v) for v in np.ravel(root_pos)[:2])
+                ex, ey = rx - px, ry - py
+                e0, e1 = c * ex + s * ey, c * ey - s * ex
+            b0 = _clip(b0 + g.ki_pos * e0 * self.dt, g.max_pos_boost)
+            b1 = _clip(b1 + g.ki_pos * e1 * self.dt, g.max_pos_boost)
+            small = math.hypot(e0, e1) < g.stand_deadband
+            if still and small:
+                b0 *= 0.9
+                b1 *= 0.9
+            l0 = dx + _clip(g.kp_pos * e0 + b0, g.max_pos_boost)
+            l1 = dy + _clip(g.kp_pos * e1 + b1, g.max_pos_boost)
+            still = still and small
+        self.boost[0] = b0, b1
+        self.heading_ref[0] = heading_ref
+        yaw_err = _wrap(heading_ref - yaw)
+        if still:
+            return np.zeros((1, 3))
+        return np.array([[l0, l1, dyaw + _clip(g.kp_yaw * yaw_err, g.max_yaw_boost)]])
+
+
+def _clip(v: float, bound: float) -> float:
+    return -bound if v < -bound else bound if v > bound else v
+
+
+def _wrap(a: float) -> float:
+    """``wrap_angle`` of one angle."""
+    return (a + math.pi) % (2 * math.pi) - math.pi

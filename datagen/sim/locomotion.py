@@ -10,6 +10,7 @@ them without the legs reacting to it (DESIGN.md).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,8 +163,11 @@ class LocomotionPolicy:
         # holosoma's order: advance, then hold both feet at π while the command
         # is (near) zero, and restart from (0, π) when it starts moving again.
         dphi = 2 * np.pi * self.control_dt / self.config.gait_period
-        self.phase = np.fmod(self.phase + dphi + np.pi, 2 * np.pi) - np.pi
         thr = self.config.stand_threshold
+        if self.num_envs == 1:
+            self._update_phase_one(dphi, thr)
+            return
+        self.phase = np.fmod(self.phase + dphi + np.pi, 2 * np.pi) - np.pi
         still = (np.linalg.norm(self.command[:, :2], axis=1) < thr) & (
             np.abs(self.command[:, 2]) < thr
         )
@@ -172,13 +176,29 @@ class LocomotionPolicy:
         self.phase[starting] = [0.0, np.pi]
         self.standing = still
 
+    def _update_phase_one(self, dphi: float, thr: float) -> None:
+        """``_update_phase`` of a single env in Python floats (one episode's
+        per-step path); the same operations as the batched one."""
+        vx, vy, wz = (float(c) for c in self.command[0])
+        still = math.hypot(vx, vy) < thr and abs(wz) < thr
+        if still:
+            self.phase = np.array([[np.pi, np.pi]])
+        elif self.standing[0]:
+            self.phase = np.array([[0.0, np.pi]])
+        else:
+            p0, p1 = (float(p) for p in self.phase[0])
+            self.phase = np.array([[math.fmod(p0 + dphi + math.pi, 2 * math.pi) - math.pi,
+                                    math.fmod(p1 + dphi + math.pi, 2 * math.pi) - math.pi]])
+        self.standing = np.array([still])
+
     def observe(self, state: RobotState) -> np.ndarray:
         """The policy's observation (N, obs dim), float32: each term written,
         scaled, into its columns (the per-step path: no list of parts to join)."""
         n = len(state.joint_pos)
         obs = np.empty((n, self._obs_dim), dtype=np.float32)
         for name, sl, scale in self._layout:
-            obs[:, sl] = self._term(name, state) * scale
+            term = self._term(name, state)
+            obs[:, sl] = term if scale == 1.0 else term * scale
         return obs
 
     def _term(self, name: str, state: RobotState) -> np.ndarray:

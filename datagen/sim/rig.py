@@ -210,12 +210,18 @@ class Rig:
     qpos_adr: np.ndarray = field(init=False)
     qvel_adr: np.ndarray = field(init=False)
     ctrl_idx: np.ndarray = field(init=False)
+    arm_dofs: slice | np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         m = self.model
         self.qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in g1.JOINT_NAMES])
         self.qvel_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in g1.JOINT_NAMES])
         self.ctrl_idx = np.array([m.actuator(j.removesuffix("_joint")).id for j in g1.JOINT_NAMES])
+        # The arm dofs as a slice where they are one block (the G1's are): the
+        # per-physics-step feed-forward then writes views, not gathered copies.
+        arm = self.qvel_adr[list(g1.ARM_JOINTS)]
+        block = np.array_equal(arm, np.arange(arm[0], arm[0] + len(arm)))
+        self.arm_dofs = slice(int(arm[0]), int(arm[-1]) + 1) if block else arm
         root = m.joint("floating_base_joint")
         self.root_qpos_adr = int(m.jnt_qposadr[root.id])
         self.root_qvel_adr = int(m.jnt_dofadr[root.id])

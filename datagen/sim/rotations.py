@@ -132,6 +132,9 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
 def yaw_of(q: np.ndarray) -> np.ndarray:
     """Heading angle (rotation about world z) of body quaternions."""
     q = np.asarray(q)
+    if q.shape == (4,):  # the per-step path: one quaternion
+        w, x, y, z = (float(c) for c in q)
+        return np.float64(math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 

@@ -41,17 +41,15 @@ def foot_corners(foot_pos: np.ndarray, foot_quat: np.ndarray) -> np.ndarray:
 
 def _hull(points: np.ndarray) -> np.ndarray:
     """Convex hull (counter-clockwise) of 2-D points, monotone chain."""
-    pts = np.round(points, 9)
-    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]  # by x, then y
-    pts = pts[np.r_[True, np.any(pts[1:] != pts[:-1], axis=1)]]  # without repeats
-    if len(pts) <= 2:
-        return pts
+    # A handful of points a frame: plain floats beat numpy scalars here.
+    # Sorted by x, then y, without repeats.
+    rows = sorted(set(map(tuple, np.round(points, 9).tolist())))
+    if len(rows) <= 2:
+        return np.array(rows, dtype=float).reshape(-1, 2)
 
     def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
-    # A handful of points a frame: plain floats beat numpy scalars here.
-    rows = pts.tolist()
     lower: list = []
     for p in rows:
         while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
