@@ -445,6 +445,8 @@ def test_init_from_keeps_the_policy_in_radians_under_new_scales(carry_env_parts,
     np.testing.assert_allclose(std_b, std_a, rtol=1e-6)
 
 
+# Slow (about 105 s): .ci/run runs it after the default suite.
+@pytest.mark.slow
 def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path, capsys):
     # Training holds out the last 2 episodes for evaluation, so it has 3.
     ds = frame_dataset3

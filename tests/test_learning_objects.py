@@ -229,6 +229,8 @@ def _cli(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout)
 
 
+# Slow (about 105 s): .ci/run runs it after the default suite.
+@pytest.mark.slow
 def test_tiny_multi_object_run_trains_resumes_and_evaluates(frame_dataset3, tube_dataset3,
                                                             tmp_path, caplog):
     from learning.train import TrainConfig, TrainError, object_references, train

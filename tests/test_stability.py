@@ -95,3 +95,33 @@ def test_critical_mass_matches_a_frame_by_frame_search():
                            object_com_vel=ov, polygons=polys)
     assert 0 < used < 400 and np.isfinite(best)
     assert got == (best, used / 400)
+
+
+def test_recorded_static_polygons_are_both_soles_every_frame():
+    # finish() shares a frame's contact polygon as its static one where both
+    # feet (or neither) are down; every frame must still get both soles' hull.
+    from types import SimpleNamespace
+
+    from datagen.sim.recorder import EpisodeRecorder
+
+    rng = np.random.default_rng(4)
+    n = 40
+    rec = EpisodeRecorder(n)
+    for k in range(n):
+        for f in range(2):
+            q = np.array([1.0, 0, 0, rng.uniform(-0.3, 0.3)])
+            rec.foot_poses[k, 7 * f:7 * f + 3] = [rng.uniform(-0.1, 0.1), 0.1 - 0.2 * f, 0.04]
+            rec.foot_poses[k, 7 * f + 3:7 * f + 7] = q / np.linalg.norm(q)
+    rec.contacts[:] = rng.integers(0, 2, (n, 2))
+    rec.object_pose[:, 3] = rec.wrist_pose[:, :, 3] = rec.weld_rel[:, :, 3] = 1.0
+    rec.robot_com[:, 2] = 0.7
+    out = rec.finish(SimpleNamespace(robot_mass=35.0), SimpleNamespace(com=np.zeros(3)),
+                     mass=2.0)
+    assert {tuple(c) for c in rec.contacts} == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    fp = rec.foot_poses.reshape(n, 2, 7)
+    corners = st.foot_corners(fp[..., :3], fp[..., 3:])
+    for k in range(n):
+        np.testing.assert_array_equal(out["_static_polygons"][k],
+                                      st.support_polygon(corners[k], np.array([True, True])))
+        np.testing.assert_array_equal(out["_polygons"][k],
+                                      st.support_polygon(corners[k], rec.contacts[k] > 0))

@@ -178,8 +178,12 @@ class EpisodeRecorder:
         out["_polygons"] = polys  # type: ignore[assignment]
         # The static support polygon (both soles, as the reference method's
         # definition of unwieldy uses) for the critical mass.
+        # A frame with both feet down (or neither) already has it.
         both = np.ones(2, dtype=bool)
-        out["_static_polygons"] = [stability.support_polygon(corners[i], both)  # type: ignore
+        down = self.contacts > 0
+        same = down.all(axis=1) | ~down.any(axis=1)
+        out["_static_polygons"] = [polys[i] if same[i]  # type: ignore[assignment]
+                                   else stability.support_polygon(corners[i], both)
                                    for i in range(n)]
         out["robot_mass"] = np.array(scene.robot_mass)
         return out
