@@ -23,6 +23,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from datagen.sim.rig import as_slice
 from learning.errors import LearningError
 from learning.grasp import WeldWrenches
 
@@ -406,9 +407,9 @@ def _bias_views(d: mujoco.MjData, dofs: np.ndarray) -> tuple[np.ndarray, np.ndar
     """(qfrc_applied, qfrc_bias, index) of ``dofs`` in ``d``: slices of the two
     arrays when the dofs are one run (an arm's are), so the feed-forward write of
     every physics step needs no fancy indexing."""
-    lo, hi = int(dofs.min()), int(dofs.max()) + 1
-    if np.array_equal(dofs, np.arange(lo, hi)):
-        return d.qfrc_applied[lo:hi], d.qfrc_bias[lo:hi], slice(None)
+    block = as_slice(dofs)
+    if isinstance(block, slice):
+        return d.qfrc_applied[block], d.qfrc_bias[block], slice(None)
     return d.qfrc_applied, d.qfrc_bias, dofs
 
 

@@ -96,9 +96,9 @@ def bench_datagen(*, workers: int = 2, episodes: int = 4, profile: bool = False)
         bare_r = _bare_rate(scene.rig.model, d.qpos, d.ctrl, 4000)
         res = runner.run(ep, build)
         rounds.append((bare_r, res.physics_steps / res.wall_s, res))
-    order = sorted(range(LOOP_ROUNDS), key=lambda i: rounds[i][0] / rounds[i][1])
-    bare, loop, res = rounds[order[LOOP_ROUNDS // 2]]
-    costs = sorted(b / lp for b, lp, _ in rounds)
+    rounds.sort(key=lambda r: r[0] / r[1])
+    bare, loop, res = rounds[LOOP_ROUNDS // 2]
+    costs = [b / lp for b, lp, _ in rounds]
     ceiling = parallel_ceiling(scene.rig.model, d.qpos.copy(), d.ctrl.copy(), workers=workers,
                                one=bare)
     breakdown = None

@@ -146,8 +146,7 @@ class CommandTracker:
         few dozen array operations on one row cost about ten times as much)."""
         g = self.gains
         dx, dy, dyaw = (float(x) for x in np.ravel(desired)[:3])
-        w, x, y, z = (float(c) for c in np.ravel(root_quat)[:4])
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        yaw = float(yaw_of(np.ravel(root_quat)[:4]))
         if not self.initialized[0]:
             self.heading_ref[0] = yaw
             self.initialized[0] = True
@@ -165,7 +164,7 @@ class CommandTracker:
             b1 = _clip(b1 + g.ki_lin * (dy - f1) * self.dt, g.max_boost)
         else:
             b0 = b1 = 0.0
-        heading_ref = _wrap(float(self.heading_ref[0]) + dyaw * self.dt)
+        heading_ref = float(wrap_angle(float(self.heading_ref[0]) + dyaw * self.dt))
         still = not moving and abs(dyaw) < 1e-3
         l0, l1 = dx + b0, dy + b1
         if ref_pose is not None:
@@ -187,7 +186,7 @@ class CommandTracker:
             still = still and small
         self.boost[0] = b0, b1
         self.heading_ref[0] = heading_ref
-        yaw_err = _wrap(heading_ref - yaw)
+        yaw_err = float(wrap_angle(heading_ref - yaw))
         if still:
             return np.zeros((1, 3))
         return np.array([[l0, l1, dyaw + _clip(g.kp_yaw * yaw_err, g.max_yaw_boost)]])
@@ -196,7 +195,3 @@ class CommandTracker:
 def _clip(v: float, bound: float) -> float:
     return -bound if v < -bound else bound if v > bound else v
 
-
-def _wrap(a: float) -> float:
-    """``wrap_angle`` of one angle."""
-    return (a + math.pi) % (2 * math.pi) - math.pi

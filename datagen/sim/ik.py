@@ -23,7 +23,7 @@ import numpy as np
 import qpsolvers
 
 from datagen.sim import g1
-from datagen.sim.rig import Rig
+from datagen.sim.rig import Rig, as_slice
 
 log = logging.getLogger(__name__)
 
@@ -93,8 +93,8 @@ class BimanualIK:
             self.limits.append(self._collision)
         # Column and qpos indexing of the arms as slices where they are one
         # block (the G1's are): views instead of copies, every step.
-        self._acols = _as_slice(self._arm_dofs)
-        self._aq = _as_slice(self.arm_qpos)
+        self._acols = as_slice(self._arm_dofs)
+        self._aq = as_slice(self.arm_qpos)
         self._no_rows = np.zeros((0, len(self._arm_dofs)))
         # The arm joints' position limits and step bound as boxes on the arm
         # step (what mink's ConfigurationLimit and VelocityLimit rows say).
@@ -237,14 +237,6 @@ def _se3(T: np.ndarray) -> mink.SE3:
     mujoco.mju_mat2Quat(wxyz_xyz[:4], T[:3, :3].ravel())
     wxyz_xyz[4:] = T[:3, 3]
     return mink.SE3(wxyz_xyz=wxyz_xyz)
-
-
-def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
-    """``idx`` as a slice when it is one ascending block, else unchanged."""
-    idx = np.asarray(idx)
-    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
-        return slice(int(idx[0]), int(idx[0]) + len(idx))
-    return idx
 
 
 def pose_matrix(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:

@@ -37,6 +37,15 @@ INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
                "euler": mujoco.mjtIntegrator.mjINT_EULER}
 
 
+def as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as a slice when it is one ascending block (the G1's arm joints
+    and dofs are), else unchanged: indexing with it then gives views."""
+    idx = np.asarray(idx)
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
+
+
 class RigError(SimError):
     """The rig cannot be built as asked."""
 
@@ -217,11 +226,8 @@ class Rig:
         self.qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in g1.JOINT_NAMES])
         self.qvel_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in g1.JOINT_NAMES])
         self.ctrl_idx = np.array([m.actuator(j.removesuffix("_joint")).id for j in g1.JOINT_NAMES])
-        # The arm dofs as a slice where they are one block (the G1's are): the
-        # per-physics-step feed-forward then writes views, not gathered copies.
-        arm = self.qvel_adr[list(g1.ARM_JOINTS)]
-        block = np.array_equal(arm, np.arange(arm[0], arm[0] + len(arm)))
-        self.arm_dofs = slice(int(arm[0]), int(arm[-1]) + 1) if block else arm
+        # The per-physics-step feed-forward then writes views, not gathered copies.
+        self.arm_dofs = as_slice(self.qvel_adr[list(g1.ARM_JOINTS)])
         root = m.joint("floating_base_joint")
         self.root_qpos_adr = int(m.jnt_qposadr[root.id])
         self.root_qvel_adr = int(m.jnt_dofadr[root.id])

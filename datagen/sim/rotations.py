@@ -210,6 +210,8 @@ def euler_xyz_to_quat(rpy: np.ndarray) -> np.ndarray:
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     """Angles wrapped to [-π, π)."""
+    if isinstance(a, float):  # the per-step path: one angle (the same arithmetic)
+        return np.float64((a + math.pi) % (2 * math.pi) - math.pi)
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
