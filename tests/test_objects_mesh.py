@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from test_objects_helpers import FAST_COACD, u_shape
 
@@ -57,16 +57,17 @@ def test_every_format_builds(tmp_path, suffix):
     max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(w=st.floats(0.4, 0.9), h=st.floats(0.15, 0.5), bar=st.floats(0.02, 0.07))
+# A thin bar the cut-down search of FAST_COACD (60 MCTS iterations) bulged by +10.9 %;
+# the build's own CoACD settings fit it to +5.0 %.
+@example(w=0.5808704231722318, h=0.33263911756121645, bar=0.0210197559588767)
 def test_coacd_hulls_cover_surface_and_volume(tmp_path, w, h, bar):
-    """CoACD with threshold 0.05 on a box-like non-convex solid: every sampled surface point
-    is within 2 mm of the hull union, and the summed hull volume is within -1 %/+10 % of the
-    mesh volume (hulls may overlap and bulge by up to the concavity threshold, never shrink
-    much below the solid)."""
+    """CoACD with threshold 0.05, at the build's own settings, on a box-like non-convex
+    solid: every sampled surface point is within 2 mm of the hull union, and the summed
+    hull volume is within -1 %/+10 % of the mesh volume (hulls may overlap and bulge by up
+    to the concavity threshold, never shrink much below the solid)."""
     path = tmp_path / "u.obj"
     u_shape(w, h, bar).export(path)
-    b = build_object(
-        path, mass=1.0, grasps=GRASPS, coacd=FAST_COACD, out_dir=tmp_path / "b", use_cache=False
-    )
+    b = build_object(path, mass=1.0, grasps=GRASPS, out_dir=tmp_path / "b", use_cache=False)
     pts, _ = trimesh.sample.sample_surface(b.visual_mesh, 3000, seed=2)
     assert _coverage(b.hulls, pts).max() < 0.002
     err = b.meta["collision"]["volume_error"]
