@@ -92,6 +92,27 @@ def test_carried_object_stays_in_the_hands_and_robot_follows_path(short_dataset)
         assert abs(travelled - expect) < 0.35, (travelled, expect)
 
 
+def test_critical_mass_is_the_carry_lever_not_the_gait_closest_to_an_edge(short_dataset):
+    meta = [json.loads(x) for x in (short_dataset / "meta" / "haul_episodes.jsonl")
+            .read_text().splitlines()]
+    df = _data(short_dataset)
+    for e in meta:
+        fr = df[df["episode_index"] == e["episode_index"]]
+        obj = np.stack(fr["observation.object_pose"].to_numpy())
+        root = np.stack(fr["observation.root_pose"].to_numpy())
+        # A static lever: the object's weight at its reach ahead of the pelvis
+        # moves the combined CoM past the soles' front edge (about 0.13 m ahead
+        # of the ankles, the pelvis over them) at m = M·e / (reach − e).
+        reach = float(np.median(np.linalg.norm(obj[:, :2] - root[:, :2], axis=1)))
+        assert len(fr) > 100 and 0.25 < reach < 0.8
+        lever = 35.0 * 0.13 / (reach - 0.13)
+        # Walking, the capture point leads the CoM, so a carry tips sooner than
+        # the standing lever; the frame closest to an edge tips at a gram's worth.
+        assert 0.3 * lever < e["critical_mass"] <= lever, (e["critical_mass"], lever)
+        assert e["critical_mass_any_frame"] < 0.5 < e["critical_mass"]
+        assert 0.3 < e["critical_mass_frames_used"] <= 1.0
+
+
 def test_action_is_the_applied_pd_target_and_its_divergence_is_recorded(short_dataset):
     from datagen.dataset.reader import open_dataset
     from datagen.sim import g1

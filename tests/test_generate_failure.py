@@ -62,3 +62,25 @@ def test_resume_refuses_shards_written_with_other_features(tmp_path):
     with pytest.raises(GenerateError, match="missing now: observation.environment_state"):
         generate(recipe, out=out, episodes=2, workers=1, progress=False, resume=True)
     assert json.loads((out / "meta" / "haul.json").read_text())["complete"]  # untouched
+
+
+def test_a_mesh_without_a_grasp_fails_before_any_worker_starts(tmp_path, monkeypatch):
+    import trimesh
+
+    from datagen.demos import generate as gen
+    from objects.errors import ObjectError
+
+    monkeypatch.setenv("HAUL_CACHE_DIR", str(tmp_path / "cache"))
+    pebble = tmp_path / "pebble.obj"
+    trimesh.creation.icosphere(radius=0.08).export(pebble)
+    recipe = parse_recipe(SHORT.replace('kind = "scaffold_tube"', f'mesh = "{pebble}"'),
+                          name="pebble")
+
+    def no_workers(*args, **kwargs):
+        raise AssertionError("workers started for an object that cannot be built")
+
+    monkeypatch.setattr(gen, "_Executor", no_workers)
+    out = tmp_path / "out"
+    with pytest.raises(ObjectError, match="offers no bimanual grasp"):
+        generate(recipe, out=out, workers=2, progress=False)
+    assert not out.exists() and not gen.work_dir(out).exists()

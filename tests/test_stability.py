@@ -81,20 +81,29 @@ def test_critical_mass_matches_a_frame_by_frame_search():
     oc = rng.normal(size=(400, 3)) * 0.1 + [0.4, 0.1, 0.9]
     ov = rng.normal(size=(400, 3)) * 0.2
     masses = np.arange(0.0, 30.05, 0.1)
-    best, used = float("inf"), 0
+    tips = []  # each balanced frame's first tipping mass
     for i, poly in enumerate(polys):
         c = st.combined_com(35.0, rc[i], masses, oc[i])
         cv = st.combined_com(35.0, rv[i], masses, ov[i])
         m = st.signed_margins(st.capture_point(c, cv), poly)
         if not m[0] >= 0:
             continue
-        used += 1
-        if (m < 0).any():
-            best = min(best, float(masses[np.nonzero(m < 0)[0][0]]))
-    got = st.critical_mass(robot_mass=35.0, robot_com=rc, robot_com_vel=rv, object_com=oc,
-                           object_com_vel=ov, polygons=polys)
-    assert 0 < used < 400 and np.isfinite(best)
-    assert got == (best, used / 400)
+        tips.append(float(masses[np.nonzero(m < 0)[0][0]]) if (m < 0).any() else np.inf)
+    frames = dict(robot_mass=35.0, robot_com=rc, robot_com_vel=rv, object_com=oc,
+                  object_com_vel=ov, polygons=polys)
+    per_frame = st.frame_critical_masses(**frames)
+    np.testing.assert_array_equal(per_frame, tips)
+    assert 0 < len(tips) < 400 and np.isfinite(min(tips))
+    ordered = sorted(tips)
+    # The default: the mass that tips half the balanced frames.
+    got, used = st.critical_mass(**frames)
+    assert used == len(tips) / 400
+    assert got == ordered[int(np.ceil(len(tips) / 2)) - 1]
+    assert np.mean(np.array(tips) <= got) >= 0.5 > np.mean(np.array(tips) < got)
+    # A share of one frame: the frame closest to tipping.
+    assert st.critical_mass(**frames, share=1 / len(tips))[0] == ordered[0] < got
+    with pytest.raises(ValueError, match="share"):
+        st.critical_mass(**frames, share=0.0)
 
 
 def test_recorded_static_polygons_are_both_soles_every_frame():

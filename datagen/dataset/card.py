@@ -138,8 +138,12 @@ def card_text(root: Path, *, repo_id: str | None = None, ds: HaulDataset | None 
         "## Per object",
         "",
         "The critical mass is the smallest nominal mass at which the combined "
-        "robot + object capture point leaves the support polygon along a demo "
-        "(minimum over the object's episodes; 'none up to 30 kg' when it never does).",
+        "robot + object capture point leaves the static support polygon (both soles) "
+        "in at least half of a demo's frames where the robot's own capture point is "
+        "inside it: the reference method's test of an unwieldy object, taken over the "
+        "walk rather than at the one frame closest to the edge (that frame's mass is "
+        "`critical_mass_any_frame` in `meta/haul_episodes.jsonl`). Minimum over the "
+        "object's episodes; 'none up to 30 kg' when it never does.",
         "",
         "| object | episodes | mass (kg) | smallest support margin (m) | critical mass (kg) |",
         "|---|---|---|---|---|",

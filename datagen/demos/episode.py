@@ -129,14 +129,26 @@ def carry_object_pose(build, hands: np.ndarray, rpy_deg) -> tuple[np.ndarray, np
     return hands - quat_rotate(q, mid), q
 
 
+def _object_params(recipe: Recipe, rng: np.random.Generator) -> dict:
+    """The object parameters of an episode: the recipe's, with its varied ones
+    drawn (an episode's first draws from its generator)."""
+    params = dict(recipe.object.params)
+    for k, (lo, hi) in sorted(recipe.object.vary.items()):
+        params[k] = round(float(rng.uniform(lo, hi)), 4)
+    return params
+
+
+def episode_object_params(recipe: Recipe, attempt: int) -> dict:
+    """The object parameters ``plan_episode`` builds attempt ``attempt``'s object with."""
+    return _object_params(recipe, np.random.default_rng(episode_seed(recipe.seed, attempt)))
+
+
 def plan_episode(recipe: Recipe, attempt: int, build_for) -> tuple[EpisodePlan, object]:
     """Sample an episode; ``build_for(params)`` returns the object build to use."""
     seed = episode_seed(recipe.seed, attempt)
     rng = np.random.default_rng(seed)
     ospec = recipe.object
-    params = dict(ospec.params)
-    for k, (lo, hi) in sorted(ospec.vary.items()):
-        params[k] = round(float(rng.uniform(lo, hi)), 4)
+    params = _object_params(recipe, rng)
     build = build_for(params)
     mass = float(rng.uniform(*ospec.mass_range)) if ospec.mass_range else ospec.mass
     c = recipe.carry

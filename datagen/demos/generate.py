@@ -94,6 +94,17 @@ def _build_for(state: dict, params: dict):
     return state["builds"][key]
 
 
+def _build_first_object(recipe: Recipe) -> None:
+    """Build the first attempt's object in this process before any worker
+    starts: a mesh that cannot be built or offers no grasp fails in seconds
+    rather than after the workers' start-up, and the workers find the build in
+    the object cache instead of each making it (a user mesh's decomposition
+    and grasp checks take tens of seconds)."""
+    from datagen.demos.episode import episode_object_params
+
+    _build_for({"recipe": recipe, "builds": {}}, episode_object_params(recipe, 0))
+
+
 def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
                 shard_root: str, policy=None) -> dict:
     """Plan, simulate, gate and (if accepted) write one attempt. Runs in a worker.
@@ -124,11 +135,13 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         gate_list, heavy = state["runner"].judge(res, build, gate_list)
     fails = gates_mod.failures(gate_list)
     f = res.frames
-    crit, used = stability.critical_mass(
+    per_frame = stability.frame_critical_masses(
         robot_mass=float(f["robot_mass"]), robot_com=f["robot_com"],
         robot_com_vel=f["robot_com_vel"], object_com=f["object_com"],
         object_com_vel=f["object_com_vel"], polygons=f["_static_polygons"],
     )
+    crit = stability.mass_tipping_share(per_frame)
+    crit_any = float(per_frame.min()) if len(per_frame) else float("inf")
     info = {
         "attempt": attempt,
         "seed": ep.seed,
@@ -161,7 +174,8 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         "rejected_phases": gates_mod.failed_phases(gate_list),
         "figures": res.figures,
         "critical_mass": crit,
-        "critical_mass_frames_used": used,
+        "critical_mass_any_frame": crit_any,
+        "critical_mass_frames_used": len(per_frame) / max(len(f["_static_polygons"]), 1),
         "sim_wall_s": res.wall_s,
         "physics_steps": res.physics_steps,
         **heavy,
@@ -646,6 +660,7 @@ def generate(
     if resume:
         _check_shard_schema(work, heavy=policy is not None)
     t0 = time.perf_counter()
+    _build_first_object(recipe)
     # Connected before anything is written: a cluster that does not answer
     # leaves no work folder behind.
     executor = _Executor(workers, ray_address, init=(recipe, recipe.name, policy))

@@ -8,6 +8,8 @@ same code serves generation (per frame) and ``haul dataset info`` (per object).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from datagen.sim.rotations import quat_rotate
@@ -151,6 +153,52 @@ def margins(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
     return frame_margins(np.asarray(points, dtype=float)[:, None, :], polygons)[:, 0]
 
 
+#: The share of its balanced frames an object's weight must tip for its
+#: critical mass (``critical_mass``).
+CRITICAL_SHARE = 0.5
+
+
+def frame_critical_masses(
+    *,
+    robot_mass: float,
+    robot_com: np.ndarray,
+    robot_com_vel: np.ndarray,
+    object_com: np.ndarray,
+    object_com_vel: np.ndarray,
+    polygons: list[np.ndarray],
+    max_mass: float = 30.0,
+    step: float = 0.1,
+) -> np.ndarray:
+    """Per frame, the smallest object mass (kg, on a ``step`` grid) at which the
+    combined capture point leaves that frame's polygon (``inf`` if not up to
+    ``max_mass``), for the frames balanced without the object. Walking, the
+    robot's own capture point leaves a single foot's polygon at every step, so
+    frames where it is already outside without the object are left out."""
+    masses = np.arange(0.0, max_mass + step / 2, step)
+    out: list[np.ndarray] = []
+    chunk = 256  # frames at a time: (chunk, masses, edges, 2) work arrays stay small
+    for s in range(0, len(polygons), chunk):
+        sl = slice(s, s + chunk)
+        c = combined_com(robot_mass, robot_com[sl, None], masses, object_com[sl, None])
+        cv = combined_com(robot_mass, robot_com_vel[sl, None], masses, object_com_vel[sl, None])
+        outside = frame_outside(capture_point(c, cv), polygons[sl])  # (frames, masses)
+        ok = ~outside[:, 0]  # balanced without the object
+        tips = np.any(outside[ok], axis=1)
+        out.append(np.where(tips, masses[np.argmax(outside[ok], axis=1)], np.inf))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def mass_tipping_share(per_frame: np.ndarray, share: float = CRITICAL_SHARE) -> float:
+    """The smallest of ``frame_critical_masses`` that tips at least ``share`` of
+    those frames (``inf`` when there are none)."""
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f"share must be in (0, 1], got {share}")
+    if not len(per_frame):
+        return float("inf")
+    k = max(0, math.ceil(share * len(per_frame) - 1e-9) - 1)
+    return float(np.sort(per_frame)[k])
+
+
 def critical_mass(
     *,
     robot_mass: float,
@@ -161,27 +209,19 @@ def critical_mass(
     polygons: list[np.ndarray],
     max_mass: float = 30.0,
     step: float = 0.1,
+    share: float = CRITICAL_SHARE,
 ) -> tuple[float, float]:
-    """Smallest object mass (kg, on a ``step`` grid) at which the combined
-    capture point leaves the support polygon; ``inf`` if not up to ``max_mass``.
+    """The smallest object mass (kg, on a ``step`` grid) at which the combined
+    capture point leaves the support polygon in at least ``share`` of the frames
+    the robot balances alone (``frame_critical_masses``); ``inf`` if not up to
+    ``max_mass``. Returns (critical mass, fraction of frames used).
 
-    Walking, the robot's own capture point leaves a single foot's polygon at
-    every step, so frames where it is already outside without the object are
-    left out: the figure is the mass that the object adds to make an otherwise
-    balanced frame unbalanced. Returns (critical mass, fraction of frames used).
-    """
-    masses = np.arange(0.0, max_mass + step / 2, step)
-    best = float("inf")
-    used = 0
-    chunk = 256  # frames at a time: (chunk, masses, edges, 2) work arrays stay small
-    for s in range(0, len(polygons), chunk):
-        sl = slice(s, s + chunk)
-        c = combined_com(robot_mass, robot_com[sl, None], masses, object_com[sl, None])
-        cv = combined_com(robot_mass, robot_com_vel[sl, None], masses, object_com_vel[sl, None])
-        outside = frame_outside(capture_point(c, cv), polygons[sl])  # (frames, masses)
-        ok = ~outside[:, 0]  # balanced without the object
-        used += int(ok.sum())
-        tips = ok & np.any(outside, axis=1)
-        if tips.any():
-            best = min(best, float(masses[np.argmax(outside[tips], axis=1)].min()))
-    return best, used / max(len(polygons), 1)
+    Along a walk some frames always balance on an edge, where a tenth of a
+    kilogram tips them; a figure over a share of the frames says what mass makes
+    the carry unbalanced rather than where the gait came closest to the edge
+    (a ``share`` of one frame gives that closest frame's)."""
+    per_frame = frame_critical_masses(
+        robot_mass=robot_mass, robot_com=robot_com, robot_com_vel=robot_com_vel,
+        object_com=object_com, object_com_vel=object_com_vel, polygons=polygons,
+        max_mass=max_mass, step=step)
+    return mass_tipping_share(per_frame, share), len(per_frame) / max(len(polygons), 1)
