@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -37,6 +38,7 @@ from .meshes import (
     is_closed,
     is_mesh_path,
     load_mesh,
+    merge_shells,
     read_sidecar,
     repair,
     sidecar_for,
@@ -314,6 +316,9 @@ def _plan_grasps(
     if not cands:
         raise ObjectError(
             f"mesh {name!r} offers no bimanual grasp: " + "; ".join(rejected[:4])
+            + (f"; {len(rejected) - 4} more carry orientations, none with a grasp"
+               if len(rejected) > 4
+               else "")
             + "; pass --grasp left=X,Y,Z --grasp right=X,Y,Z, or --rotate it"
         )
     if isinstance(choice, bool) or not isinstance(choice, int) or not 0 <= choice < len(cands):
@@ -370,13 +375,43 @@ LOOSE_HULLS_WARN = 0.25
 LOOSE_HULLS_REFUSE = 2.0
 
 
+def _hull_volume_error(hulls: list[trimesh.Trimesh], mesh: trimesh.Trimesh) -> float:
+    return float(sum(h.volume for h in hulls)) / float(mesh.volume) - 1.0
+
+
+def _decompose_tightest(mesh: trimesh.Trimesh, params: CoacdParams, report: MeshReport, *,
+                        use_cache: bool, progress: bool):
+    """CoACD's decomposition of ``mesh`` with ``params``; and where CoACD's own
+    manifold check (``preprocess_mode`` auto) remeshed a mesh that is already one
+    watertight solid into hulls looser than ``LOOSE_HULLS_WARN`` (its voxel
+    remeshing thickens bars a few voxels thin: the splayed legs of a sawhorse),
+    also the decomposition of the mesh as it is, kept when it fits tighter.
+    Returns (decomposition, the parameters that made it)."""
+    dec = decompose(mesh, params, use_cache=use_cache, progress=progress)
+    error = _hull_volume_error(dec.hulls, mesh)
+    if (params.preprocess_mode != "auto" or error <= LOOSE_HULLS_WARN
+            or not mesh.is_watertight or mesh.body_count != 1):
+        return dec, params
+    direct = dataclasses.replace(params, preprocess_mode="off")
+    alt = decompose(mesh, direct, use_cache=use_cache, progress=progress)
+    alt_error = _hull_volume_error(alt.hulls, mesh)
+    if abs(alt_error) >= abs(error):
+        return dec, params
+    report.repairs.append(
+        f"decomposed without CoACD's manifold remeshing (preprocess off): the mesh is one "
+        f"watertight solid, and its hulls fit to {alt_error:+.0%} of its volume against "
+        f"{error:+.0%} remeshed")
+    return alt, direct
+
+
 def _check_hull_volume(
     name: str, error: float, params: dict[str, Any], notes: list[str], *, allow_loose: bool,
     closed: bool = False,
 ) -> None:
     if closed:
-        hint = ("convex hulls fill hollow sections (a pipe's bore); a lower CoACD --threshold "
-                "fits tighter, or --allow-loose-hulls accepts them")
+        hint = ("convex hulls fill the mesh's hollows and gaps (a pipe's bore, the spread of "
+                "a trestle's legs); a lower CoACD --threshold fits tighter, or "
+                "--allow-loose-hulls accepts them")
     elif params.get("thickness", 0) <= 0:
         hint = ("the open surface was given an automatic shell; pass --param thickness=T "
                 "(metres) to set a thicker one, or --allow-loose-hulls to accept them")
@@ -481,6 +516,8 @@ def _assemble_mesh(
     mesh.apply_transform(_homogeneous(rotate))
     size = float(np.max(mesh.extents))
     closed = is_closed(mesh) and mesh.volume > 1e-9 * size**3
+    if closed:
+        mesh = merge_shells(mesh, report)
     shell = 0.0
     if not closed:
         thickness = params["thickness"]
@@ -506,7 +543,8 @@ def _assemble_mesh(
         mesh, shell = shelled, thickness
     for r in report.repairs:
         log.info("repaired %s: %s", path.name, r)
-    dec = decompose(mesh, coacd_params, use_cache=use_cache, progress=progress)
+    dec, coacd_params = _decompose_tightest(mesh, coacd_params, report, use_cache=use_cache,
+                                            progress=progress)
     return _Assembled(
         visual=mesh,
         hulls=dec.hulls,
@@ -619,6 +657,7 @@ def build_object(
             "max_faces": max_faces,
             "coacd": coacd_params.to_dict(),
             "rotate": None if rotate is None else [float(a) for a in rotate],
+            "merge_shells": True,
         }
         if given_grasps is None:
             hash_input |= {"grasp_planner": GRASP_PLANNER_VERSION, "grasp_choice": grasp_choice,

@@ -220,6 +220,29 @@ def is_closed(mesh: trimesh.Trimesh) -> bool:
     return bool(np.array_equal(fwd, rev))
 
 
+def merge_shells(mesh: trimesh.Trimesh, report: MeshReport) -> trimesh.Trimesh:
+    """A closed mesh of several closed shells (parts modelled separately and left
+    overlapping: the bars of a sawhorse) as one solid, their boolean union
+    (manifold3d), recorded in ``report``. Overlapping shells count the shared
+    material twice in the mesh's volume and inertia, and CoACD's manifold
+    pre-processing inflates their hulls. A mesh with an inner shell facing in
+    (a void) or whose union is not one closed solid is returned as it was."""
+    parts = mesh.split(only_watertight=False)
+    if len(parts) < 2 or any(p.volume <= 0 for p in parts):
+        return mesh
+    try:
+        merged = trimesh.boolean.union(parts, engine="manifold")
+    except Exception as exc:  # noqa: BLE001 - any engine failure leaves the mesh as loaded
+        log.info("kept the %d shells apart: their union failed (%s)", len(parts), exc)
+        return mesh
+    if not (is_closed(merged) and 0 < merged.volume <= mesh.volume * (1 + 1e-6)):
+        return mesh
+    report.repairs.append(
+        f"merged its {len(parts)} closed shells into one solid (boolean union: "
+        f"{mesh.volume - merged.volume:.3g} m³ of overlap was counted twice)")
+    return merged
+
+
 def thicken(mesh: trimesh.Trimesh, thickness: float) -> trimesh.Trimesh:
     """Turn an open (or flat) surface into a closed shell ``thickness`` thick, offsetting the
     vertices by half the thickness along their normals both ways and stitching the rims."""

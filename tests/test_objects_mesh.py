@@ -275,3 +275,61 @@ def test_bad_coacd_parameters(tmp_path):
         build_object(path, mass=1.0, coacd={"threshold": 5})
     with pytest.raises(ObjectError, match="mm, cm, m"):
         build_object(path, mass=1.0, units="inch")
+
+
+def _bar(a, b, width: float) -> trimesh.Trimesh:
+    """A square bar ``width`` thick from point ``a`` to point ``b``."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    length = float(np.linalg.norm(b - a))
+    T = trimesh.geometry.align_vectors([0, 0, 1], (b - a) / length)
+    T[:3, 3] = (a + b) / 2
+    return trimesh.creation.box((width, width, length), transform=T)
+
+
+def test_overlapping_shells_are_one_solid_with_the_union_volume(tmp_path):
+    # A cross of two 0.5 m bars, modelled as two boxes that share a 6-cm cube.
+    a, b = trimesh.creation.box((0.5, 0.06, 0.06)), trimesh.creation.box((0.06, 0.5, 0.06))
+    path = tmp_path / "cross.obj"
+    trimesh.util.concatenate([a, b]).export(path)
+    built = build_object(path, mass=2.0, grasps=GRASPS, coacd=FAST_COACD, out_dir=tmp_path / "b")
+    union = 2 * 0.5 * 0.06 * 0.06 - 0.06**3
+    assert built.meta["collision"]["reference_volume"] == pytest.approx(union, rel=1e-6)
+    assert built.visual_mesh.body_count == 1 and built.visual_mesh.is_watertight
+    assert any("merged its 2 closed shells" in r for r in built.meta["mesh"]["repairs"])
+    # The inertia is the cross's, the shared cube counted once: about z, each
+    # bar's (m/12)(L² + w²), less the cube's (m/12)(2w²) counted twice.
+    rho = 2.0 / union
+    bar_izz = rho * 0.5 * 0.06**2 * (0.5**2 + 0.06**2) / 12
+    cube_izz = rho * 0.06**3 * (2 * 0.06**2) / 12
+    izz = np.linalg.eigvalsh(np.asarray(built.meta["inertia"]))[-1]
+    assert izz == pytest.approx(2 * bar_izz - cube_izz, rel=1e-4)
+
+
+def test_a_solid_with_a_void_keeps_its_inner_shell(tmp_path):
+    inner = trimesh.creation.box((0.2, 0.2, 0.2))
+    inner.invert()
+    path = tmp_path / "hollow.obj"
+    trimesh.util.concatenate([trimesh.creation.box((0.4, 0.4, 0.4)), inner]).export(path)
+    built = build_object(path, mass=2.0, grasps=GRASPS, coacd=FAST_COACD, out_dir=tmp_path / "b")
+    assert built.meta["collision"]["reference_volume"] == pytest.approx(0.4**3 - 0.2**3)
+    assert not any("closed shells" in r for r in built.meta["mesh"]["repairs"])
+
+
+def test_thin_splayed_bars_are_decomposed_without_remeshing(tmp_path):
+    # A sawhorse: CoACD's manifold remeshing (its auto mode runs it on this
+    # solid) thickens the 3-4 cm bars and fills the legs' spread, +69 %.
+    parts = [trimesh.creation.box((1.0, 0.08, 0.06),
+                                  transform=trimesh.transformations.translation_matrix([0, 0, 0.67]))]
+    for x in (-0.4, 0.4):
+        parts += [_bar([x, s * 0.03, 0.66], [x, s * 0.30, 0.0], 0.04) for s in (-1, 1)]
+        parts.append(_bar([x, -0.21, 0.22], [x, 0.21, 0.22], 0.03))
+    path = tmp_path / "sawhorse.obj"
+    trimesh.util.concatenate(parts).export(path)
+    grasps = {"left": {"pos": [0, 0.2, 0.67]}, "right": {"pos": [0, -0.2, 0.67]}}
+    built = build_object(path, mass=2.0, grasps=grasps, coacd=FAST_COACD, out_dir=tmp_path / "b")
+    col = built.meta["collision"]
+    assert col["coacd"]["preprocess_mode"] == "off"
+    assert -0.01 < col["volume_error"] < 0.25
+    pts, _ = trimesh.sample.sample_surface(built.visual_mesh, 3000, seed=2)
+    assert _coverage(built.hulls, pts).max() < 0.002
+    assert any("without CoACD's manifold remeshing" in r for r in built.meta["mesh"]["repairs"])
