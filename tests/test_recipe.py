@@ -38,6 +38,29 @@ def test_bad_recipes_name_the_key(text, match):
         parse_recipe(text, name="bad")
 
 
+def test_every_recipe_the_project_ships_parses():
+    from pathlib import Path
+
+    shipped = sorted(Path("datasets").glob("*.toml"))
+    assert len(shipped) >= 10
+    for path in shipped:
+        assert load_recipe(path).name == path.stem
+
+
+MINIMAL = "[object]\nkind = 'scaffold_frame'\n[task]\nmode = 'start-grasped'"
+
+
+@pytest.mark.parametrize("name", ["scaffold_frame_carry_0.40m", "a-b_c.2"])
+def test_recipe_names_follow_hugging_face_repo_names(name):
+    assert parse_recipe(MINIMAL, name=name).name == name
+
+
+@pytest.mark.parametrize("name", ["two words", "a..b", "a--b", ".hidden", "end-", "x" * 97, ""])
+def test_recipe_names_hugging_face_refuses_are_refused(name):
+    with pytest.raises(RecipeError, match="recipe name .* must be letters, digits"):
+        parse_recipe(MINIMAL, name=name)
+
+
 def test_missing_recipe_lists_choices(tmp_path):
     with pytest.raises(RecipeError, match="scaffold_frame_carry.toml"):
         load_recipe(tmp_path / "nope.toml")

@@ -54,6 +54,21 @@ def _range(name: str, v: tuple[float, float], lo: float = -float("inf"),
         raise RecipeError(f"{name} must be [min, max] with {lo} <= min <= max <= {hi}, got {list(v)}")
 
 
+def _check_name(name: str) -> None:
+    """A recipe's name names its datasets (``haul/<name>``): it must be a valid
+    Hugging Face repository name, as Hugging Face's own check says."""
+    from huggingface_hub.errors import HFValidationError
+    from huggingface_hub.utils import validate_repo_id
+
+    try:
+        validate_repo_id(f"haul/{name}")
+    except HFValidationError:
+        raise RecipeError(
+            f"recipe name {name!r} must be letters, digits, '-', '_' or '.', neither "
+            "starting nor ending with '-' or '.', without '--' or '..', at most 96 "
+            "characters (it names the datasets haul/<name>)") from None
+
+
 @dataclass(frozen=True)
 class ObjectSpec:
     kind: str = "scaffold_frame"  # a catalog name; or set `mesh`
@@ -289,8 +304,7 @@ class Recipe:
     source: str = ""  # the TOML text, recorded in every dataset
 
     def __post_init__(self) -> None:
-        if not self.name or not all(c.isalnum() or c in "-_" for c in self.name):
-            raise RecipeError(f"recipe name {self.name!r} must be letters, digits, '-' or '_'")
+        _check_name(self.name)
         if self.episodes < 1:
             raise RecipeError(f"episodes (--episodes) must be >= 1, got {self.episodes}")
         if not 0 <= self.seed < 2**32:
