@@ -105,7 +105,7 @@ class CheckpointPolicy:
         """``meta``: the checkpoint's run record."""
         self.actor = None
         if checkpoint is not None:
-            from learning.ppo import PPOConfig, make_runner
+            from learning.ppo import PPOConfig, load_checkpoint, make_runner
 
             ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
                                for k, v in meta.ppo.items()})
@@ -116,7 +116,7 @@ class CheckpointPolicy:
             with contextlib.redirect_stdout(summary):
                 runner = make_runner(env, ppo, checkpoint.parent / "eval_tmp",
                                      zero_last_layer=False)
-                runner.load(str(checkpoint))
+                load_checkpoint(runner, checkpoint)
             log.debug("%s", summary.getvalue())
             self.actor = runner.get_inference_policy()
 

@@ -6,12 +6,16 @@ import dataclasses
 import functools
 import importlib.util
 import logging
+import pickle
 import sys
 import types
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+
+from learning.errors import LearningError
 
 log = logging.getLogger(__name__)
 
@@ -163,3 +167,43 @@ def reset_learning_rate(runner, lr: float) -> None:
 def latest_checkpoint(run_dir: Path) -> Path | None:
     cps = sorted(run_dir.glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     return cps[-1] if cps else None
+
+
+class CheckpointError(LearningError):
+    """A checkpoint file that cannot be read as one."""
+
+
+#: What torch raises on a file that is not a checkpoint it wrote (truncated,
+#: another format, text).
+_UNREADABLE = (RuntimeError, ValueError, EOFError, OSError, pickle.UnpicklingError,
+               zipfile.BadZipFile)
+
+
+def _unreadable(path: Path, exc: BaseException) -> CheckpointError:
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return CheckpointError(f"checkpoint {path} is not a readable PyTorch checkpoint "
+                           f"(truncated, or not one: {first})")
+
+
+def read_checkpoint(path: Path) -> dict:
+    """``torch.load`` of a checkpoint, a clear error for a file that is not one."""
+    try:
+        doc = torch.load(path, weights_only=False, map_location="cpu")
+    except _UNREADABLE as exc:
+        raise _unreadable(Path(path), exc) from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"checkpoint {path} holds a {type(doc).__name__}, not a "
+                              "training checkpoint's dictionary")
+    return doc
+
+
+def load_checkpoint(runner, path: Path) -> None:
+    """``runner.load(path)``, a clear error for a file that is not a checkpoint
+    of this runner's networks."""
+    try:
+        runner.load(str(path))
+    except KeyError as exc:
+        raise CheckpointError(f"checkpoint {path} does not hold this run's networks "
+                              f"(no {exc} in it)") from None
+    except _UNREADABLE as exc:
+        raise _unreadable(Path(path), exc) from None

@@ -134,10 +134,10 @@ class RunRecord:
     def of_checkpoint(cls, checkpoint: Path) -> RunRecord:
         """The record as of ``checkpoint``: the copy saved inside it, else the
         run folder's (the latest, for checkpoints that carry none)."""
-        import torch
+        from learning.ppo import read_checkpoint
 
         checkpoint = Path(checkpoint)
-        infos = torch.load(checkpoint, weights_only=False, map_location="cpu").get("infos") or {}
+        infos = read_checkpoint(checkpoint).get("infos") or {}
         if "haul_run" in infos:
             return cls.from_dict(infos["haul_run"])
         path = checkpoint.parent / RECORD_FILE

@@ -44,7 +44,9 @@ from learning.motion import load_motions
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
+    load_checkpoint,
     make_runner,
+    read_checkpoint,
     reset_learning_rate,
     set_actor_trainable,
 )
@@ -161,7 +163,7 @@ def tracker_checkpoint(onnx_path: str | Path) -> Path:
 def tracker_actor_state(onnx_path: str | Path) -> dict:
     """The tracker's actor (weights, std, observation normalizer) from the
     checkpoint its ONNX was exported from."""
-    return torch.load(tracker_checkpoint(onnx_path), weights_only=False)["actor_state_dict"]
+    return read_checkpoint(tracker_checkpoint(onnx_path))["actor_state_dict"]
 
 
 def mlp_weight_keys(state: dict) -> list[str]:
@@ -220,7 +222,7 @@ def init_from(runner, checkpoint: Path, cfg: CarryEnvConfig, kind: str) -> RunRe
                          f" this run's is {cfg.base}")
     old = dataclasses.replace(cfg, **recorded_overrides(parent.env_config))
     ratio = torch.as_tensor(residual_scale(old) / residual_scale(cfg), dtype=torch.float32)
-    state = torch.load(checkpoint, weights_only=False)
+    state = read_checkpoint(checkpoint)
     for net, key, critic in ((runner.alg.actor, "actor_state_dict", False),
                              (runner.alg.critic, "critic_state_dict", True)):
         net.load_state_dict(rescaled_residual_state(state[key], ratio, critic=critic,
@@ -434,7 +436,7 @@ def start_point(runner, env: CarryEnv, cfg: TrainConfig, env_cfg: CarryEnvConfig
         cp = latest_checkpoint(Path(cfg.out))
         if cp is None:
             raise TrainError(f"--resume: {cfg.out} has no model_*.pt checkpoint")
-        runner.load(str(cp))
+        load_checkpoint(runner, cp)
         if prev.env_config or prev.iterations:
             # Episode counts in the schedule continue across resumes.
             env.curriculum.restore(prev.to_dict())

@@ -35,6 +35,7 @@ from learning.motion import Motion
 from learning.ppo import (
     PPOConfig,
     latest_checkpoint,
+    load_checkpoint,
     make_runner,
     reset_learning_rate,
     set_actor_trainable,
@@ -242,7 +243,7 @@ def train_base(*, datasets: list[Path], out: Path, iterations: int, envs: int = 
     t0 = time.perf_counter()
     if resume:
         with contextlib.redirect_stdout(rsl_log):
-            runner.load(str(latest_checkpoint(out)))
+            load_checkpoint(runner, latest_checkpoint(out))
     elif warm:
         st = warm_start(env, runner.alg.actor, warm_start_iterations, seed=seed,
                         progress=progress)
@@ -331,7 +332,7 @@ def export_checkpoint(checkpoint: Path, onnx_path: Path) -> Path:
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(None):
         runner = make_runner(env, ppo, Path(tmp), zero_last_layer=False)
-        runner.load(str(checkpoint))
+        load_checkpoint(runner, checkpoint)
     it = int(checkpoint.stem.split("_")[1])
     export_onnx(runner, Path(onnx_path), kp=env.rig.kp, kd=env.rig.kd,
                 extra={"iterations": it, "checkpoint": checkpoint.name})

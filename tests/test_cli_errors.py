@@ -346,3 +346,30 @@ def test_carry_goals_may_start_with_a_minus_sign():
     assert args.to == ["-2.5,1", "-.5,-3,90", "2,-1"]
     assert args.mass == 3.0 and args.json
     assert attach_signed_values(["carry", "--to"]) == ["carry", "--to"]
+
+
+def test_unreadable_checkpoints_are_one_sentence(capsys, tmp_path, frame_dataset3):
+    run = tmp_path / "run"
+    run.mkdir()
+    delivered = Path("learning/checkpoints/residual_catalog_13000")
+    shutil.copy(delivered / "haul_run.json", run / "haul_run.json")
+    whole = (delivered / "model_13000.pt").read_bytes()
+    (run / "model_13000.pt").write_bytes(whole[: len(whole) // 2])
+    garbage = tmp_path / "model_1.pt"
+    garbage.write_text("garbage\n")
+    ds = str(frame_dataset3)
+    for cp in (garbage, run / "model_13000.pt"):
+        refused(capsys, ["eval", str(cp), "--dataset", ds, "--masses", "1", "--episodes", "1",
+                         "--out", str(tmp_path / "eval")], tmp_path,
+                "is not a readable PyTorch checkpoint")
+    # A resume loads through the runner (rsl-rl's torch.load of the file).
+    import torch
+
+    from learning.ppo import CheckpointError, load_checkpoint
+
+    class Runner:
+        def load(self, path: str) -> None:
+            torch.load(path, weights_only=False)
+
+    with pytest.raises(CheckpointError, match="is not a readable PyTorch checkpoint"):
+        load_checkpoint(Runner(), run / "model_13000.pt")
