@@ -236,8 +236,13 @@ class RunRecord:
         if was_cap != cfg.arm_limit_cap:
             changes.append({"iteration": at, "change": f"resumed with arm_limit_cap {was_cap} "
                                                         f"-> {cfg.arm_limit_cap}"})
+        was_envs = self.setting(None, "num_envs")
+        if was_envs is not None and was_envs != cfg.num_envs:
+            changes.append({"iteration": at, "change": f"resumed with {cfg.num_envs} envs "
+                                                        f"(were {was_envs})"})
         for section, key in (("reward", "grip_load"), ("reward", "anchor_pos_weight"),
-                             ("curriculum", "max_failure"), ("curriculum", "replay")):
+                             ("curriculum", "max_failure"), ("curriculum", "replay"),
+                             ("curriculum", "target_mass")):
             was = self.setting(section, key)
             now = getattr(getattr(cfg, section), key)
             if self.env_config.get(section) and was != now:

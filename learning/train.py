@@ -60,6 +60,9 @@ from learning.sim_backend import BackendError
 
 log = logging.getLogger(__name__)
 KINDS = ("residual", "scratch", "finetune")
+#: A new run's env count and curriculum top (kg) unless asked for others.
+NEW_RUN_ENVS = 32
+NEW_RUN_MASS_TARGET = 5.0
 # Fine-tuning a pretrained actor: PPO's first advantages come from a critic that
 # knows nothing yet, and at the residual's learning rate the first update
 # wrecked the tracker (measured: every episode lost the object within 1.3 s,
@@ -270,8 +273,10 @@ class TrainConfig:
     dataset: Path | tuple[Path, ...]  # one, or several (of one object or of several)
     out: Path
     iterations: int = 100
-    envs: int = 32
-    mass_target: float = 5.0
+    # None: 32 envs and a 5-kg curriculum top for a new run, the recorded
+    # ones on a resume.
+    envs: int | None = None
+    mass_target: float | None = None
     # "loco", a tracker's policy.onnx or its run folder; None: "loco" for a
     # new run, the recorded base on a resume.
     base: str | None = None
@@ -384,11 +389,12 @@ def carry_config(cfg: TrainConfig, prev: RunRecord, base: str) -> CarryEnvConfig
              else prev.setting(None, "max_path_error"))
     try:
         return kind_config(cfg.kind, env_config(
-            num_envs=cfg.envs, seed=cfg.seed, base=base, threads=cfg.threads,
+            num_envs=int(prev.kept(None, "num_envs", cfg.envs, NEW_RUN_ENVS)), seed=cfg.seed, base=base, threads=cfg.threads,
             backend=cfg.device,
             episode_s=prev.kept(None, "episode_s", k.episode_s, CarryEnvConfig.episode_s),
             curriculum={
-                "target_mass": cfg.mass_target,
+                "target_mass": prev.kept("curriculum", "target_mass", cfg.mass_target,
+                                         NEW_RUN_MASS_TARGET),
                 "replay": prev.kept("curriculum", "replay", k.mass_replay, defaults.replay),
                 "max_failure": prev.kept("curriculum", "max_failure", k.curriculum_failure,
                                          defaults.max_failure)},
@@ -489,7 +495,7 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
     if tuned and not cfg.resume:
         load_tracker_actor(runner, tracker_state)
     start = start_point(runner, env, cfg, env_cfg, prev)
-    steps_per_it = ppo.num_steps_per_env * cfg.envs
+    steps_per_it = ppo.num_steps_per_env * env_cfg.num_envs
     # Env-steps already spent, at whatever env count they were spent with.
     prev_steps = int(start.env_steps or start.iterations * steps_per_it)
     record = RunRecord(kind=cfg.kind, base=base, dataset=str(first.datasets[0].resolve()),

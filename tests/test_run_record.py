@@ -105,6 +105,28 @@ def test_a_resume_keeps_settings_unless_asked_and_records_what_it_changed():
     assert RunRecord(kind="residual").resume_changes(cfg) == []
 
 
+def test_a_resume_keeps_its_env_count_and_mass_target_unless_asked():
+    from learning.train import NEW_RUN_ENVS, NEW_RUN_MASS_TARGET, TrainConfig, carry_config
+
+    from learning.carry_env import CurriculumConfig
+
+    cur = CurriculumConfig()
+    record = RunRecord(kind="residual", iterations=5, env_config={
+        "num_envs": 8, "curriculum": {"target_mass": 2.0, "max_failure": cur.max_failure,
+                                      "replay": cur.replay}})
+    run = dict(kind="residual", dataset=Path("d"), out=Path("o"), resume=True)
+    kept = carry_config(TrainConfig(**run), record, "loco")
+    assert (kept.num_envs, kept.curriculum.target_mass) == (8, 2.0)
+    assert record.resume_changes(kept) == []
+    asked = carry_config(TrainConfig(**run, envs=16, mass_target=3.0), record, "loco")
+    assert (asked.num_envs, asked.curriculum.target_mass) == (16, 3.0)
+    assert [c["change"] for c in record.resume_changes(asked)] == [
+        "resumed with 16 envs (were 8)", "resumed with curriculum target_mass 2.0 -> 3.0"]
+    new = carry_config(TrainConfig(kind="residual", dataset=Path("d"), out=Path("o")),
+                       RunRecord(kind="residual"), "loco")
+    assert (new.num_envs, new.curriculum.target_mass) == (NEW_RUN_ENVS, NEW_RUN_MASS_TARGET)
+
+
 def test_a_record_without_a_backend_resumes_on_the_cpu_unchanged():
     """Records written before the backend was a setting ran on native MuJoCo: a
     resume on the CPU keeps it and records no change; one on the GPU says so."""
@@ -144,7 +166,8 @@ def test_the_train_command_line_becomes_a_train_config():
          "--init-from", "runs/a/model_2850.pt", "--waist-scale", "0.25", "--episode-s", "30",
          "--grip-penalty", "1", "--max-path-error", "1.0", "--threads", "1"])
     cfg = train_config(args, Path("runs/b"))
-    assert (cfg.kind, cfg.iterations, cfg.envs, cfg.threads) == ("residual", 250, 32, 1)
+    assert (cfg.kind, cfg.iterations, cfg.envs, cfg.threads) == ("residual", 250, None, 1)
+    assert cfg.mass_target is None
     assert cfg.init_from == Path("runs/a/model_2850.pt") and cfg.base is None
     assert cfg.fixed.asked() == {"waist_scale": 0.25}
     assert (cfg.kept.episode_s, cfg.kept.grip_penalty, cfg.kept.max_path_error) == (30, 1, 1)

@@ -34,7 +34,8 @@ def register(sub, rig_sub) -> None:
     t.add_argument("--base",
                    help="frozen base: loco (the locomotion prior, the default) or a Stage-2 "
                    "tracker (policy.onnx or its run folder); a resumed run keeps its own")
-    t.add_argument("--mass-target", type=float, default=5.0, help="curriculum's final mass (kg)")
+    t.add_argument("--mass-target", type=float,
+                   help="curriculum's final mass (kg; default 5; a resumed run keeps its own)")
     t.add_argument("--mass-replay", type=float,
                    help="share of episodes drawing any mass up to the curriculum's top "
                    "(default 0.25; a resumed run keeps its own)")
@@ -74,7 +75,8 @@ def register(sub, rig_sub) -> None:
     t.add_argument("--init-from", metavar="CHECKPOINT",
                    help="residual: start a new run at another residual run's model_*.pt "
                    "(its iterations count in this run's budget), e.g. with new scales")
-    t.add_argument("--envs", type=int, help="parallel envs (base 64, others 32)")
+    t.add_argument("--envs", type=int,
+                   help="parallel envs (base 64, others 32; a resumed run keeps its own)")
     t.add_argument("--iterations", type=int, default=100)
     t.add_argument("--warm-start", type=int, default=150,
                    help="base only: DAgger iterations from the locomotion prior before PPO "
@@ -235,7 +237,7 @@ def train_config(args: argparse.Namespace, out: Path):
     return TrainConfig(
         kind=args.kind, dataset=tuple(Path(d) for d in args.dataset), out=out,
         iterations=args.iterations, only_object=args.only_object,
-        envs=args.envs or 32, mass_target=args.mass_target, base=args.base,
+        envs=args.envs, mass_target=args.mass_target, base=args.base,
         resume=args.resume, init_from=Path(args.init_from) if args.init_from else None,
         seed=args.seed, threads=args.threads, device=args.device,
         fixed=FixedSettings(leg_scale=args.leg_scale, waist_scale=args.waist_scale,
