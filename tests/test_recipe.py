@@ -100,3 +100,19 @@ def test_unknown_object_kind_is_a_recipe_error():
     with pytest.raises(RecipeError, match="object.kind: unknown object 'grand_piano'"):
         parse_recipe("[object]\nkind = 'grand_piano'\n[task]\nmode = 'start-grasped'",
                      name="bad")
+
+
+def test_a_mesh_is_found_beside_its_recipe(tmp_path, monkeypatch):
+    folder = tmp_path / "parts"
+    folder.mkdir()
+    (folder / "bar.stl").write_bytes(b"")
+    (folder / "bar.toml").write_text(
+        "[object]\nmesh = 'bar.stl'\nunits = 'mm'\nmass = 2.0\n[task]\nmode = 'start-grasped'\n")
+    monkeypatch.chdir(tmp_path)
+    r = load_recipe(folder / "bar.toml")
+    assert r.object.mesh == str((folder / "bar.stl").resolve())
+    # An absolute path and a recipe given as text stay as written.
+    text = "[object]\nmesh = '/data/bar.stl'\nmass = 2.0\n[task]\nmode = 'start-grasped'\n"
+    (folder / "abs.toml").write_text(text)
+    assert load_recipe(folder / "abs.toml").object.mesh == "/data/bar.stl"
+    assert parse_recipe(text.replace("/data/", ""), name="t").object.mesh == "bar.stl"

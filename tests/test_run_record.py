@@ -106,9 +106,8 @@ def test_a_resume_keeps_settings_unless_asked_and_records_what_it_changed():
 
 
 def test_a_resume_keeps_its_env_count_and_mass_target_unless_asked():
-    from learning.train import NEW_RUN_ENVS, NEW_RUN_MASS_TARGET, TrainConfig, carry_config
-
     from learning.carry_env import CurriculumConfig
+    from learning.train import NEW_RUN_ENVS, NEW_RUN_MASS_TARGET, TrainConfig, carry_config
 
     cur = CurriculumConfig()
     record = RunRecord(kind="residual", iterations=5, env_config={

@@ -424,7 +424,13 @@ def load_recipe(path: str | Path | None = None) -> Recipe:
     except UnicodeDecodeError as exc:
         raise RecipeError(f"recipe {p} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
                           f"offset {exc.start}); save it as UTF-8") from None
-    return parse_recipe(text, name=p.stem, origin=str(p))
+    recipe = parse_recipe(text, name=p.stem, origin=str(p))
+    mesh = recipe.object.mesh
+    if mesh is not None and not Path(mesh).expanduser().is_absolute():
+        # A mesh named relative to its recipe, as a recipe beside its mesh reads.
+        obj = dataclasses.replace(recipe.object, mesh=str((p.parent / mesh).resolve()))
+        recipe = dataclasses.replace(recipe, object=obj)
+    return recipe
 
 
 def recipe_summary(r: Recipe) -> dict:
