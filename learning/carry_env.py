@@ -362,6 +362,11 @@ class CarryEnv:
         n = cfg.num_envs
         self.world_object = np.repeat(np.arange(len(objects)), split_envs(
             n, len(objects), object_weights(cfg, self.object_names)))
+        # Each world's object's grasp midpoint (its frame): where the object's
+        # position error is taken.
+        self.object_point = np.stack([
+            (b.grasp_frames["left"][0] + b.grasp_frames["right"][0]) / 2
+            for b in self.builds])[self.world_object]
         if cfg.command_residual:
             self.num_actions = g1.NUM_JOINTS + 3
         self.eval_mass = eval_mass
@@ -706,7 +711,7 @@ class CarryEnv:
             parts.append(self.command_offset / np.asarray(self.cfg.command_scale))
         actor = np.concatenate(parts, axis=1)
         e_p, e_r = terms.relative_object_errors(root, s["object_pose"], ref["root_pose"],
-                                                ref["object_pose"])
+                                                ref["object_pose"], about=self.object_point)
         privileged = [self.mass[:, None], e_p[:, None], e_r[:, None],
                       self.dropped[:, None].astype(float)]
         if self.cfg.object_obs:
@@ -903,7 +908,7 @@ class CarryEnv:
         x = carry_terms.carry_inputs(self.state, self.ref_now, action=action,
                                      prev_action=prev_action, joint_lo=self.q_lo,
                                      joint_hi=self.q_hi, grip_load=self.grip_load.copy(),
-                                     dropped=self.dropped)
+                                     dropped=self.dropped, object_point=self.object_point)
         reward = carry_terms.total_reward(carry_terms.reward_terms(x, self.cfg.reward))
         return x, reward, carry_terms.termination_terms(x, self.limits)
 

@@ -85,12 +85,14 @@ class CarryInputs:
 
 def carry_inputs(state: dict[str, np.ndarray], ref: dict[str, np.ndarray], *,
                  action: np.ndarray, prev_action: np.ndarray, joint_lo: np.ndarray,
-                 joint_hi: np.ndarray, grip_load: np.ndarray, dropped: np.ndarray
-                 ) -> CarryInputs:
+                 joint_hi: np.ndarray, grip_load: np.ndarray, dropped: np.ndarray,
+                 object_point: np.ndarray | None = None) -> CarryInputs:
     """The errors of ``state`` against its reference frame ``ref`` (both dicts
-    of root_pose, root_vel, joint_pos, object_pose, anchor_pose)."""
+    of root_pose, root_vel, joint_pos, object_pose, anchor_pose); the object's
+    position error at ``object_point`` (its frame; ``relative_object_errors``)."""
     e_p, e_r = terms.relative_object_errors(state["root_pose"], state["object_pose"],
-                                            ref["root_pose"], ref["object_pose"])
+                                            ref["root_pose"], ref["object_pose"],
+                                            about=object_point)
     anchor, ref_anchor = state["anchor_pose"], ref["anchor_pose"]
     return CarryInputs(
         object_pos_error=e_p, object_rot_error=e_r,

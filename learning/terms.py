@@ -65,11 +65,21 @@ def in_heading_frame(root_pose: np.ndarray, pos: np.ndarray, quat: np.ndarray
 
 
 def relative_object_errors(root_pose: np.ndarray, obj_pose: np.ndarray, ref_root: np.ndarray,
-                           ref_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                           ref_obj: np.ndarray, *, about: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
     """Object position (m) and orientation (rad) errors, each measured in its own
-    robot's heading frame, so the base's global drift does not count as sag."""
-    p, q = in_heading_frame(root_pose, obj_pose[:, :3], obj_pose[:, 3:7])
-    rp, rq = in_heading_frame(ref_root, ref_obj[:, :3], ref_obj[:, 3:7])
+    robot's heading frame, so the base's global drift does not count as sag.
+
+    ``about``: the point of the object (its own frame, (3,) or (n, 3)) whose
+    position is compared, its origin by default. The grasp midpoint makes the
+    figure the hands' own: an object whose origin lies far from where it is held
+    would otherwise count each tilt of the hands a lever's length over."""
+    pos, ref_pos = obj_pose[:, :3], ref_obj[:, :3]
+    if about is not None:
+        pos = pos + quat_rotate(obj_pose[:, 3:7], about)
+        ref_pos = ref_pos + quat_rotate(ref_obj[:, 3:7], about)
+    p, q = in_heading_frame(root_pose, pos, obj_pose[:, 3:7])
+    rp, rq = in_heading_frame(ref_root, ref_pos, ref_obj[:, 3:7])
     return np.linalg.norm(p - rp, axis=-1), quat_geodesic(q, rq)
 
 

@@ -154,3 +154,43 @@ def test_object_error_is_taken_in_each_robots_heading_frame(yaw):
     np.testing.assert_allclose(x.anchor_pos_error, [math.sqrt(5.0)])
     np.testing.assert_allclose(x.anchor_rot_error, [yaw], atol=1e-9)
     assert x.pelvis_height[0] == 0.75
+
+
+def test_object_position_error_is_taken_at_the_given_point_of_the_object():
+    from datagen.sim.rotations import quat_rotate
+    from learning.terms import relative_object_errors
+
+    rng = np.random.default_rng(3)
+    n = 6
+    root = np.tile([0.0, 0.0, 0.75, 1.0, 0.0, 0.0, 0.0], (n, 1))
+    grip = np.array([-0.32, 0.0, 0.02])  # the grasp midpoint, well off the origin
+    ref_q = rng.normal(size=(n, 4))
+    ref_q /= np.linalg.norm(ref_q, axis=1, keepdims=True)
+    ref = np.concatenate([rng.normal(size=(n, 3)) * 0.1 + [0.4, 0, 0.9], ref_q], axis=1)
+    # The same object turned by 0.3 rad about a horizontal axis through the grip.
+    half = 0.15
+    turn = np.array([np.cos(half), 0.0, np.sin(half), 0.0])
+    from datagen.sim.rotations import quat_mul
+
+    q = quat_mul(np.broadcast_to(turn, (n, 4)), ref_q)
+    grip_world = ref[:, :3] + quat_rotate(ref_q, grip)
+    pos = grip_world - quat_rotate(q, grip)
+    obj = np.concatenate([pos, q], axis=1)
+    at_grip, rot = relative_object_errors(root, obj, root, ref, about=grip)
+    at_origin, rot0 = relative_object_errors(root, obj, root, ref)
+    np.testing.assert_allclose(at_grip, 0.0, atol=1e-12)
+    np.testing.assert_allclose(rot, 0.3, atol=1e-9)
+    np.testing.assert_array_equal(rot, rot0)
+    # At the origin: the chord of a 0.3-rad arc of the lever arm off the turn's
+    # (world y) axis.
+    lever = quat_rotate(ref_q, grip)
+    np.testing.assert_allclose(at_origin, 2 * np.hypot(lever[:, 0], lever[:, 2]) * np.sin(0.15),
+                               rtol=1e-9)
+    assert at_origin.min() > 0.02
+    # A pure shift is the same wherever it is measured.
+    shifted = ref.copy()
+    shifted[:, :3] += [0.05, -0.02, 0.01]
+    a, _ = relative_object_errors(root, shifted, root, ref, about=grip)
+    b, _ = relative_object_errors(root, shifted, root, ref)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(a, np.linalg.norm([0.05, -0.02, 0.01]), rtol=1e-12)
