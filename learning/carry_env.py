@@ -859,7 +859,10 @@ class CarryEnv:
                              "joint_error": x.joint_error, "anchor_pos_error": x.anchor_pos_error,
                              "fell": fell, "lost": term["object_position"] | term["object_rotation"],
                              "off_path": off_path, "grip_load": x.grip_load.max(axis=1),
-                             "dropped": term["dropped"]}
+                             "dropped": term["dropped"],
+                             # The step's last poses before any reset replaces them.
+                             "root_quat": self.state["root_pose"][:, 3:7].copy(),
+                             "object_quat": self.state["object_pose"][:, 3:7].copy()}
         ids = np.nonzero(done)[0]
         log_info = {}
         if len(ids):

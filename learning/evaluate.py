@@ -214,9 +214,9 @@ def _run_trials(trials: list[tuple[int, int]], *, motions: list, build, cfg: Car
             recorder.record(alive, env.targets_for(act.numpy().astype(np.float64)))
         obs, _, done, extras = env.step(act)
         m = env.last_metrics
-        s = env.state
         d = done.numpy()
-        angles = object_angles(s["root_pose"][:, 3:7], s["object_pose"][:, 3:7])
+        # As the step left them: an ended trial's world is reset by now.
+        angles = object_angles(m["root_quat"], m["object_quat"])
         for e in np.nonzero(alive)[0]:
             sums["anchor"][e] += m["anchor_pos_error"][e]
             max_anchor[e] = max(max_anchor[e], m["anchor_pos_error"][e])

@@ -3,6 +3,8 @@ resets, and the native backend's carry features on a small scene."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -220,6 +222,22 @@ def test_ended_episodes_are_bounded(parts):
     eps = env.ended_episodes
     assert len(eps) == ENDED_KEPT and all(e["off_path"] for e in eps)
     assert extras["log"]["/carry/off_path_rate"] == 1.0
+    env.close()
+
+
+def test_an_ended_steps_metrics_hold_its_poses_from_before_the_reset(parts):
+    env = _env(parts, n=2)
+    for _ in range(30):  # off the reset pose
+        env.step(torch.zeros(2, 29))
+    env.limits = dataclasses.replace(env.limits, max_path_error=1e-6)  # this step ends both
+    _, _, done, _ = env.step(torch.zeros(2, 29))
+    assert done.all()
+    m = env.last_metrics
+    after = env.state
+    # The reset moved both worlds back to a reference start; the metrics kept
+    # where the step left them.
+    assert not np.allclose(m["object_quat"], after["object_pose"][:, 3:7])
+    np.testing.assert_allclose(np.linalg.norm(m["object_quat"], axis=1), 1.0, atol=1e-9)
     env.close()
 
 
