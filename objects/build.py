@@ -22,7 +22,7 @@ import trimesh
 
 from . import catalog as cat
 from .catalog import HAND_SEPARATION_RANGE, Grasp, ParamSpec
-from .decompose import CoacdParams, cache_root, decompose, make_coacd_params
+from .decompose import CoacdParams, Decomposition, cache_root, decompose, make_coacd_params
 from .errors import ObjectError
 from .export import write_mjcf, write_usd
 from .geometry import matrix_from_quat, quat_from_matrix
@@ -380,7 +380,7 @@ def _hull_volume_error(hulls: list[trimesh.Trimesh], mesh: trimesh.Trimesh) -> f
 
 
 def _decompose_tightest(mesh: trimesh.Trimesh, params: CoacdParams, report: MeshReport, *,
-                        use_cache: bool, progress: bool):
+                        use_cache: bool, progress: bool) -> tuple[Decomposition, CoacdParams]:
     """CoACD's decomposition of ``mesh`` with ``params``; and where CoACD's own
     manifold check (``preprocess_mode`` auto) remeshed a mesh that is already one
     watertight solid into hulls looser than ``LOOSE_HULLS_WARN`` (its voxel

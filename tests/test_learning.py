@@ -490,10 +490,11 @@ def test_tiny_residual_run_trains_resumes_and_evaluates(frame_dataset3, tmp_path
     assert meta["env_config"]["reward"]["grip_load"] == 0.5
     assert meta["env_config"]["reward"]["anchor_pos_weight"] == 0.25
     changes = [c["change"] for c in meta["schedule_changes"]]
-    assert len(changes) == 5 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
+    assert len(changes) == 6 and all(c["iteration"] == 2 for c in meta["schedule_changes"])
     assert "episodes of 3.0 s" in changes[0] and "max_path_error None -> 1.5 m" in changes[1]
-    assert "grip_load 0.0 -> 0.5" in changes[2] and "anchor_pos_weight 0.0 -> 0.25" in changes[3]
-    assert "max_failure 0.2 -> 0.3" in changes[4]
+    assert changes[2] == "resumed with 2 envs (were 4)"
+    assert "grip_load 0.0 -> 0.5" in changes[3] and "anchor_pos_weight 0.0 -> 0.25" in changes[4]
+    assert "max_failure 0.2 -> 0.3" in changes[5]
     assert meta["env_config"]["max_path_error"] == 1.5
     assert sorted(p.name for p in run.glob("model_*.pt")) == ["model_2.pt", "model_4.pt"]
     # Each checkpoint carries the run's record as of itself.
