@@ -218,8 +218,8 @@ def carry_hands(points: np.ndarray, mid: np.ndarray) -> tuple[np.ndarray | None,
     front = np.where(z > LEG_TOP, TORSO_FRONT, LEG_FRONT)
     x_h = max(HANDS_X[0], float(np.max(front - rel[:, 0])))
     if x_h > HANDS_X[1] + 1e-9:
-        return None, (f"reaches {x_h - HANDS_X[1]:.2f} m further back than the arms can hold "
-                      "it clear of the body and legs")
+        return None, (f"reaches {100 * (x_h - HANDS_X[1]):.1f} cm further back than the arms "
+                      "can hold it clear of the body and legs")
     return np.array([x_h, 0.0, z_h]), ""
 
 
