@@ -41,11 +41,11 @@ def test_critical_mass_for_a_static_lever():
     M = 35.0
     poly = st._hull(np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]]))
     n = 3
-    m = st.critical_mass(
+    m = st.critical_mass(st.frame_critical_masses(
         robot_mass=M, robot_com=np.tile([0.0, 0, 0.7], (n, 1)), robot_com_vel=np.zeros((n, 3)),
         object_com=np.tile([0.5, 0, 0.7], (n, 1)), object_com_vel=np.zeros((n, 3)),
         polygons=[poly] * n, step=0.05,
-    )
+    ), n)
     expect = 0.1 * M / 0.4  # = 8.75 kg
     assert m[0] == pytest.approx(expect, abs=0.06)
     assert m[1] == 1.0
@@ -96,14 +96,14 @@ def test_critical_mass_matches_a_frame_by_frame_search():
     assert 0 < len(tips) < 400 and np.isfinite(min(tips))
     ordered = sorted(tips)
     # The default: the mass that tips half the balanced frames.
-    got, used = st.critical_mass(**frames)
+    got, used = st.critical_mass(per_frame, 400)
     assert used == len(tips) / 400
     assert got == ordered[int(np.ceil(len(tips) / 2)) - 1]
     assert np.mean(np.array(tips) <= got) >= 0.5 > np.mean(np.array(tips) < got)
     # A share of one frame: the frame closest to tipping.
-    assert st.critical_mass(**frames, share=1 / len(tips))[0] == ordered[0] < got
+    assert st.critical_mass(per_frame, 400, share=1 / len(tips))[0] == ordered[0] < got
     with pytest.raises(ValueError, match="share"):
-        st.critical_mass(**frames, share=0.0)
+        st.critical_mass(per_frame, 400, share=0.0)
 
 
 def test_recorded_static_polygons_are_both_soles_every_frame():

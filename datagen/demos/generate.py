@@ -140,7 +140,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         robot_com_vel=f["robot_com_vel"], object_com=f["object_com"],
         object_com_vel=f["object_com_vel"], polygons=f["_static_polygons"],
     )
-    crit = stability.mass_tipping_share(per_frame)
+    crit, used = stability.critical_mass(per_frame, len(f["_static_polygons"]))
     crit_any = float(per_frame.min()) if len(per_frame) else float("inf")
     info = {
         "attempt": attempt,
@@ -175,7 +175,7 @@ def run_attempt(recipe_text: Recipe | str, recipe_name: str, attempt: int,
         "figures": res.figures,
         "critical_mass": crit,
         "critical_mass_any_frame": crit_any,
-        "critical_mass_frames_used": len(per_frame) / max(len(f["_static_polygons"]), 1),
+        "critical_mass_frames_used": used,
         "sim_wall_s": res.wall_s,
         "physics_steps": res.physics_steps,
         **heavy,

@@ -188,40 +188,21 @@ def frame_critical_masses(
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def mass_tipping_share(per_frame: np.ndarray, share: float = CRITICAL_SHARE) -> float:
-    """The smallest of ``frame_critical_masses`` that tips at least ``share`` of
-    those frames (``inf`` when there are none)."""
-    if not 0.0 < share <= 1.0:
-        raise ValueError(f"share must be in (0, 1], got {share}")
-    if not len(per_frame):
-        return float("inf")
-    k = max(0, math.ceil(share * len(per_frame) - 1e-9) - 1)
-    return float(np.sort(per_frame)[k])
-
-
-def critical_mass(
-    *,
-    robot_mass: float,
-    robot_com: np.ndarray,
-    robot_com_vel: np.ndarray,
-    object_com: np.ndarray,
-    object_com_vel: np.ndarray,
-    polygons: list[np.ndarray],
-    max_mass: float = 30.0,
-    step: float = 0.1,
-    share: float = CRITICAL_SHARE,
-) -> tuple[float, float]:
-    """The smallest object mass (kg, on a ``step`` grid) at which the combined
-    capture point leaves the support polygon in at least ``share`` of the frames
-    the robot balances alone (``frame_critical_masses``); ``inf`` if not up to
-    ``max_mass``. Returns (critical mass, fraction of frames used).
+def critical_mass(per_frame: np.ndarray, frames: int, *, share: float = CRITICAL_SHARE
+                  ) -> tuple[float, float]:
+    """The smallest of ``frame_critical_masses`` (``per_frame``, of an episode of
+    ``frames`` frames) at which the combined capture point leaves the support
+    polygon in at least ``share`` of the frames the robot balances alone;
+    ``inf`` when there are none. Returns (critical mass, fraction of frames used).
 
     Along a walk some frames always balance on an edge, where a tenth of a
     kilogram tips them; a figure over a share of the frames says what mass makes
     the carry unbalanced rather than where the gait came closest to the edge
     (a ``share`` of one frame gives that closest frame's)."""
-    per_frame = frame_critical_masses(
-        robot_mass=robot_mass, robot_com=robot_com, robot_com_vel=robot_com_vel,
-        object_com=object_com, object_com_vel=object_com_vel, polygons=polygons,
-        max_mass=max_mass, step=step)
-    return mass_tipping_share(per_frame, share), len(per_frame) / max(len(polygons), 1)
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f"share must be in (0, 1], got {share}")
+    used = len(per_frame) / max(frames, 1)
+    if not len(per_frame):
+        return float("inf"), used
+    k = max(0, math.ceil(share * len(per_frame) - 1e-9) - 1)
+    return float(np.sort(per_frame)[k]), used
