@@ -5,25 +5,53 @@ Imported only where a runner is made: rsl-rl takes seconds to import.
 
 from __future__ import annotations
 
+import os
+
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.runners import OnPolicyRunner
 
+#: Minibatch size (samples) from which the update runs on every core. Measured
+#: on 2 cores, the carrying policy's update (256-128, 5 epochs x 4 minibatches)
+#: on one thread against two: 0.24 s against 0.27 s at 384 samples a minibatch
+#: (32 envs x 48 steps), 0.27 against 0.24 at 504 (42 envs), 0.34 against 0.27
+#: at 768 and 0.68 against 0.50 at 1,536. The crossover lies between 384 and 504.
+WIDE_UPDATE_SAMPLES = 448
+
+
+def update_threads(minibatch: int, *, cores: int) -> int:
+    """Torch threads for a PPO update of ``minibatch`` samples a minibatch: one
+    for small minibatches, whose kernels are too short to pay for waking a
+    second thread, every core from ``WIDE_UPDATE_SAMPLES`` up."""
+    return max(1, cores) if minibatch >= WIDE_UPDATE_SAMPLES else 1
+
+
+def usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
 
 class HaulPPO(PPO):
-    """rsl-rl's PPO, its update on one torch thread.
+    """rsl-rl's PPO, its update on as many torch threads as pay (``update_threads``).
 
     haul runs torch's OpenMP threads passive (``OMP_WAIT_POLICY``, set by the
     CLI: spinning threads fight the simulation threads and other runs), and
-    passive threads wake at every one of the update's small kernels. Measured
-    on 2 cores, updates alternating between one and two threads in one run:
-    the carrying policy's (256-128) 0.20 s on one thread against 0.29 s on two
-    with the machine idle, 0.22 s against 0.24 s beside another training run;
-    the tracker's (512-256-128) 0.40 s against 0.45-0.53 s."""
+    passive threads wake at every one of the update's kernels. At the default
+    env counts' minibatches (384 samples) one thread is faster: the carrying
+    policy's update 0.20 s on one thread against 0.29 s on two with the
+    machine idle, 0.22 s against 0.24 s beside another training run; the
+    tracker's (512-256-128) 0.40 s against 0.45-0.53 s. The simulation threads
+    sleep during the update, so a large minibatch takes every core."""
+
+    def minibatch_samples(self) -> int:
+        st = self.storage
+        return st.num_envs * st.num_transitions_per_env // self.num_mini_batches
 
     def update(self) -> dict:
         threads = torch.get_num_threads()
-        torch.set_num_threads(1)
+        torch.set_num_threads(update_threads(self.minibatch_samples(), cores=usable_cores()))
         try:
             return super().update()
         finally:

@@ -65,8 +65,18 @@ def test_runner_cfg_from_mjlab_classes_keeps_every_value():
     assert defaults["optimizer"].default == "adam"
 
 
-def test_runner_leaves_checkpoints_to_haul_and_updates_on_one_thread(short_dataset,
-                                                                       tmp_path):
+def test_update_threads_widen_at_large_minibatches():
+    from learning.runner import WIDE_UPDATE_SAMPLES, update_threads
+
+    assert update_threads(384, cores=2) == 1  # the default env counts' minibatches
+    assert update_threads(WIDE_UPDATE_SAMPLES - 1, cores=16) == 1
+    assert update_threads(WIDE_UPDATE_SAMPLES, cores=2) == 2
+    assert update_threads(1536, cores=16) == 16
+    assert update_threads(1536, cores=0) == 1
+
+
+def test_runner_leaves_checkpoints_to_haul_and_picks_its_update_threads(short_dataset,
+                                                                       tmp_path, monkeypatch):
     from rsl_rl.algorithms import PPO
 
     from learning.motion import load_motions
@@ -90,10 +100,18 @@ def test_runner_leaves_checkpoints_to_haul_and_updates_on_one_thread(short_datas
 
     torch.set_num_threads(2)
     try:
+        from learning import runner as runner_module
+
         with mock.patch.object(PPO, "update", spy):
             runner.learn(2)
-        # Each update ran on one thread and gave the caller its thread count back.
-        assert seen == [1, 1]
+            # Each update ran on one thread and gave the caller its thread count back.
+            assert seen == [1, 1]
+            assert torch.get_num_threads() == 2
+            # A minibatch past the threshold (8 samples here) takes every core.
+            assert runner.alg.minibatch_samples() == 8
+            monkeypatch.setattr(runner_module, "WIDE_UPDATE_SAMPLES", 8)
+            runner.learn(1)
+        assert seen[2:] == [runner_module.usable_cores()]
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(1)
