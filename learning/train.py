@@ -488,7 +488,8 @@ def train(cfg: TrainConfig, *, ppo: PPOConfig | None = None) -> RunRecord:
         ppo = dataclasses.replace(finetune_ppo(ppo, tracker_state), learning_rate=FINETUNE_LR)
     cpu = cfg.device == "cpu"
     if cpu:
-        # The simulation threads own the cores; torch's kernels run on one (HaulPPO).
+        # The simulation threads own the cores during rollouts; torch runs on one
+        # thread there (HaulPPO picks the update's threads itself).
         torch.set_num_threads(1)
     runner = make_runner(env, ppo, out, zero_last_layer=(cfg.kind != "scratch" and not tuned),
                          device=cfg.device)
