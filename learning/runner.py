@@ -5,11 +5,11 @@ Imported only where a runner is made: rsl-rl takes seconds to import.
 
 from __future__ import annotations
 
-import os
-
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.runners import OnPolicyRunner
+
+from datagen.machine import usable_cores
 
 #: Minibatch size (samples) from which the update runs on every core. Measured
 #: on 2 cores, the carrying policy's update (256-128, 5 epochs x 4 minibatches)
@@ -24,13 +24,6 @@ def update_threads(minibatch: int, *, cores: int) -> int:
     for small minibatches, whose kernels are too short to pay for waking a
     second thread, every core from ``WIDE_UPDATE_SAMPLES`` up."""
     return max(1, cores) if minibatch >= WIDE_UPDATE_SAMPLES else 1
-
-
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 class HaulPPO(PPO):

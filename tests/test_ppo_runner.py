@@ -8,6 +8,7 @@ from unittest import mock
 
 import torch
 
+from datagen.machine import usable_cores
 from learning.ppo import PPOConfig, runner_cfg
 
 
@@ -111,7 +112,7 @@ def test_runner_leaves_checkpoints_to_haul_and_picks_its_update_threads(short_da
             assert runner.alg.minibatch_samples() == 8
             monkeypatch.setattr(runner_module, "WIDE_UPDATE_SAMPLES", 8)
             runner.learn(1)
-        assert seen[2:] == [runner_module.usable_cores()]
+        assert seen[2:] == [usable_cores()]
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(1)

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from datagen.cli.output import CliError, emit_json, stage_errors
+from datagen.machine import usable_cores
 
 log = logging.getLogger("haul")
 
@@ -82,14 +83,6 @@ def _add_objects(sub) -> None:
     from datagen.cli.objects import register
 
     register(sub)
-
-
-def usable_cores() -> int:
-    """Cores this process may run on (its affinity), for the default worker count."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def _run_generate(recipe, *, out, episodes, workers, ray, seed, resume, json_out,
