@@ -375,8 +375,9 @@ LOOSE_HULLS_WARN = 0.25
 LOOSE_HULLS_REFUSE = 2.0
 
 
-def _hull_volume_error(hulls: list[trimesh.Trimesh], mesh: trimesh.Trimesh) -> float:
-    return float(sum(h.volume for h in hulls)) / float(mesh.volume) - 1.0
+def _hull_volume_error(hulls: list[trimesh.Trimesh], reference: float) -> float:
+    """How much more volume the convex hulls hold than ``reference`` (a fraction)."""
+    return (float(sum(h.volume for h in hulls)) - reference) / reference
 
 
 def _decompose_tightest(mesh: trimesh.Trimesh, params: CoacdParams, report: MeshReport, *,
@@ -388,13 +389,13 @@ def _decompose_tightest(mesh: trimesh.Trimesh, params: CoacdParams, report: Mesh
     also the decomposition of the mesh as it is, kept when it fits tighter.
     Returns (decomposition, the parameters that made it)."""
     dec = decompose(mesh, params, use_cache=use_cache, progress=progress)
-    error = _hull_volume_error(dec.hulls, mesh)
+    error = _hull_volume_error(dec.hulls, float(mesh.volume))
     if (params.preprocess_mode != "auto" or error <= LOOSE_HULLS_WARN
             or not mesh.is_watertight or mesh.body_count != 1):
         return dec, params
     direct = dataclasses.replace(params, preprocess_mode="off")
     alt = decompose(mesh, direct, use_cache=use_cache, progress=progress)
-    alt_error = _hull_volume_error(alt.hulls, mesh)
+    alt_error = _hull_volume_error(alt.hulls, float(mesh.volume))
     if abs(alt_error) >= abs(error):
         return dec, params
     report.repairs.append(
@@ -728,8 +729,7 @@ def build_object(
     _check_grasps(gl, notes)
 
     hull_volume = float(sum(h.volume for h in asm.hulls))
-    ref = asm.collision["reference_volume"]
-    volume_error = (hull_volume - ref) / ref
+    volume_error = _hull_volume_error(asm.hulls, asm.collision["reference_volume"])
     if mesh_path is not None:
         _check_hull_volume(mesh_path.name, volume_error, resolved, notes,
                            allow_loose=allow_loose_hulls,
